@@ -1,0 +1,34 @@
+//! `ramdepth`: a thin shell over the library crates.
+
+mod bench;
+mod demo;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "ramdepth", version, about = "Range-agnostic multi-view depth (RAMDepth) in Rust")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run an UNTRAINED, randomly initialised model on a generated input and
+    /// print depth statistics and the keyframe ranking (a smoke run).
+    Demo(demo::Args),
+    /// Time the network: inference and one training step.
+    Bench(bench::Args),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Demo(args) => demo::run(args),
+        Command::Bench(args) => bench::run(args),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e}");
+        std::process::exit(1);
+    }
+}

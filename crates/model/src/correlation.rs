@@ -1,0 +1,96 @@
+//! All-pairs correlation volume and its bilinear lookup around the projected
+//! pixel (SPEC, "Correlation volume" and iteration step 3).
+
+use burn::tensor::{Device, Int, Tensor, TensorData};
+
+/// C[p, q] = ⟨F₀(p), Fᵢ(q)⟩ / √F for all pixel pairs of the 1/8 grid.
+#[derive(Clone, Debug)]
+pub struct CorrelationVolume {
+    /// `[B·h·w, h·w]`: row p is the 2-D slice C[p, ·] flattened row-major.
+    pub volume: Tensor<2>,
+    pub batch: usize,
+    pub height: usize,
+    pub width: usize,
+}
+
+impl CorrelationVolume {
+    /// `reference`, `source`: `[B, F, h, w]` features.
+    pub fn new(reference: Tensor<4>, source: Tensor<4>) -> Self {
+        let [b, f, h, w] = reference.dims();
+        let f0 = reference.reshape([b, f, h * w]).swap_dims(1, 2);
+        let fi = source.reshape([b, f, h * w]);
+        let volume = f0.matmul(fi).div_scalar((f as f32).sqrt()).reshape([b * h * w, h * w]);
+        Self { volume, batch: b, height: h, width: w }
+    }
+
+    /// Reads `Z = (2r+1)²` samples per reference pixel.
+    ///
+    /// `coords`: `[B, h, w, 2]` projected pixel (x, y) in the source;
+    /// `offsets`: optional `[B, 2Z, h, w]` learned offsets (channel 2z = x,
+    /// 2z+1 = y). Sample z = (2r+1)·iy + ix sits at
+    /// (x + ix − r + Θ₂z, y + iy − r + Θ₂z₊₁). Returns `[B, Z, h, w]`.
+    ///
+    /// Bilinear with zeros outside the grid and pixel centres at integer
+    /// coordinates, i.e. torch `grid_sample(align_corners=True,
+    /// padding_mode="zeros")`, written as four gathers so that its backward
+    /// is a scatter-add on every backend.
+    pub fn lookup(&self, coords: Tensor<4>, offsets: Option<Tensor<4>>, radius: usize) -> Tensor<4> {
+        let (b, h, w) = (self.batch, self.height, self.width);
+        let side = 2 * radius + 1;
+        let z = side * side;
+        let device = coords.device();
+        let (dx, dy) = window(radius, &device);
+        // [B, h, w, 1] + [1, 1, 1, Z] → [B, h, w, Z]
+        let mut x = coords.clone().slice_dim(3, 0..1) + dx.reshape([1, 1, 1, z]);
+        let mut y = coords.slice_dim(3, 1..2) + dy.reshape([1, 1, 1, z]);
+        if let Some(off) = offsets {
+            let off = off.reshape([b, z, 2, h, w]).permute([0, 3, 4, 1, 2]); // [B, h, w, Z, 2]
+            x = x + off.clone().slice_dim(4, 0..1).reshape([b, h, w, z]);
+            y = y + off.slice_dim(4, 1..2).reshape([b, h, w, z]);
+        }
+        let x = x.reshape([b * h * w, z]);
+        let y = y.reshape([b * h * w, z]);
+        let x0 = x.clone().floor();
+        let y0 = y.clone().floor();
+        let fx = x - x0.clone();
+        let fy = y - y0.clone();
+        let mut out: Option<Tensor<2>> = None;
+        for (cx, cy, wx, wy) in [
+            (0.0, 0.0, fx.clone().neg().add_scalar(1.0), fy.clone().neg().add_scalar(1.0)),
+            (1.0, 0.0, fx.clone(), fy.clone().neg().add_scalar(1.0)),
+            (0.0, 1.0, fx.clone().neg().add_scalar(1.0), fy.clone()),
+            (1.0, 1.0, fx, fy),
+        ] {
+            let xi = x0.clone().add_scalar(cx);
+            let yi = y0.clone().add_scalar(cy);
+            let inside = xi
+                .clone()
+                .greater_equal_elem(0.0)
+                .bool_and(xi.clone().lower_equal_elem((w - 1) as f32))
+                .bool_and(yi.clone().greater_equal_elem(0.0))
+                .bool_and(yi.clone().lower_equal_elem((h - 1) as f32));
+            let index: Tensor<2, Int> = (yi.clamp(0.0, (h - 1) as f32).mul_scalar(w as f32)
+                + xi.clamp(0.0, (w - 1) as f32))
+            .int();
+            let weight = (wx * wy).mask_fill(inside.bool_not(), 0.0);
+            let v = self.volume.clone().gather(1, index) * weight;
+            out = Some(match out {
+                Some(o) => o + v,
+                None => v,
+            });
+        }
+        out.expect("four corners").reshape([b, h, w, z]).permute([0, 3, 1, 2])
+    }
+}
+
+/// The fixed (2r+1)² window: x and y displacement of sample z = side·iy + ix.
+fn window(radius: usize, device: &Device) -> (Tensor<1>, Tensor<1>) {
+    let side = 2 * radius + 1;
+    let r = radius as f32;
+    let dx: Vec<f32> = (0..side * side).map(|z| (z % side) as f32 - r).collect();
+    let dy: Vec<f32> = (0..side * side).map(|z| (z / side) as f32 - r).collect();
+    (
+        Tensor::from_data(TensorData::new(dx, [side * side]), device),
+        Tensor::from_data(TensorData::new(dy, [side * side]), device),
+    )
+}

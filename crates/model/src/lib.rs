@@ -1,0 +1,23 @@
+//! The RAMDepth network (Conti et al., 3DV 2024) as burn modules, following
+//! `shared/SPEC.md`. The model knows nothing of files formats beyond its own
+//! weights, nor of datasets.
+
+pub mod batch_norm;
+pub mod config;
+pub mod correlation;
+pub mod device;
+pub mod encoder;
+pub mod flops;
+pub mod geometry;
+pub mod layers;
+pub mod model;
+pub mod normalization;
+pub mod offsets;
+pub mod update;
+pub mod upsample;
+pub mod weights;
+
+pub use config::RamDepthConfig;
+pub use device::device_by_name;
+pub use model::{rank_sources, Prediction, RamDepth, Upsampling, Views};
+pub use weights::{load_safetensors, save_safetensors, WeightsError};

@@ -1,0 +1,209 @@
+//! RAMDepth: the encoders, then a recurrent refinement of a depth state that
+//! starts at zero and reads matching costs from one source per iteration.
+
+use burn::module::Module;
+use burn::tensor::activation::{relu, tanh};
+use burn::tensor::{Device, Tensor};
+
+use crate::config::RamDepthConfig;
+use crate::correlation::CorrelationVolume;
+use crate::encoder::Encoder;
+use crate::geometry::{project, source_geometries, SCALE};
+use crate::offsets::OffsetHead;
+use crate::update::UpdateBlock;
+use crate::upsample::{bilinear_upsample, ConvexUpsampler};
+
+/// A reference view and its posed sources, as the network consumes them.
+#[derive(Clone, Debug)]
+pub struct Views {
+    /// `[B, 3, H, W]`, ImageNet-normalised RGB; H and W multiples of 8.
+    pub reference: Tensor<4>,
+    /// `[B, N, 3, H, W]`.
+    pub sources: Tensor<5>,
+    /// `[B, N+1, 3, 3]` in pixels of the input resolution, reference first.
+    pub intrinsics: Tensor<4>,
+    /// `[B, N, 4, 4]` T_src_from_ref = E_src · E_ref⁻¹.
+    pub poses: Tensor<4>,
+}
+
+impl Views {
+    pub fn num_sources(&self) -> usize {
+        self.sources.dims()[1]
+    }
+}
+
+/// Which iterations to upsample to full resolution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Upsampling {
+    /// Every iteration, for the sequence loss.
+    EveryIteration,
+    /// Only the last one: inference never computes the others.
+    LastOnly,
+}
+
+#[derive(Clone, Debug)]
+pub struct Prediction {
+    /// `[B, 1, H, W]` per iteration (or only the last, see [`Upsampling`]).
+    pub depths: Vec<Tensor<4>>,
+    /// The final 1/8-resolution depth state `[B, 1, H/8, W/8]`.
+    pub depth_low: Tensor<4>,
+    /// `[B, N]` keyframe score of each source (the mean of its last lookup;
+    /// −∞ for a source no iteration visited). Detached.
+    pub scores: Tensor<2>,
+}
+
+impl Prediction {
+    /// The final full-resolution depth `[B, 1, H, W]`.
+    pub fn depth(&self) -> Tensor<4> {
+        self.depths.last().expect("at least one iteration").clone()
+    }
+
+    /// Sources of each batch item ordered by descending keyframe score.
+    pub fn ranking(&self) -> Vec<Vec<usize>> {
+        rank_sources(&self.scores)
+    }
+}
+
+/// Indices of each row of `scores` `[B, N]` by descending score.
+pub fn rank_sources(scores: &Tensor<2>) -> Vec<Vec<usize>> {
+    let [b, n] = scores.dims();
+    let values = scores.try_to_vec_as::<f32>().expect("f32 scores");
+    (0..b)
+        .map(|bi| {
+            let row = &values[bi * n..(bi + 1) * n];
+            let mut order: Vec<usize> = (0..n).collect();
+            order.sort_by(|&a, &c| row[c].total_cmp(&row[a]));
+            order
+        })
+        .collect()
+}
+
+/// What the encoders produce once per forward.
+#[derive(Clone, Debug)]
+pub struct Encoded {
+    /// F₀: `[B, F, h, w]`.
+    pub reference_features: Tensor<4>,
+    /// Fᵢ for each source.
+    pub source_features: Vec<Tensor<4>>,
+    /// Raw `reference_encoder.out`, `[B, hidden + context, h, w]`.
+    pub reference_output: Tensor<4>,
+}
+
+#[derive(Module, Debug)]
+pub struct RamDepth {
+    pub feature_encoder: Encoder,
+    pub reference_encoder: Encoder,
+    /// Absent in the `deformable = false` ablation.
+    pub offsets: Option<OffsetHead>,
+    pub update: UpdateBlock,
+    /// Absent in the `convex_upsampling = false` ablation.
+    pub upsample: Option<ConvexUpsampler>,
+    pub radius: usize,
+    pub hidden_dim: usize,
+}
+
+impl RamDepthConfig {
+    pub fn init(&self, device: &Device) -> RamDepth {
+        RamDepth {
+            feature_encoder: Encoder::new(self, self.feature_dim, device),
+            reference_encoder: Encoder::new(self, self.reference_dim(), device),
+            offsets: self.deformable.then(|| OffsetHead::new(self, device)),
+            update: UpdateBlock::new(self, device),
+            upsample: self.convex_upsampling.then(|| ConvexUpsampler::new(self, device)),
+            radius: self.radius,
+            hidden_dim: self.hidden_dim,
+        }
+    }
+}
+
+impl RamDepth {
+    /// Learnable parameters (weights and biases), without the BatchNorm
+    /// running statistics that burn's `num_params` also counts.
+    pub fn parameter_count(&self) -> usize {
+        crate::weights::state_shapes(self)
+            .iter()
+            .filter(|(k, _)| !k.ends_with("running_mean") && !k.ends_with("running_var"))
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum()
+    }
+
+    /// Runs both encoders. The feature encoder sees all N+1 views as one batch,
+    /// so in training its BatchNorm statistics span every view.
+    pub fn encode(&self, views: &Views) -> Encoded {
+        let [b, n, c, h, w] = views.sources.dims();
+        let all = Tensor::cat(vec![views.reference.clone(), views.sources.clone().reshape([b * n, c, h, w])], 0);
+        let features = self.feature_encoder.forward(all);
+        let [_, f, fh, fw] = features.dims();
+        let reference_features = features.clone().slice_dim(0, 0..b);
+        let sources = features.slice_dim(0, b..b * (n + 1)).reshape([b, n, f, fh, fw]);
+        let source_features = (0..n).map(|i| sources.clone().slice_dim(1, i..i + 1).reshape([b, f, fh, fw])).collect();
+        Encoded {
+            reference_features,
+            source_features,
+            reference_output: self.reference_encoder.forward(views.reference.clone()),
+        }
+    }
+
+    /// Inference: `iterations` refinements, only the last one upsampled.
+    pub fn infer(&self, views: &Views, iterations: usize) -> Prediction {
+        self.forward(views, iterations, Upsampling::LastOnly)
+    }
+
+    pub fn forward(&self, views: &Views, iterations: usize, upsampling: Upsampling) -> Prediction {
+        assert!(iterations > 0, "at least one iteration is needed");
+        let n = views.num_sources();
+        assert!(n > 0, "at least one source view is needed");
+        let encoded = self.encode(views);
+        let [b, _, h, w] = encoded.reference_features.dims();
+        let device = encoded.reference_features.device();
+        let geometry = source_geometries(&views.intrinsics, &views.poses, h, w);
+        let volumes: Vec<CorrelationVolume> = encoded
+            .source_features
+            .iter()
+            .map(|fi| CorrelationVolume::new(encoded.reference_features.clone(), fi.clone()))
+            .collect();
+
+        let reference_output = encoded.reference_output;
+        let mut hidden = tanh(reference_output.clone().slice_dim(1, 0..self.hidden_dim));
+        let context = relu(reference_output.clone().slice_dim(1, self.hidden_dim..reference_output.dims()[1]));
+        let mut depth = Tensor::<4>::zeros([b, 1, h, w], &device);
+        let mut scores: Vec<Option<Tensor<1>>> = vec![None; n];
+        let mut depths = Vec::new();
+
+        for s in 0..iterations {
+            let i = s % n;
+            depth = depth.detach();
+            let coords = project(depth.clone(), &geometry[i]);
+            let offsets = self.offsets.as_ref().map(|o| o.forward(context.clone(), hidden.clone(), depth.clone()));
+            let corr = volumes[i].lookup(coords, offsets, self.radius);
+            scores[i] = Some(corr.clone().detach().reshape([b, corr.dims()[1] * h * w]).mean_dim(1).reshape([b]));
+            let (h_new, delta) = self.update.forward(hidden, context.clone(), corr, depth.clone());
+            hidden = h_new;
+            depth = depth + delta;
+            if upsampling == Upsampling::EveryIteration || s + 1 == iterations {
+                depths.push(self.upsample_depth(depth.clone(), hidden.clone(), reference_output.clone()));
+            }
+        }
+
+        let scores = scores
+            .into_iter()
+            .map(|s| s.unwrap_or_else(|| Tensor::full([b], f32::NEG_INFINITY, &device)))
+            .collect();
+        Prediction { depths, depth_low: depth, scores: Tensor::stack(scores, 1) }
+    }
+
+    fn upsample_depth(&self, depth: Tensor<4>, hidden: Tensor<4>, reference_output: Tensor<4>) -> Tensor<4> {
+        match &self.upsample {
+            Some(up) => up.forward(depth, hidden, reference_output),
+            None => bilinear_upsample(depth),
+        }
+    }
+}
+
+/// Input height and width must be multiples of the encoder stride.
+pub fn check_input_size(h: usize, w: usize) -> Result<(), String> {
+    if h % SCALE != 0 || w % SCALE != 0 || h == 0 || w == 0 {
+        return Err(format!("image size {w}×{h} is not a positive multiple of {SCALE}"));
+    }
+    Ok(())
+}

@@ -1,0 +1,58 @@
+//! ×8 upsampling of the 1/8 depth (SPEC, iteration step 6).
+
+use burn::module::Module;
+use burn::nn::conv::Conv2d;
+use burn::tensor::activation::{relu, softmax};
+use burn::tensor::module::interpolate;
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions, PadMode};
+use burn::tensor::{Device, Tensor};
+
+use crate::config::RamDepthConfig;
+use crate::geometry::SCALE;
+use crate::layers::conv_k;
+
+/// Convex upsampling: each full-resolution pixel is a softmax-weighted
+/// combination of the 3×3 low-resolution neighbourhood.
+#[derive(Module, Debug)]
+pub struct ConvexUpsampler {
+    pub conv0: Conv2d,
+    pub conv1: Conv2d,
+}
+
+impl ConvexUpsampler {
+    pub fn new(cfg: &RamDepthConfig, device: &Device) -> Self {
+        let cin = cfg.hidden_dim + cfg.reference_dim();
+        Self {
+            conv0: conv_k(cin, cfg.upsample_dim, 3, 1, device),
+            conv1: conv_k(cfg.upsample_dim, 9 * SCALE * SCALE, 1, 1, device),
+        }
+    }
+
+    /// `depth` `[B, 1, h, w]`, `hidden` the GRU state, `reference` the raw
+    /// reference-encoder output → `[B, 1, 8h, 8w]`.
+    pub fn forward(&self, depth: Tensor<4>, hidden: Tensor<4>, reference: Tensor<4>) -> Tensor<4> {
+        let [b, _, h, w] = depth.dims();
+        let s = SCALE;
+        let x = Tensor::cat(vec![hidden, reference], 1);
+        let mask = self.conv1.forward(relu(self.conv0.forward(x))).mul_scalar(0.25);
+        // channel k·64 + 8a + b → [B, k, a·8+b, h, w], softmax over k
+        let mask = softmax(mask.reshape([b, 9, s * s, h, w]), 1);
+        let padded = depth.pad([(1, 1), (1, 1)], PadMode::Constant(0.0));
+        let neighbours: Vec<Tensor<4>> = (0..9)
+            .map(|k| padded.clone().slice_dim(2, k / 3..k / 3 + h).slice_dim(3, k % 3..k % 3 + w))
+            .collect();
+        let neighbours = Tensor::cat(neighbours, 1).reshape([b, 9, 1, h, w]);
+        let up: Tensor<5> = (mask * neighbours).sum_dim(1).reshape([b, s, s, h, w]);
+        // [B, a, b, y, x] → [B, y, a, x, b] → [B, 1, 8h, 8w]
+        up.permute([0, 3, 1, 4, 2]).reshape([b, 1, h * s, w * s])
+    }
+}
+
+/// The `convex_upsampling = false` ablation: bilinear ×8 (align corners).
+pub fn bilinear_upsample(depth: Tensor<4>) -> Tensor<4> {
+    let [_, _, h, w] = depth.dims();
+    let mut options = InterpolateOptions::new(InterpolateMode::Bilinear);
+    options.align_corners = true;
+    options.output_size = Some([h * SCALE, w * SCALE]);
+    interpolate(depth, options)
+}

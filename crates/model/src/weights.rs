@@ -1,0 +1,100 @@
+//! Weights in the interchange naming of SPEC.md (PyTorch state-dict keys) as
+//! safetensors. Our module tree uses those names natively (BatchNorm keeps
+//! `weight`/`bias`), so no renaming adapter is involved.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+
+use crate::model::RamDepth;
+
+#[derive(Debug, thiserror::Error)]
+pub enum WeightsError {
+    #[error("{file}: cannot read weights: {message}")]
+    Read { file: String, message: String },
+    #[error("{file}: cannot write weights: {message}")]
+    Write { file: String, message: String },
+    #[error("{file}: missing key `{key}` (the model expects shape {expected:?})")]
+    Missing { file: String, key: String, expected: Vec<usize> },
+    #[error("{file}: key `{key}` has shape {found:?}, the model expects {expected:?}")]
+    Shape { file: String, key: String, expected: Vec<usize>, found: Vec<usize> },
+    #[error("{file}: key `{key}`: {message}")]
+    Other { file: String, key: String, message: String },
+}
+
+/// Shapes of every tensor the model stores, by interchange name.
+pub fn state_shapes(model: &RamDepth) -> BTreeMap<String, Vec<usize>> {
+    model
+        .collect(None, None, false)
+        .into_iter()
+        .map(|t| (t.name.clone(), t.shape.to_vec()))
+        .collect()
+}
+
+/// Loads a safetensors state dict into `model`. `prefix` selects keys that
+/// start with it (e.g. `weights.` in the parity fixture) and strips it.
+/// Every model key must be present with its shape; extra keys are ignored.
+pub fn load_safetensors(model: &mut RamDepth, path: &Path, prefix: &str) -> Result<(), WeightsError> {
+    let file = path.display().to_string();
+    if !path.is_file() {
+        return Err(WeightsError::Read { file, message: "no such file".into() });
+    }
+    let mut store = SafetensorsStore::from_file(path).allow_partial(true).validate(false);
+    if !prefix.is_empty() {
+        store = store.with_key_remapping(format!("^{}", regex_escape(prefix)), "");
+    }
+    apply(model, &mut store, file)
+}
+
+/// As [`load_safetensors`], from bytes in memory.
+pub fn load_safetensors_bytes(model: &mut RamDepth, bytes: Vec<u8>, name: &str) -> Result<(), WeightsError> {
+    let mut store = SafetensorsStore::from_bytes(Some(bytes)).allow_partial(true).validate(false);
+    apply(model, &mut store, name.to_string())
+}
+
+fn apply(model: &mut RamDepth, store: &mut SafetensorsStore, file: String) -> Result<(), WeightsError> {
+    let expected = state_shapes(model);
+    let result = model
+        .load_from(store)
+        .map_err(|e| WeightsError::Read { file: file.clone(), message: e.to_string() })?;
+    if let Some(err) = result.errors.first() {
+        return Err(match err {
+            burn::store::ApplyError::ShapeMismatch { path, expected, found } => WeightsError::Shape {
+                file,
+                key: path.clone(),
+                expected: expected.to_vec(),
+                found: found.to_vec(),
+            },
+            other => WeightsError::Other { file, key: String::new(), message: other.to_string() },
+        });
+    }
+    if let Some((key, _)) = result.missing.first() {
+        return Err(WeightsError::Missing {
+            file,
+            expected: expected.get(key).cloned().unwrap_or_default(),
+            key: key.clone(),
+        });
+    }
+    Ok(())
+}
+
+/// Writes the model's state dict (parameters and BatchNorm statistics) in the
+/// interchange naming, loadable by PyTorch `load_state_dict`.
+pub fn save_safetensors(model: &RamDepth, path: &Path) -> Result<(), WeightsError> {
+    let file = path.display().to_string();
+    let mut store = SafetensorsStore::from_file(path).overwrite(true);
+    model.save_into(&mut store).map_err(|e| WeightsError::Write { file, message: e.to_string() })
+}
+
+/// The model's state dict as safetensors bytes.
+pub fn to_safetensors_bytes(model: &RamDepth) -> Result<Vec<u8>, WeightsError> {
+    let mut store = SafetensorsStore::from_bytes(None);
+    let err = |e: burn::store::SafetensorsStoreError| WeightsError::Write { file: "<memory>".into(), message: e.to_string() };
+    model.save_into(&mut store).map_err(err)?;
+    store.get_bytes().map_err(err)
+}
+
+fn regex_escape(s: &str) -> String {
+    s.chars().map(|c| if c.is_ascii_alphanumeric() || c == '_' { c.to_string() } else { format!("\\{c}") }).collect()
+}

@@ -1,0 +1,193 @@
+//! Analytic checks of the model that do not use the parity fixture:
+//! geometry, parameter counts, range agnosticism at the interface.
+
+use burn::module::Module;
+use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use ramdepth_model::correlation::CorrelationVolume;
+use ramdepth_model::geometry::{project, source_geometries, INVALID_COORD};
+use ramdepth_model::{RamDepthConfig, Views};
+use ramdepth_tests::host;
+
+fn device() -> Device {
+    Device::flex()
+}
+
+/// K at input resolution for an `w × h` image.
+fn intrinsics(fx: f32, fy: f32, cx: f32, cy: f32) -> [f32; 9] {
+    [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+}
+
+fn pose(t: [f32; 3]) -> [f32; 16] {
+    [1.0, 0.0, 0.0, t[0], 0.0, 1.0, 0.0, t[1], 0.0, 0.0, 1.0, t[2], 0.0, 0.0, 0.0, 1.0]
+}
+
+fn stack(mats: &[&[f32]], shape: [usize; 4], device: &Device) -> Tensor<4> {
+    let data: Vec<f32> = mats.iter().flat_map(|m| m.iter().copied()).collect();
+    Tensor::from_data(TensorData::new(data, shape), device)
+}
+
+fn uv_after_projection(depth: f32, t: [f32; 3], h: usize, w: usize) -> Vec<f32> {
+    let d = device();
+    let k = intrinsics(80.0, 72.0, 47.5, 31.5);
+    let ks = stack(&[&k, &k], [1, 2, 3, 3], &d);
+    let ps = stack(&[&pose(t)], [1, 1, 4, 4], &d);
+    let g = source_geometries(&ks, &ps, h, w);
+    host(&project(Tensor::full([1, 1, h, w], depth, &d), &g[0]))
+}
+
+#[test]
+fn identity_pose_maps_every_pixel_to_itself() {
+    let (h, w) = (8, 12);
+    for depth in [1e-3, 0.5, 7.0, 1e4] {
+        let uv = uv_after_projection(depth, [0.0; 3], h, w);
+        for v in 0..h {
+            for u in 0..w {
+                let p = 2 * (v * w + u);
+                assert!((uv[p] - u as f32).abs() < 1e-4 && (uv[p + 1] - v as f32).abs() < 1e-4,
+                    "depth {depth}: pixel ({u},{v}) went to ({}, {})", uv[p], uv[p + 1]);
+            }
+        }
+    }
+}
+
+#[test]
+fn fronto_parallel_plane_under_translation_lands_on_the_analytic_pixel() {
+    // A plane at depth Z seen by a camera moved by t: u' = (u·Z + fx·tx + cx·tz) / (Z + tz)
+    // in 1/8 pixels, with fx, cx, fy, cy divided by 8.
+    let (h, w) = (8, 12);
+    let (fx, fy, cx, cy) = (80.0 / 8.0, 72.0 / 8.0, 47.5 / 8.0, 31.5 / 8.0);
+    let z = 3.0f32;
+    let t = [0.3f32, -0.2, 0.5];
+    let uv = uv_after_projection(z, t, h, w);
+    for v in 0..h {
+        for u in 0..w {
+            let x = (u as f32 - cx) / fx * z + t[0];
+            let y = (v as f32 - cy) / fy * z + t[1];
+            let zz = z + t[2];
+            let (eu, ev) = (fx * x / zz + cx, fy * y / zz + cy);
+            let p = 2 * (v * w + u);
+            assert!((uv[p] - eu).abs() < 1e-4 && (uv[p + 1] - ev).abs() < 1e-4,
+                "({u},{v}): got ({}, {}), expected ({eu}, {ev})", uv[p], uv[p + 1]);
+        }
+    }
+}
+
+#[test]
+fn points_behind_the_source_are_invalid_and_read_zero_correlation() {
+    let (h, w) = (8, 12);
+    let d = device();
+    // The source sits 2Z in front of the reference, looking the same way:
+    // the plane at Z is behind it.
+    let uv = uv_after_projection(2.0, [0.0, 0.0, -4.0], h, w);
+    assert!(uv.iter().all(|&c| c == INVALID_COORD), "every point must be marked invalid");
+    let f0 = Tensor::<4>::random([1, 16, h, w], Distribution::Normal(0.0, 1.0), &d);
+    let f1 = Tensor::<4>::random([1, 16, h, w], Distribution::Normal(0.0, 1.0), &d);
+    let volume = CorrelationVolume::new(f0, f1);
+    let coords = Tensor::from_data(TensorData::new(uv, [1, h, w, 2]), &d);
+    let offsets = Tensor::<4>::random([1, 162, h, w], Distribution::Normal(0.0, 3.0), &d);
+    let corr = volume.lookup(coords, Some(offsets), 4);
+    assert_eq!(corr.dims(), [1, 81, h, w]);
+    assert!(host(&corr).iter().all(|&c| c == 0.0), "invalid points must read zero correlation");
+}
+
+#[test]
+fn lookup_at_integer_coordinates_reads_the_volume() {
+    // With no offsets, sample z = 9·iy + ix at pixel (u + ix − 4, v + iy − 4)
+    // equals C[p, q] exactly where q is on the grid and 0 outside.
+    let (h, w, f) = (8, 12, 16);
+    let d = device();
+    let f0 = Tensor::<4>::random([1, f, h, w], Distribution::Normal(0.0, 1.0), &d);
+    let f1 = Tensor::<4>::random([1, f, h, w], Distribution::Normal(0.0, 1.0), &d);
+    let a = host(&f0);
+    let b = host(&f1);
+    let volume = CorrelationVolume::new(f0, f1);
+    let uv = uv_after_projection(1.0, [0.0; 3], h, w);
+    let coords = Tensor::from_data(TensorData::new(uv, [1, h, w, 2]), &d);
+    let corr = host(&volume.lookup(coords, None, 4));
+    for (v, u) in [(0usize, 0usize), (3, 5), (7, 11)] {
+        for z in 0..81 {
+            let (qx, qy) = (u as i64 + (z % 9) as i64 - 4, v as i64 + (z / 9) as i64 - 4);
+            let expected = if (0..w as i64).contains(&qx) && (0..h as i64).contains(&qy) {
+                let q = qy as usize * w + qx as usize;
+                (0..f).map(|c| a[c * h * w + v * w + u] * b[c * h * w + q]).sum::<f32>() / (f as f32).sqrt()
+            } else {
+                0.0
+            };
+            let got = corr[z * h * w + v * w + u];
+            assert!((got - expected).abs() < 1e-4, "pixel ({u},{v}) sample {z}: {got} vs {expected}");
+        }
+    }
+}
+
+#[test]
+fn parameter_counts_match_the_spec() {
+    let d = device();
+    assert_eq!(RamDepthConfig::tiny().init(&d).parameter_count(), 159_210);
+    assert_eq!(RamDepthConfig::paper().init(&d).parameter_count(), 7_892_130);
+}
+
+#[test]
+fn flop_count_matches_the_published_work() {
+    // The issue quotes 0.95 TFLOP (384×512) and 2.2 TFLOP (576×768) for
+    // 4 sources and 40 iterations.
+    let paper = RamDepthConfig::paper();
+    let small = ramdepth_model::flops::forward_flops(&paper, 384, 512, 4, 40, 1) as f64 / 1e12;
+    let large = ramdepth_model::flops::forward_flops(&paper, 576, 768, 4, 40, 1) as f64 / 1e12;
+    assert!((small - 0.95).abs() < 0.01, "{small}");
+    assert!((large - 2.2).abs() < 0.01, "{large}");
+}
+
+fn random_views(n: usize, h: usize, w: usize, scale: f32, d: &Device) -> Views {
+    let k = intrinsics(60.0, 60.0, w as f32 / 2.0 - 0.5, h as f32 / 2.0 - 0.5);
+    let ks: Vec<&[f32]> = (0..=n).map(|_| &k[..]).collect();
+    let poses: Vec<[f32; 16]> = (0..n)
+        .map(|i| pose([0.2 * scale * (i as f32 + 1.0), -0.05 * scale, 0.03 * scale * i as f32]))
+        .collect();
+    let ps: Vec<&[f32]> = poses.iter().map(|p| &p[..]).collect();
+    let seeded = |seed: u64, shape: [usize; 4]| {
+        let mut state = seed;
+        let data: Vec<f32> = (0..shape.iter().product::<usize>())
+            .map(|_| {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((state >> 40) as f32 / (1u64 << 24) as f32) * 4.0 - 2.0
+            })
+            .collect();
+        Tensor::<4>::from_data(TensorData::new(data, shape), d)
+    };
+    Views {
+        reference: seeded(1, [1, 3, h, w]),
+        sources: seeded(2, [1, n * 3, h, w]).reshape([1, n, 3, h, w]),
+        intrinsics: stack(&ks, [1, n + 1, 3, 3], d),
+        poses: stack(&ps, [1, n, 4, 4], d),
+    }
+}
+
+#[test]
+fn pose_normalisation_makes_depth_equivariant_to_scale() {
+    let d = device();
+    let model = RamDepthConfig::tiny().init(&d);
+    let base = host(&model.infer_normalized(&random_views(2, 32, 48, 1.0, &d), 6).depth());
+    for k in [1e-2f32, 0.3, 10.0, 1e3] {
+        let scaled = host(&model.infer_normalized(&random_views(2, 32, 48, k, &d), 6).depth());
+        for (a, b) in scaled.iter().zip(&base) {
+            let rel = (a - k * b).abs() / (k * b).abs().max(1e-6 * k);
+            assert!(rel < 1e-4, "k = {k}: {a} vs {}", k * b);
+        }
+    }
+}
+
+#[test]
+fn ablations_build_and_run() {
+    let d = device();
+    let views = random_views(2, 32, 48, 1.0, &d);
+    let cfg = RamDepthConfig::tiny().with_deformable(false).with_convex_upsampling(false);
+    let model = cfg.init(&d);
+    assert!(model.offsets.is_none() && model.upsample.is_none());
+    // Without Θ and the convex mask, the tiny model loses exactly those weights.
+    let full = RamDepthConfig::tiny().init(&d);
+    let removed = full.offsets.as_ref().unwrap().num_params() + full.upsample.as_ref().unwrap().num_params();
+    assert_eq!(model.num_params(), full.num_params() - removed);
+    let p = model.infer(&views, 4);
+    assert_eq!(p.depth().dims(), [1, 1, 32, 48]);
+    assert!(host(&p.depth()).iter().all(|v| v.is_finite()));
+}

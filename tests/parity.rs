@@ -1,0 +1,121 @@
+//! Parity with the independent PyTorch implementation
+//! (`shared/fixtures/parity_tiny.safetensors`, SPEC.md's tiny config).
+//!
+//! Tolerances (from the issue, never loosened): inference outputs within an
+//! absolute error of 1e-4 relative to max(1, |value|); the training loss
+//! within 1e-5 relative; each gradient within 1e-3 relative L2 error.
+
+use burn::tensor::{Device, Tensor};
+use ramdepth_model::geometry::{project, source_geometries};
+use ramdepth_model::weights::load_safetensors_bytes;
+use ramdepth_model::{RamDepth, RamDepthConfig, Upsampling, Views};
+use ramdepth_tests::{devices, host, max_abs_error, relative_l2, Fixture};
+
+const EVAL_TOL: f32 = 1e-4;
+const LOSS_TOL: f32 = 1e-5;
+const GRAD_TOL: f32 = 1e-3;
+
+fn model(fx: &Fixture, device: &Device) -> RamDepth {
+    let mut model = RamDepthConfig::tiny().init(device);
+    let weights = strip_prefix(fx, "weights.");
+    load_safetensors_bytes(&mut model, weights, "fixture weights").expect("fixture weights load");
+    model
+}
+
+/// The fixture's `weights.*` entries as a state dict of their own.
+fn strip_prefix(fx: &Fixture, prefix: &str) -> Vec<u8> {
+    let tensors: Vec<(String, Vec<u8>, Vec<usize>)> = fx
+        .keys()
+        .into_iter()
+        .filter_map(|k| k.strip_prefix(prefix).map(|s| (k.clone(), s.to_string())))
+        .map(|(k, name)| {
+            let (data, shape) = fx.array(&k);
+            (name, data.iter().flat_map(|v| v.to_le_bytes()).collect(), shape)
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+        .iter()
+        .map(|(n, b, s)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap()))
+        .collect();
+    safetensors::serialize(views, &None).unwrap()
+}
+
+fn views(fx: &Fixture, device: &Device) -> Views {
+    Views {
+        reference: fx.tensor("input.reference", device),
+        sources: fx.tensor("input.sources", device),
+        intrinsics: fx.tensor("input.intrinsics", device),
+        poses: fx.tensor("input.poses", device),
+    }
+}
+
+fn check(name: &str, actual: &Tensor<4>, fx: &Fixture, key: &str) {
+    let (expected, shape) = fx.array(key);
+    let err = max_abs_error(actual, &expected, &shape);
+    assert!(err <= EVAL_TOL, "{name}: {key} differs by {err:.3e} (tolerance {EVAL_TOL:.0e})");
+}
+
+#[test]
+fn projection_matches_fixture() {
+    let fx = Fixture::load();
+    for (name, device) in devices() {
+        let v = views(&fx, &device);
+        let depth: Tensor<4> = fx.tensor("project.depth", &device);
+        let [_, _, h, w] = depth.dims();
+        let geometry = source_geometries(&v.intrinsics, &v.poses, h, w);
+        check(name, &project(depth, &geometry[0]), &fx, "project.uv");
+    }
+}
+
+#[test]
+fn inference_matches_fixture() {
+    let fx = Fixture::load();
+    let iterations = fx.int("input.iters") as usize;
+    for (name, device) in devices() {
+        let model = model(&fx, &device);
+        let v = views(&fx, &device);
+        check(name, &model.encode(&v).reference_features, &fx, "eval.feature_reference");
+        let prediction = model.forward(&v, iterations, Upsampling::EveryIteration);
+        assert_eq!(prediction.depths.len(), iterations);
+        for (s, d) in prediction.depths.iter().enumerate() {
+            check(name, d, &fx, &format!("eval.depth.{s}"));
+        }
+        let (expected, shape) = fx.array("eval.scores");
+        let err = max_abs_error(&prediction.scores, &expected, &shape);
+        assert!(err <= EVAL_TOL, "{name}: eval.scores differs by {err:.3e}");
+        // Inference that upsamples only the last iteration gives the same depth.
+        let last = model.infer(&v, iterations);
+        assert_eq!(last.depths.len(), 1);
+        check(name, &last.depth(), &fx, &format!("eval.depth.{}", iterations - 1));
+    }
+}
+
+#[test]
+fn training_step_matches_fixture() {
+    let fx = Fixture::load();
+    let iterations = fx.int("input.iters") as usize;
+    for (name, device) in devices() {
+        let device = device.autodiff();
+        let model = model(&fx, &device);
+        let v = views(&fx, &device);
+        let prediction = model.forward(&v, iterations, Upsampling::EveryIteration);
+        let loss = ramdepth_train::sequence_loss(&prediction.depths, fx.tensor("train.gt", &device), 0.8);
+        let (expected, _) = fx.array("train.loss");
+        let got = host(&loss)[0];
+        let rel = (got - expected[0]).abs() / expected[0].abs();
+        assert!(rel <= LOSS_TOL, "{name}: loss {got} vs {} (relative {rel:.3e})", expected[0]);
+
+        let grads = loss.backward();
+        let named = ramdepth_train::grads::named_gradients(&model, &grads);
+        let keys: Vec<String> = fx.keys().into_iter().filter(|k| k.starts_with("train.grad.")).collect();
+        assert!(!keys.is_empty());
+        for key in keys {
+            let param = key.trim_start_matches("train.grad.");
+            let (expected, shape) = fx.array(&key);
+            let (got, got_shape) = named.get(param).unwrap_or_else(|| panic!("{name}: no gradient for {param}"));
+            assert_eq!(got_shape, &shape, "{name}: gradient shape of {param}");
+            let err = relative_l2(got, &expected);
+            assert!(err <= GRAD_TOL, "{name}: gradient of {param} off by {err:.3e} relative L2");
+        }
+    }
+}
