@@ -1,7 +1,17 @@
 //! Training of RAMDepth: joins the model and the data layers.
 
+pub mod checkpoint;
+pub mod clip;
+pub mod config;
+pub mod error;
 pub mod grads;
 pub mod loss;
+pub mod metrics;
+pub mod plot;
+pub mod schedule;
+pub mod trainer;
 
 pub use loss::sequence_loss;
 pub mod bench;
+
+pub use error::TrainError;

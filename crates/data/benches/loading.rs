@@ -1,0 +1,61 @@
+//! Loading throughput: BlendedMVS layout at 768×576, reference + 4 sources,
+//! written by the synthetic writer into a temp dir, read back with 1 and 2
+//! workers. Run: `cargo bench -p ramdepth-data --profile dev` (the release
+//! profile would rebuild all of burn).
+
+use std::time::Instant;
+
+use burn::tensor::Device;
+use ramdepth_data::{
+    BlendedMvs, BlendedMvsOptions, Format, LoaderConfig, MultiViewBatcher, MultiViewDataset, Pipeline, SampleLoader, SceneKind, Split,
+    SynthConfig,
+};
+
+fn main() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let config = SynthConfig {
+        scenes: 2,
+        views: 5,
+        width: 768,
+        height: 576,
+        seed: 1,
+        kind: SceneKind::Room,
+        scale_range: None,
+        // Anti-aliasing does not change what loading costs.
+        supersample: 1,
+        ..SynthConfig::default()
+    };
+    let start = Instant::now();
+    let summary = ramdepth_data::write_dataset(Format::BlendedMvs, &config, dir.path()).expect("synthetic BlendedMVS");
+    println!("generated {} views at 768×576 in {:.1} s ({} files)", summary.views, start.elapsed().as_secs_f64(), summary.files);
+    let open = || BlendedMvs::open(BlendedMvsOptions::new(dir.path(), Split::All)).expect("open");
+    let samples = open().len();
+    let epochs = 3;
+    println!("{samples} samples (1 reference + 4 sources each), {epochs} epochs per row\n");
+    println!("| workers | what                              | samples/s |");
+    println!("|--------:|-----------------------------------|----------:|");
+    let device = Device::flex();
+    let batcher = MultiViewBatcher::default();
+    for workers in [1, 2] {
+        for tensors in [false, true] {
+            let cfg = LoaderConfig { batch_size: 1, workers, shuffle: true, seed: 0, drop_last: false, prefetch: 4 };
+            let loader = SampleLoader::new(open(), Pipeline::default(), cfg);
+            let start = Instant::now();
+            let mut n = 0;
+            for epoch in 0..epochs {
+                if tensors {
+                    for b in loader.epoch(epoch, &batcher, &device) {
+                        n += b.expect("batch").ids.len();
+                    }
+                } else {
+                    for b in loader.epoch_samples(epoch) {
+                        n += b.expect("samples").len();
+                    }
+                }
+            }
+            let rate = n as f64 / start.elapsed().as_secs_f64();
+            let what = if tensors { "decode + batch to tensors (B = 1)" } else { "decode to samples" };
+            println!("| {workers:>7} | {what:<33} | {rate:>9.1} |");
+        }
+    }
+}

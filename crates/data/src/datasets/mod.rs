@@ -1,0 +1,197 @@
+//! One loader per dataset, each reading the real on-disk layout (see
+//! `shared/DATASETS.md`), plus what they share: splits, the loader trait and
+//! a few checks.
+
+pub mod blendedmvs;
+pub mod dtu;
+pub mod tartanair;
+pub mod unreal;
+
+use std::path::{Path, PathBuf};
+
+use crate::error::{read_text, DataError, Result};
+use crate::sample::{DepthMap, MultiViewSample, SampleId};
+
+pub use blendedmvs::{BlendedMvs, BlendedMvsOptions};
+pub use dtu::{Dtu, DtuDepthSource, DtuLayout, DtuLight, DtuOptions, QuarterDepth};
+pub use tartanair::{TartanAir, TartanAirOptions};
+pub use unreal::{UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k};
+
+/// Which scenes of a dataset to use.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Split {
+    /// The dataset's training split.
+    Train,
+    /// The validation split.
+    Val,
+    /// The test split of RAMDepth's evaluation.
+    Test,
+    /// Every scene found under the root.
+    All,
+    /// These scenes, by name.
+    Scenes(Vec<String>),
+}
+
+impl Split {
+    /// Lower-case name for messages and list files.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Val => "val",
+            Split::Test => "test",
+            Split::All => "all",
+            Split::Scenes(_) => "scenes",
+        }
+    }
+}
+
+/// A multi-view dataset: indexable samples, each also able to give the
+/// ground-truth depth of any of its views (used to check geometry, and for
+/// losses that need source depth).
+pub trait MultiViewDataset: Send + Sync {
+    /// Number of samples.
+    fn len(&self) -> usize;
+
+    /// Whether there is no sample.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The id of sample `index` (no I/O). Panics if `index >= len()`.
+    fn sample_id(&self, index: usize) -> SampleId;
+
+    /// Loads sample `index`. Panics if `index >= len()`.
+    fn sample(&self, index: usize) -> Result<MultiViewSample>;
+
+    /// Ground-truth depth of view `view` of sample `index` (0 = reference,
+    /// k = k-th source) at the sample's resolution, under the same validity
+    /// rules as the reference depth.
+    fn view_depth(&self, index: usize, view: usize) -> Result<DepthMap>;
+}
+
+impl<T: MultiViewDataset + ?Sized> MultiViewDataset for std::sync::Arc<T> {
+    fn len(&self) -> usize {
+        (**self).len()
+    }
+    fn sample_id(&self, index: usize) -> SampleId {
+        (**self).sample_id(index)
+    }
+    fn sample(&self, index: usize) -> Result<MultiViewSample> {
+        (**self).sample(index)
+    }
+    fn view_depth(&self, index: usize, view: usize) -> Result<DepthMap> {
+        (**self).view_depth(index, view)
+    }
+}
+
+/// Implements burn's `Dataset` (with its boxed `DatasetError`) for a loader,
+/// so it plugs into `DataLoaderBuilder`; `MultiViewDataset::sample` keeps
+/// the typed [`DataError`].
+macro_rules! impl_burn_dataset {
+    ($t:ty) => {
+        impl burn::data::dataset::Dataset<$crate::sample::MultiViewSample> for $t {
+            fn get(
+                &self,
+                index: usize,
+            ) -> std::result::Result<$crate::sample::MultiViewSample, burn::data::dataset::DatasetError> {
+                $crate::datasets::MultiViewDataset::sample(self, index).map_err(burn::data::dataset::DatasetError::new)
+            }
+            fn len(&self) -> usize {
+                $crate::datasets::MultiViewDataset::len(self)
+            }
+        }
+    };
+}
+pub(crate) use impl_burn_dataset;
+
+/// Reads a scene list: one name a line, CRLF or LF, blank lines and
+/// surrounding spaces ignored.
+pub fn read_list(path: &Path) -> Result<Vec<String>> {
+    Ok(read_text(path)?.lines().map(str::trim).filter(|l| !l.is_empty()).map(String::from).collect())
+}
+
+/// Fails with [`DataError::MissingScenes`] naming every wanted scene for
+/// which `exists` is false.
+pub fn check_scenes(root: &Path, split: &Split, wanted: &[String], exists: impl Fn(&str) -> bool) -> Result<()> {
+    let missing: Vec<String> = wanted.iter().filter(|s| !exists(s)).cloned().collect();
+    if missing.is_empty() {
+        Ok(())
+    } else {
+        Err(DataError::MissingScenes { root: root.to_path_buf(), split: split.name().to_string(), missing })
+    }
+}
+
+/// Sorted names of the sub-folders of `dir` that satisfy `keep`.
+pub fn list_dirs(dir: &Path, keep: impl Fn(&str) -> bool) -> Result<Vec<String>> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))? {
+        let entry = entry.map_err(|e| DataError::io(dir, e))?;
+        let name = entry.file_name().to_string_lossy().to_string();
+        if entry.path().is_dir() && keep(&name) {
+            out.push(name);
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// Errors unless a depth map is the size of its image.
+pub fn check_depth_size(depth: &Path, depth_size: (usize, usize), image: &Path, image_size: (usize, usize)) -> Result<()> {
+    if depth_size == image_size {
+        Ok(())
+    } else {
+        Err(DataError::SizeMismatch { depth: depth.to_path_buf(), depth_size, image: image.to_path_buf(), image_size })
+    }
+}
+
+/// Width and height of an image file from its header (no decoding).
+pub fn image_size(path: &Path) -> Result<(usize, usize)> {
+    if !path.exists() {
+        return Err(DataError::MissingFile { path: path.to_path_buf() });
+    }
+    image::image_dimensions(path)
+        .map(|(w, h)| (w as usize, h as usize))
+        .map_err(|e| DataError::format(path, format!("cannot read image header: {e}")))
+}
+
+/// Errors unless `num_sources` is at least 1.
+pub(crate) fn check_num_sources(n: usize) -> Result<()> {
+    if n == 0 {
+        Err(DataError::Invalid("num_sources must be at least 1".into()))
+    } else {
+        Ok(())
+    }
+}
+
+/// `root.join(a).join(b)…` for path components.
+pub(crate) fn join(root: &Path, parts: &[&str]) -> PathBuf {
+    parts.iter().fold(root.to_path_buf(), |p, s| p.join(s))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lists_accept_crlf_and_blank_lines() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("validation_list.txt");
+        std::fs::write(&p, "a\r\nb \r\n\r\nc").unwrap();
+        assert_eq!(read_list(&p).unwrap(), vec!["a", "b", "c"]);
+        assert!(matches!(read_list(&dir.path().join("none.txt")), Err(DataError::MissingFile { .. })));
+    }
+
+    #[test]
+    fn missing_scenes_are_all_named() {
+        let wanted = vec!["x".to_string(), "y".to_string(), "z".to_string()];
+        let err = check_scenes(Path::new("/r"), &Split::Test, &wanted, |s| s == "y").unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("`test`") && msg.contains("x, z") && msg.contains("2 scene(s)"), "{msg}");
+    }
+
+    #[test]
+    fn depth_size_mismatch_names_both_files() {
+        let err = check_depth_size(Path::new("d.pfm"), (4, 3), Path::new("i.png"), (8, 6)).unwrap_err().to_string();
+        assert_eq!(err, "depth map d.pfm is 4×3 but image i.png is 8×6");
+    }
+}

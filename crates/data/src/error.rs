@@ -1,0 +1,110 @@
+//! The one error type of the data layer. Every variant names the file it is
+//! about (and the line, for text formats) so a bad dataset can be fixed
+//! without a debugger.
+
+use std::path::{Path, PathBuf};
+
+/// Errors of readers, loaders, transforms and the synthetic writer.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    /// A file the layout requires is not there.
+    #[error("missing file {}", path.display())]
+    MissingFile {
+        /// The expected path.
+        path: PathBuf,
+    },
+    /// Any other I/O failure on a file.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A text file (cam file, pair.txt, pose file, list) that does not parse.
+    #[error("{}:{line}: {message}", path.display())]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What was wrong.
+        message: String,
+    },
+    /// A binary file (PFM, .npy, PNG, EXR) that is malformed or truncated.
+    #[error("{}: {message}", path.display())]
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// What was wrong.
+        message: String,
+    },
+    /// Scenes that a split lists but the dataset root does not hold.
+    #[error("split `{split}` of {}: {} scene(s) missing: {}", root.display(), missing.len(), missing.join(", "))]
+    MissingScenes {
+        /// The dataset root.
+        root: PathBuf,
+        /// The split's name.
+        split: String,
+        /// The missing scene names.
+        missing: Vec<String>,
+    },
+    /// A depth map whose size is not its image's.
+    #[error("depth map {} is {}×{} but image {} is {}×{}", depth.display(), depth_size.0, depth_size.1, image.display(), image_size.0, image_size.1)]
+    SizeMismatch {
+        /// The depth (or disparity) file.
+        depth: PathBuf,
+        /// Its width × height.
+        depth_size: (usize, usize),
+        /// The image file.
+        image: PathBuf,
+        /// Its width × height.
+        image_size: (usize, usize),
+    },
+    /// An option or argument that cannot work (e.g. a crop larger than the image).
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// Result alias of the data layer.
+pub type Result<T, E = DataError> = std::result::Result<T, E>;
+
+impl DataError {
+    /// An I/O error on `path`, turning "not found" into [`DataError::MissingFile`].
+    pub fn io(path: &Path, source: std::io::Error) -> Self {
+        if source.kind() == std::io::ErrorKind::NotFound {
+            DataError::MissingFile { path: path.to_path_buf() }
+        } else {
+            DataError::Io { path: path.to_path_buf(), source }
+        }
+    }
+
+    /// A malformed binary file.
+    pub fn format(path: &Path, message: impl Into<String>) -> Self {
+        DataError::Format { path: path.to_path_buf(), message: message.into() }
+    }
+
+    /// A malformed line of a text file.
+    pub fn parse(path: &Path, line: usize, message: impl Into<String>) -> Self {
+        DataError::Parse { path: path.to_path_buf(), line, message: message.into() }
+    }
+}
+
+/// Reads a whole file, naming it in the error.
+pub fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| DataError::io(path, e))
+}
+
+/// Reads a whole text file, naming it in the error.
+pub fn read_text(path: &Path) -> Result<String> {
+    let bytes = read_bytes(path)?;
+    String::from_utf8(bytes).map_err(|_| DataError::format(path, "not UTF-8 text"))
+}
+
+/// Writes a file, creating its parent folders.
+pub fn write_bytes(path: &Path, bytes: &[u8]) -> Result<()> {
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
+    }
+    std::fs::write(path, bytes).map_err(|e| DataError::io(path, e))
+}

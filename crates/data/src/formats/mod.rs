@@ -1,0 +1,10 @@
+//! Readers and writers of the on-disk formats, one file per format.
+
+pub mod cam;
+pub mod exr;
+pub mod npy;
+pub mod pair;
+pub mod pfm;
+pub mod raster;
+pub mod tartanair_pose;
+pub mod unreal;

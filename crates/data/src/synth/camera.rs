@@ -1,0 +1,249 @@
+//! Synthetic cameras and the rigs of each dataset: a cluster of views
+//! looking at one region (BlendedMVS), DTU's fixed arm positions shared by
+//! every scan, and smooth forward-moving trajectories (TartanAir,
+//! UnrealStereo4K).
+
+use rand::Rng;
+
+use crate::geometry::{invert3, invert_rigid, Mat3, Mat4};
+
+type V3 = [f64; 3];
+
+/// A pinhole camera (pixel centres at integer coordinates, see
+/// [`crate::geometry`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Camera {
+    /// Intrinsics in pixels.
+    pub k: Mat3,
+    /// World-to-camera.
+    pub e: Mat4,
+    /// Image width.
+    pub width: usize,
+    /// Image height.
+    pub height: usize,
+}
+
+impl Camera {
+    /// Camera centre in world coordinates.
+    pub fn centre(&self) -> V3 {
+        let inv = invert_rigid(&self.e);
+        [inv[0][3], inv[1][3], inv[2][3]]
+    }
+
+    /// World direction of the ray through pixel (u, v), scaled so that its
+    /// camera-frame z is 1 (the ray parameter is then the depth).
+    pub fn ray(&self, k_inv: &Mat3, u: f64, v: f64) -> V3 {
+        let d = [k_inv[0][0] * u + k_inv[0][1] * v + k_inv[0][2], k_inv[1][0] * u + k_inv[1][1] * v + k_inv[1][2], 1.0];
+        // Rᵀ·d
+        std::array::from_fn(|i| self.e[0][i] * d[0] + self.e[1][i] * d[1] + self.e[2][i] * d[2])
+    }
+
+    /// K⁻¹.
+    pub fn k_inv(&self) -> Mat3 {
+        invert3(&self.k).expect("camera intrinsics are invertible")
+    }
+
+    /// The same camera with the world scaled by `s` (translation × s).
+    pub fn scaled(&self, s: f64) -> Camera {
+        let mut e = self.e;
+        for row in e.iter_mut().take(3) {
+            row[3] *= s;
+        }
+        Camera { e, ..self.clone() }
+    }
+
+    /// The same camera for an image `f` times smaller (K rows 0–1 / f).
+    pub fn downscaled(&self, f: usize) -> Camera {
+        Camera {
+            k: crate::geometry::scale_intrinsics(&self.k, 1.0 / f as f64, 1.0 / f as f64),
+            width: self.width / f,
+            height: self.height / f,
+            ..self.clone()
+        }
+    }
+}
+
+/// K with a horizontal field of view (degrees) and principal point offset.
+pub fn pinhole(width: usize, height: usize, hfov_deg: f64, offset: (f64, f64)) -> Mat3 {
+    let f = width as f64 / 2.0 / (hfov_deg.to_radians() / 2.0).tan();
+    [[f, 0.0, width as f64 / 2.0 + offset.0], [0.0, f, height as f64 / 2.0 + offset.1], [0.0, 0.0, 1.0]]
+}
+
+fn normalise(v: V3) -> V3 {
+    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    v.map(|x| x / n)
+}
+
+fn cross(a: V3, b: V3) -> V3 {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+/// World-to-camera extrinsics of a camera at `centre` looking at `target`,
+/// world z up, rolled by `roll` radians about its optical axis.
+pub fn look_at(centre: V3, target: V3, roll: f64) -> Mat4 {
+    let z = normalise([target[0] - centre[0], target[1] - centre[1], target[2] - centre[2]]);
+    let down = [0.0, 0.0, -1.0];
+    // Camera x (right) = down × forward; y (down) = forward × right.
+    let x0 = normalise(cross(down, z));
+    let y0 = cross(z, x0);
+    let (s, c) = roll.sin_cos();
+    let x = std::array::from_fn::<f64, 3, _>(|i| c * x0[i] + s * y0[i]);
+    let y = std::array::from_fn::<f64, 3, _>(|i| -s * x0[i] + c * y0[i]);
+    let mut e = crate::geometry::IDENTITY4;
+    for (r, axis) in [x, y, z].iter().enumerate() {
+        e[r][..3].copy_from_slice(axis);
+        e[r][3] = -(axis[0] * centre[0] + axis[1] * centre[1] + axis[2] * centre[2]);
+    }
+    e
+}
+
+fn random_unit_in_cone(axis: V3, max_angle: f64, rng: &mut impl Rng) -> V3 {
+    // A random direction within `max_angle` of `axis`.
+    let helper = if axis[2].abs() < 0.9 { [0.0, 0.0, 1.0] } else { [1.0, 0.0, 0.0] };
+    let u = normalise(cross(axis, helper));
+    let w = cross(axis, u);
+    let cos_max = max_angle.cos();
+    let ct = rng.random_range(cos_max..1.0);
+    let st = (1.0 - ct * ct).sqrt();
+    let phi = rng.random_range(0.0..std::f64::consts::TAU);
+    normalise(std::array::from_fn(|i| ct * axis[i] + st * (phi.cos() * u[i] + phi.sin() * w[i])))
+}
+
+/// A cluster of views at random positions and distances looking at a common
+/// region; returns the cameras and the region's centre.
+/// `above_ground` keeps the views between 10° and 60° of elevation.
+pub fn orbit_cluster(views: usize, width: usize, height: usize, above_ground: bool, rng: &mut impl Rng) -> (Vec<Camera>, V3) {
+    let target = [rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3)];
+    let elevation_range: std::ops::Range<f64> = if above_ground { 0.3..0.8 } else { -0.5..0.5 };
+    let (az, el) = (rng.random_range(0.0..std::f64::consts::TAU), rng.random_range(elevation_range));
+    let base = [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()];
+    let distance = rng.random_range(1.8..4.0);
+    let hfov = rng.random_range(50.0..70.0);
+    let k = pinhole(width, height, hfov, (rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0)));
+    let cameras = (0..views)
+        .map(|_| {
+            let mut dir = random_unit_in_cone(base, 0.55, rng);
+            if above_ground {
+                dir[2] = dir[2].clamp(0.17, 0.87);
+                dir = normalise(dir);
+            }
+            let d = distance * rng.random_range(0.75..1.35);
+            let centre = std::array::from_fn(|i| target[i] + d * dir[i]);
+            let aim = std::array::from_fn(|i| target[i] + rng.random_range(-0.15..0.15) * d);
+            Camera { k, e: look_at(centre, aim, rng.random_range(-0.15..0.15)), width, height }
+        })
+        .collect();
+    (cameras, target)
+}
+
+/// DTU-like fixed rig: views on arcs of a sphere of radius 4 around the
+/// origin, rows of rising elevation, all looking at the origin.
+pub fn dtu_rig(views: usize, width: usize, height: usize) -> Vec<Camera> {
+    let rows = views.div_ceil(7).clamp(1, 5);
+    let per_row = views.div_ceil(rows);
+    let k = pinhole(width, height, 38.0, (0.0, 0.0));
+    (0..views)
+        .map(|i| {
+            let (row, col) = (i / per_row, i % per_row);
+            let el = (20.0 + 12.0 * row as f64).to_radians();
+            // Serpentine order, as the arm sweeps: neighbours in index are
+            // neighbours in space.
+            let c = if row % 2 == 0 { col } else { per_row - 1 - col };
+            let az = (-35.0 + 70.0 * c as f64 / (per_row.max(2) - 1) as f64).to_radians() - std::f64::consts::FRAC_PI_2;
+            let centre = [4.0 * el.cos() * az.cos(), 4.0 * el.cos() * az.sin(), 4.0 * el.sin()];
+            Camera { k, e: look_at(centre, [0.0, 0.0, 0.0], 0.0), width, height }
+        })
+        .collect()
+}
+
+/// A smooth forward-moving trajectory with a 90° horizontal field of view
+/// (TartanAir's and UnrealStereo4K's camera: fx = fy = w/2, cx = w/2,
+/// cy = h/2); returns the cameras and points ahead of them.
+pub fn trajectory(frames: usize, width: usize, height: usize, rng: &mut impl Rng) -> (Vec<Camera>, Vec<V3>) {
+    let k = [[width as f64 / 2.0, 0.0, width as f64 / 2.0], [0.0, width as f64 / 2.0, height as f64 / 2.0], [0.0, 0.0, 1.0]];
+    let mut yaw = rng.random_range(0.0..std::f64::consts::TAU);
+    let yaw_rate = rng.random_range(-0.05..0.05);
+    let step = rng.random_range(0.06..0.16);
+    let phase = rng.random_range(0.0..std::f64::consts::TAU);
+    let mut pos = [0.0, 0.0, 0.0];
+    let mut cameras = Vec::with_capacity(frames);
+    let mut ahead = Vec::with_capacity(frames);
+    for f in 0..frames {
+        let pitch = 0.08 * (phase + 0.4 * f as f64).sin();
+        let dir = [pitch.cos() * yaw.cos(), pitch.cos() * yaw.sin(), pitch.sin()];
+        let look = std::array::from_fn(|i| pos[i] + dir[i]);
+        cameras.push(Camera { k, e: look_at(pos, look, 0.03 * (phase + 0.7 * f as f64).cos()), width, height });
+        ahead.push(std::array::from_fn(|i| pos[i] + 2.5 * dir[i]));
+        for i in 0..2 {
+            pos[i] += step * [yaw.cos(), yaw.sin()][i];
+        }
+        pos[2] += rng.random_range(-0.01..0.01);
+        yaw += yaw_rate + rng.random_range(-0.01..0.01);
+    }
+    (cameras, ahead)
+}
+
+/// The right camera of a rectified stereo pair: the centre moved by
+/// `baseline` along the left camera's x axis (so t₁ₓ = t₀ₓ − baseline).
+pub fn stereo_partner(left: &Camera, baseline: f64) -> Camera {
+    let mut e = left.e;
+    e[0][3] -= baseline;
+    Camera { e, ..left.clone() }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{project, transform_point};
+    use rand::SeedableRng;
+
+    #[test]
+    fn look_at_puts_the_target_at_the_principal_point_upright() {
+        let k = pinhole(160, 128, 60.0, (0.0, 0.0));
+        let e = look_at([3.0, -2.0, 1.0], [0.0, 0.0, 0.0], 0.0);
+        let (u, v) = project(&k, transform_point(&e, [0.0, 0.0, 0.0])).unwrap();
+        assert!((u - 80.0).abs() < 1e-9 && (v - 64.0).abs() < 1e-9);
+        // A point above the target (world +z) is higher in the image (smaller v).
+        let (_, v_up) = project(&k, transform_point(&e, [0.0, 0.0, 0.5])).unwrap();
+        assert!(v_up < 64.0);
+        let cam = Camera { k, e, width: 160, height: 128 };
+        let c = cam.centre();
+        assert!((c[0] - 3.0).abs() < 1e-12 && (c[1] + 2.0).abs() < 1e-12 && (c[2] - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn rays_have_unit_camera_depth() {
+        let cam = Camera { k: pinhole(40, 30, 70.0, (0.5, -1.0)), e: look_at([1.0, 2.0, 3.0], [0.0, 0.0, 0.0], 0.2), width: 40, height: 30 };
+        let d = cam.ray(&cam.k_inv(), 7.0, 21.0);
+        let c = cam.centre();
+        let p = transform_point(&cam.e, [c[0] + 2.5 * d[0], c[1] + 2.5 * d[1], c[2] + 2.5 * d[2]]);
+        assert!((p[2] - 2.5).abs() < 1e-12);
+        let (u, v) = project(&cam.k, p).unwrap();
+        assert!((u - 7.0).abs() < 1e-9 && (v - 21.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn stereo_partner_is_to_the_right_with_baseline_in_tx() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(2);
+        let (cams, _) = trajectory(3, 64, 48, &mut rng);
+        let right = stereo_partner(&cams[1], 0.3);
+        let (cl, cr) = (cams[1].centre(), right.centre());
+        let moved = transform_point(&cams[1].e, cr);
+        assert!((moved[0] - 0.3).abs() < 1e-12 && moved[1].abs() < 1e-12 && moved[2].abs() < 1e-12, "{moved:?} {cl:?}");
+        assert!((crate::formats::unreal::baseline(&cams[1].e, &right.e) - 0.3).abs() < 1e-12);
+    }
+
+    #[test]
+    fn rigs_look_at_their_region() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let (cams, target) = orbit_cluster(6, 160, 128, false, &mut rng);
+        for c in &cams {
+            let (u, v) = project(&c.k, transform_point(&c.e, target)).unwrap();
+            assert!((0.0..160.0).contains(&u) && (0.0..128.0).contains(&v));
+        }
+        for c in dtu_rig(10, 160, 128) {
+            let (u, v) = project(&c.k, transform_point(&c.e, [0.0, 0.0, 0.0])).unwrap();
+            assert!((u - 80.0).abs() < 1e-9 && (v - 64.0).abs() < 1e-9);
+        }
+    }
+}

@@ -1,0 +1,159 @@
+//! Checkpoints: model (burnpack, keeps parameter ids for the optimizer),
+//! optimizer state, step and resolved config, written atomically as a
+//! directory that is renamed into place only when complete.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use burn::optim::ModuleOptimizer;
+use burn::store::{BurnpackStore, ModuleSnapshot};
+use burn::tensor::Device;
+use ramdepth_model::{RamDepth, RamDepthConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::error::TrainError;
+
+/// Everything besides tensors that a resumed run needs.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct TrainState {
+    /// Steps completed.
+    pub step: usize,
+    pub seed: u64,
+    /// Best validation MAE so far and its step.
+    pub best_mae: Option<(f64, usize)>,
+    /// Steps skipped for a non-finite loss or gradient.
+    pub skipped_steps: usize,
+}
+
+const MODEL: &str = "model.bpk";
+const OPTIMIZER: &str = "optimizer.bpk";
+const STATE: &str = "state.json";
+const MODEL_CONFIG: &str = "model_config.json";
+const RUN_CONFIG: &str = "config.toml";
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
+    move |e| TrainError::Io { path: path.display().to_string(), message: e.to_string() }
+}
+
+/// Writes `dir/<name>` atomically: into `dir/.<name>.tmp`, then rename.
+/// An existing checkpoint of that name is replaced.
+pub fn save_checkpoint(
+    dir: &Path,
+    name: &str,
+    model: &RamDepth,
+    model_config: &RamDepthConfig,
+    optimizer: &ModuleOptimizer,
+    state: &TrainState,
+    run_config_toml: &str,
+) -> Result<PathBuf, TrainError> {
+    fs::create_dir_all(dir).map_err(io(dir))?;
+    let tmp = dir.join(format!(".{name}.tmp"));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let mut store = BurnpackStore::from_file(tmp.join(MODEL)).overwrite(true);
+    model
+        .save_into(&mut store)
+        .map_err(|e| TrainError::Io { path: tmp.join(MODEL).display().to_string(), message: e.to_string() })?;
+    optimizer
+        .save(tmp.join(OPTIMIZER))
+        .map_err(|e| TrainError::Io { path: tmp.join(OPTIMIZER).display().to_string(), message: e.to_string() })?;
+    let write = |file: &str, text: String| fs::write(tmp.join(file), text).map_err(io(&tmp));
+    write(STATE, serde_json::to_string_pretty(state).expect("state serialises"))?;
+    write(MODEL_CONFIG, serde_json::to_string_pretty(model_config).expect("config serialises"))?;
+    write(RUN_CONFIG, run_config_toml.to_string())?;
+    let target = dir.join(name);
+    if target.exists() {
+        // Renaming over a non-empty directory is not atomic: move it aside first.
+        let old = dir.join(format!(".{name}.old"));
+        let _ = fs::remove_dir_all(&old);
+        fs::rename(&target, &old).map_err(io(&target))?;
+        fs::rename(&tmp, &target).map_err(io(&target))?;
+        let _ = fs::remove_dir_all(&old);
+    } else {
+        fs::rename(&tmp, &target).map_err(io(&target))?;
+    }
+    Ok(target)
+}
+
+/// Checkpoint directory name for a step, sortable.
+pub fn step_name(step: usize) -> String {
+    format!("step-{step:09}")
+}
+
+/// Completed step checkpoints in `dir`, oldest first.
+pub fn step_checkpoints(dir: &Path) -> Vec<PathBuf> {
+    let mut found: Vec<PathBuf> = fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step-")))
+        .filter(|p| p.join(STATE).is_file())
+        .collect();
+    found.sort();
+    found
+}
+
+/// Removes all but the newest `keep` step checkpoints.
+pub fn prune(dir: &Path, keep: usize) -> Result<(), TrainError> {
+    let all = step_checkpoints(dir);
+    for old in &all[..all.len().saturating_sub(keep.max(1))] {
+        fs::remove_dir_all(old).map_err(io(old))?;
+    }
+    Ok(())
+}
+
+/// The model config a checkpoint was trained with.
+pub fn checkpoint_model_config(ckpt: &Path) -> Result<RamDepthConfig, TrainError> {
+    let path = ckpt.join(MODEL_CONFIG);
+    let text = fs::read_to_string(&path).map_err(io(&path))?;
+    serde_json::from_str(&text).map_err(|e| TrainError::Io { path: path.display().to_string(), message: e.to_string() })
+}
+
+/// Refuses a checkpoint of another model config, naming the first field
+/// that differs.
+pub fn check_config(ckpt: &Path, expected: &RamDepthConfig) -> Result<(), TrainError> {
+    let found = checkpoint_model_config(ckpt)?;
+    if &found == expected {
+        return Ok(());
+    }
+    let a = serde_json::to_value(expected).expect("config serialises");
+    let b = serde_json::to_value(&found).expect("config serialises");
+    let field = a
+        .as_object()
+        .and_then(|a| a.iter().find(|(k, v)| b.get(k.as_str()) != Some(v)).map(|(k, v)| (k.clone(), v.clone(), b[k.as_str()].clone())));
+    let (key, want, got) = field.unwrap_or_default();
+    Err(TrainError::ConfigMismatch {
+        path: ckpt.display().to_string(),
+        message: format!("model.{key} is {got} in the checkpoint but {want} in the config"),
+    })
+}
+
+/// Loads the model of a checkpoint directory (config checked first).
+pub fn load_checkpoint_model(ckpt: &Path, config: &RamDepthConfig, device: &Device) -> Result<RamDepth, TrainError> {
+    if !ckpt.exists() {
+        return Err(TrainError::Io { path: ckpt.display().to_string(), message: "no such checkpoint".into() });
+    }
+    check_config(ckpt, config)?;
+    let mut model = config.init(device);
+    let path = ckpt.join(MODEL);
+    let mut store = BurnpackStore::from_file(&path);
+    model
+        .load_from(&mut store)
+        .map_err(|e| TrainError::Io { path: path.display().to_string(), message: e.to_string() })?;
+    Ok(model)
+}
+
+/// Loads the optimizer state and the train state of a checkpoint.
+pub fn load_checkpoint_state(ckpt: &Path, optimizer: ModuleOptimizer) -> Result<(ModuleOptimizer, TrainState), TrainError> {
+    let path = ckpt.join(OPTIMIZER);
+    let optimizer = optimizer
+        .load(&path)
+        .map_err(|e| TrainError::Io { path: path.display().to_string(), message: e.to_string() })?;
+    let path = ckpt.join(STATE);
+    let text = fs::read_to_string(&path).map_err(io(&path))?;
+    let state = serde_json::from_str(&text).map_err(|e| TrainError::Io { path: path.display().to_string(), message: e.to_string() })?;
+    Ok((optimizer, state))
+}

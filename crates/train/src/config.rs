@@ -1,0 +1,303 @@
+//! The TOML run description of `ramdepth train` (see `configs/`). Unknown
+//! keys and wrong types are errors naming the file, line and key.
+
+use std::path::{Path, PathBuf};
+
+use ramdepth_model::RamDepthConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::error::TrainError;
+use crate::schedule::Schedule;
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Run name; the run folder is `output_dir/name`.
+    pub name: String,
+    /// Backend: flex, ndarray or wgpu.
+    #[serde(default = "default_device")]
+    pub device: String,
+    #[serde(default = "default_output")]
+    pub output_dir: PathBuf,
+    #[serde(default)]
+    pub seed: u64,
+    pub model: ModelSection,
+    pub data: DataSection,
+    #[serde(default)]
+    pub optim: OptimSection,
+    #[serde(default)]
+    pub schedule: Schedule,
+    pub train: TrainSection,
+}
+
+/// A preset plus overrides of its fields.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSection {
+    /// `paper` or `tiny`.
+    pub preset: String,
+    pub deformable: Option<bool>,
+    pub convex_upsampling: Option<bool>,
+    pub radius: Option<usize>,
+}
+
+impl ModelSection {
+    pub fn resolve(&self) -> Result<RamDepthConfig, String> {
+        let mut c = RamDepthConfig::preset(&self.preset)
+            .ok_or_else(|| format!("model.preset: unknown preset `{}` (expected `paper` or `tiny`)", self.preset))?;
+        if let Some(v) = self.deformable {
+            c.deformable = v;
+        }
+        if let Some(v) = self.convex_upsampling {
+            c.convex_upsampling = v;
+        }
+        if let Some(v) = self.radius {
+            c.radius = v;
+        }
+        Ok(c)
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DatasetKind {
+    Blendedmvs,
+    Dtu,
+    Tartanair,
+    Unreal,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataSection {
+    pub kind: DatasetKind,
+    /// Dataset root in its original layout (relative paths are relative to
+    /// the current directory).
+    pub root: PathBuf,
+    #[serde(default = "default_train_split")]
+    pub train_split: String,
+    #[serde(default = "default_val_split")]
+    pub val_split: String,
+    /// Training resolution (multiples of 8); samples are resized to it.
+    pub height: usize,
+    pub width: usize,
+    /// Source views per sample.
+    pub sources: usize,
+    /// Refinement iterations in training.
+    pub iterations: usize,
+    /// Iterations at validation (default: 10 cycles over the sources).
+    pub val_iterations: Option<usize>,
+    /// Validate on at most this many samples.
+    pub val_samples: Option<usize>,
+    /// Divide translations (and the ground truth) by the mean baseline.
+    #[serde(default = "yes")]
+    pub normalize_poses: bool,
+    /// Random crop to `height × width` from the resized sample scaled by
+    /// this factor (1.0 = no crop).
+    #[serde(default = "one")]
+    pub crop_scale: f64,
+    /// Loader threads.
+    #[serde(default = "default_workers")]
+    pub workers: usize,
+    /// Generate a synthetic dataset at `root` first if it does not exist.
+    pub generate: Option<GenerateSection>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GenerateSection {
+    pub scenes: usize,
+    pub views: usize,
+    pub height: usize,
+    pub width: usize,
+    #[serde(default)]
+    pub seed: u64,
+    /// Scene kind of the synthetic writer (e.g. `flying` or `ground`).
+    #[serde(default = "default_scene_kind")]
+    pub scene: String,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimSection {
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    /// Global L2 norm the gradients are clipped to.
+    pub clip_norm: f64,
+    /// γ of the sequence loss.
+    pub gamma: f64,
+}
+
+impl Default for OptimSection {
+    /// The paper's recipe.
+    fn default() -> Self {
+        Self { lr: 1e-4, weight_decay: 1e-5, beta1: 0.9, beta2: 0.999, eps: 1e-8, clip_norm: 1.0, gamma: 0.8 }
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainSection {
+    pub steps: usize,
+    #[serde(default = "one_usize")]
+    pub batch_size: usize,
+    pub val_every: usize,
+    pub checkpoint_every: usize,
+    #[serde(default = "default_keep")]
+    pub keep_last: usize,
+    #[serde(default = "default_log_every")]
+    pub log_every: usize,
+    /// Stop (with a checkpoint) after this many minutes of training.
+    pub max_minutes: Option<f64>,
+    /// Consecutive non-finite steps that stop the run.
+    #[serde(default = "default_max_nonfinite")]
+    pub max_nonfinite: usize,
+}
+
+fn default_device() -> String {
+    "flex".into()
+}
+fn default_output() -> PathBuf {
+    "runs".into()
+}
+fn default_train_split() -> String {
+    "train".into()
+}
+fn default_val_split() -> String {
+    "val".into()
+}
+fn default_scene_kind() -> String {
+    "flying".into()
+}
+fn yes() -> bool {
+    true
+}
+fn one() -> f64 {
+    1.0
+}
+fn one_usize() -> usize {
+    1
+}
+fn default_workers() -> usize {
+    2
+}
+fn default_keep() -> usize {
+    3
+}
+fn default_log_every() -> usize {
+    10
+}
+fn default_max_nonfinite() -> usize {
+    20
+}
+
+impl RunConfig {
+    /// Parses and checks a run config file.
+    pub fn from_file(path: &Path) -> Result<Self, TrainError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| TrainError::Config { path: path.display().to_string(), message: e.to_string() })?;
+        Self::from_toml(&text, path)
+    }
+
+    pub fn from_toml(text: &str, path: &Path) -> Result<Self, TrainError> {
+        let err = |message: String| TrainError::Config { path: path.display().to_string(), message };
+        let config: RunConfig = toml::from_str(text).map_err(|e| err(e.to_string()))?;
+        config.model.resolve().map_err(err)?;
+        let d = &config.data;
+        ramdepth_model::model::check_input_size(d.height, d.width).map_err(|m| err(format!("data.height/width: {m}")))?;
+        if d.sources == 0 || d.iterations == 0 {
+            return Err(err("data.sources and data.iterations must be at least 1".into()));
+        }
+        if config.train.steps == 0 || config.train.batch_size == 0 {
+            return Err(err("train.steps and train.batch_size must be at least 1".into()));
+        }
+        if d.crop_scale < 1.0 {
+            return Err(err(format!("data.crop_scale is {}, expected ≥ 1", d.crop_scale)));
+        }
+        if !ramdepth_model::device::DEVICE_NAMES.contains(&config.device.as_str()) {
+            return Err(err(format!("device: unknown device `{}` (expected one of {:?})", config.device, ramdepth_model::device::DEVICE_NAMES)));
+        }
+        Ok(config)
+    }
+
+    pub fn run_dir(&self) -> PathBuf {
+        self.output_dir.join(&self.name)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+name = "t"
+[model]
+preset = "tiny"
+[data]
+kind = "blendedmvs"
+root = "x"
+height = 64
+width = 96
+sources = 2
+iterations = 4
+[train]
+steps = 10
+val_every = 5
+checkpoint_every = 5
+"#;
+
+    #[test]
+    fn parses_and_applies_defaults() {
+        let c = RunConfig::from_toml(GOOD, Path::new("good.toml")).unwrap();
+        assert_eq!(c.optim.lr, 1e-4);
+        assert_eq!(c.device, "flex");
+        assert!(c.model.resolve().unwrap().deformable);
+    }
+
+    #[test]
+    fn unknown_key_names_the_key_the_file_and_the_line() {
+        let bad = GOOD.replace("steps = 10", "stepz = 10");
+        let e = RunConfig::from_toml(&bad, Path::new("bad.toml")).unwrap_err().to_string();
+        assert!(e.contains("bad.toml") && e.contains("stepz") && e.contains("line"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_is_an_error() {
+        let bad = GOOD.replace("sources = 2", "sources = \"two\"");
+        let e = RunConfig::from_toml(&bad, Path::new("bad.toml")).unwrap_err().to_string();
+        assert!(e.contains("sources"), "{e}");
+    }
+
+    #[test]
+    fn size_not_multiple_of_8_is_refused() {
+        let bad = GOOD.replace("height = 64", "height = 60");
+        assert!(RunConfig::from_toml(&bad, Path::new("b.toml")).is_err());
+    }
+}
+
+#[cfg(test)]
+mod shipped {
+    use super::*;
+
+    /// Every config in `configs/` parses and checks out.
+    #[test]
+    fn shipped_configs_parse() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                RunConfig::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
+                n += 1;
+            }
+        }
+        assert!(n >= 4, "expected the shipped configs in {}", dir.display());
+    }
+}

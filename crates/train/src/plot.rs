@@ -1,0 +1,61 @@
+//! The loss curve (and validation MAE) of a run as a small SVG, redrawn from
+//! `metrics.jsonl` at every validation and at the end.
+
+use std::path::Path;
+
+use crate::error::TrainError;
+
+const W: f64 = 640.0;
+const H: f64 = 360.0;
+const PAD: f64 = 48.0;
+
+fn polyline(points: &[(f64, f64)], (x0, x1): (f64, f64), (y0, y1): (f64, f64), colour: &str) -> String {
+    let sx = |x: f64| PAD + (x - x0) / (x1 - x0).max(1e-12) * (W - 2.0 * PAD);
+    let sy = |y: f64| H - PAD - (y - y0) / (y1 - y0).max(1e-12) * (H - 2.0 * PAD);
+    let pts: Vec<String> = points.iter().map(|&(x, y)| format!("{:.1},{:.1}", sx(x), sy(y))).collect();
+    format!("<polyline fill=\"none\" stroke=\"{colour}\" stroke-width=\"1.5\" points=\"{}\"/>\n", pts.join(" "))
+}
+
+fn range(v: impl Iterator<Item = f64>) -> (f64, f64) {
+    v.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)))
+}
+
+/// Reads the JSONL log and writes the SVG: training loss (blue, left
+/// scale) and validation MAE (orange, right scale) against the step.
+pub fn plot_curves(log: &Path, out: &Path) -> Result<(), TrainError> {
+    let text = std::fs::read_to_string(log).map_err(|e| TrainError::Io { path: log.display().to_string(), message: e.to_string() })?;
+    let (mut loss, mut mae) = (Vec::new(), Vec::new());
+    for line in text.lines() {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else { continue };
+        let step = v["step"].as_f64().unwrap_or(0.0);
+        if let Some(l) = v["loss"].as_f64() {
+            loss.push((step, l));
+        }
+        if let Some(m) = v["val"]["mae"].as_f64() {
+            mae.push((step, m));
+        }
+    }
+    let xs = range(loss.iter().chain(&mae).map(|p| p.0));
+    let xs = if xs.0.is_finite() { xs } else { (0.0, 1.0) };
+    let mut svg = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{W}\" height=\"{H}\" font-family=\"sans-serif\" font-size=\"12\">\n\
+         <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n\
+         <rect x=\"{PAD}\" y=\"{PAD}\" width=\"{}\" height=\"{}\" fill=\"none\" stroke=\"#888\"/>\n\
+         <text x=\"{PAD}\" y=\"20\">training loss (blue) and validation MAE (orange) by step {:.0}–{:.0}</text>\n",
+        W - 2.0 * PAD,
+        H - 2.0 * PAD,
+        xs.0,
+        xs.1
+    );
+    for (series, colour, label_x) in [(&loss, "#1f77b4", 4.0), (&mae, "#ff7f0e", W - PAD + 4.0)] {
+        if series.is_empty() {
+            continue;
+        }
+        let ys = range(series.iter().map(|p| p.1));
+        svg += &polyline(series, xs, ys, colour);
+        svg += &format!("<text x=\"{label_x}\" y=\"{}\" fill=\"{colour}\">{:.3}</text>\n", PAD + 4.0, ys.1);
+        svg += &format!("<text x=\"{label_x}\" y=\"{}\" fill=\"{colour}\">{:.3}</text>\n", H - PAD, ys.0);
+    }
+    svg += "</svg>\n";
+    std::fs::write(out, svg).map_err(|e| TrainError::Io { path: out.display().to_string(), message: e.to_string() })
+}

@@ -1,0 +1,256 @@
+//! The training loop: a custom loop rather than burn-train's `Learner`,
+//! because every step needs the global-norm clipping with the pre-clip norm
+//! logged, non-finite steps skipped and counted, and a resume that restores
+//! the data order from the step alone; the loop stays readable in one screen.
+
+use std::fs::OpenOptions;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor};
+use indicatif::{ProgressBar, ProgressStyle};
+use ramdepth_model::{RamDepth, RamDepthConfig, Upsampling, Views};
+use serde::Serialize;
+
+use crate::checkpoint::{self, TrainState};
+use crate::clip::clip_global_norm;
+use crate::config::RunConfig;
+use crate::error::TrainError;
+use crate::metrics::{image_metrics, DepthMetrics, MetricsMean};
+use crate::plot::plot_curves;
+use crate::sequence_loss;
+
+/// A training batch as the model consumes it. With pose normalisation the
+/// poses and `gt` are already divided by each item's scale.
+pub struct Batch {
+    pub views: Views,
+    /// `[B, 1, H, W]`, 0 (or non-finite) where invalid.
+    pub gt: Tensor<4>,
+}
+
+/// One validation sample: views (normalised or not), the ground truth in
+/// scene units and the scale that turns the prediction back into them.
+pub struct ValSample {
+    pub views: Views,
+    pub gt: Vec<f32>,
+    pub scale: f32,
+    pub scene: String,
+}
+
+/// Where training batches come from: deterministic in (seed, step), so a
+/// resumed run sees the same batches as an uninterrupted one.
+pub trait BatchSource {
+    fn batch(&mut self, step: usize, device: &Device) -> Result<Batch, TrainError>;
+    /// Samples per epoch, for the progress display.
+    fn len(&self) -> usize;
+}
+
+/// How to start.
+#[derive(Clone, Debug, Default)]
+pub struct StartOptions {
+    /// Continue from the newest checkpoint of the run folder.
+    pub resume: bool,
+    /// Start from other weights (a checkpoint folder or a safetensors file).
+    pub init: Option<PathBuf>,
+    /// Stop after this step as if killed (tests of resuming).
+    pub stop_after: Option<usize>,
+    /// Hide the progress bar (tests, logs).
+    pub quiet: bool,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainReport {
+    pub steps: usize,
+    pub seconds: f64,
+    pub skipped_steps: usize,
+    pub first_loss: Option<f64>,
+    pub last_loss: Option<f64>,
+    /// Validation before training and at the end.
+    pub initial_validation: Option<DepthMetrics>,
+    pub final_validation: Option<DepthMetrics>,
+    pub run_dir: PathBuf,
+}
+
+#[derive(Serialize)]
+struct LogLine {
+    step: usize,
+    loss: Option<f64>,
+    lr: f64,
+    grad_norm: f64,
+    seconds: f64,
+    skipped: bool,
+}
+
+/// Validation MAE and friends: inference (BatchNorm on running statistics)
+/// on every sample, metrics per image in scene units, then the mean.
+pub fn validate(model: &RamDepth, samples: &[ValSample], iterations: usize) -> Option<DepthMetrics> {
+    let model = model.valid();
+    let mut mean = MetricsMean::default();
+    for s in samples {
+        let depth = model.infer(&s.views, iterations).depth();
+        let pred: Vec<f32> = depth.try_to_vec_as::<f32>().expect("f32 depth").iter().map(|d| d * s.scale).collect();
+        if let Some(m) = image_metrics(&pred, &s.gt) {
+            mean.add(&m);
+        }
+    }
+    mean.mean()
+}
+
+fn optimizer(config: &RunConfig) -> ModuleOptimizer {
+    let o = &config.optim;
+    AdamWConfig::new()
+        .with_beta_1(o.beta1 as f32)
+        .with_beta_2(o.beta2 as f32)
+        .with_epsilon(o.eps as f32)
+        .with_weight_decay(o.weight_decay as f32)
+        .init()
+}
+
+/// Trains as `config` says. Validation samples are inferred on the inner
+/// (non-autodiff) device of `device`.
+pub fn train(
+    config: &RunConfig,
+    model_config: &RamDepthConfig,
+    source: &mut dyn BatchSource,
+    val: &[ValSample],
+    options: &StartOptions,
+) -> Result<TrainReport, TrainError> {
+    let device = ramdepth_model::device_by_name(&config.device).map_err(TrainError::Other)?.autodiff();
+    // The optimizer record loads onto burn's default device; pin it to ours.
+    if std::env::var_os("BURN_DEVICE").is_none() {
+        std::env::set_var("BURN_DEVICE", &config.device);
+    }
+    let run_dir = config.run_dir();
+    let ckpt_dir = run_dir.join("checkpoints");
+    std::fs::create_dir_all(&ckpt_dir).map_err(|e| TrainError::Io { path: ckpt_dir.display().to_string(), message: e.to_string() })?;
+    let run_toml = config.to_toml();
+    std::fs::write(run_dir.join("config.toml"), &run_toml).map_err(|e| TrainError::Io { path: run_dir.display().to_string(), message: e.to_string() })?;
+
+    device.seed(config.seed);
+    let mut model = model_config.init(&device);
+    let mut optim = optimizer(config);
+    let mut state = TrainState { step: 0, seed: config.seed, best_mae: None, skipped_steps: 0 };
+    let latest = checkpoint::step_checkpoints(&ckpt_dir).pop();
+    match (&latest, options.resume, &options.init) {
+        (Some(ckpt), true, _) => {
+            model = checkpoint::load_checkpoint_model(ckpt, model_config, &device)?;
+            (optim, state) = checkpoint::load_checkpoint_state(ckpt, optim)?;
+        }
+        (None, true, _) => return Err(TrainError::Other(format!("--resume: no checkpoint in {}", ckpt_dir.display()))),
+        (Some(ckpt), false, _) => {
+            return Err(TrainError::Other(format!(
+                "{} already holds checkpoints ({}): pass --resume to continue, or choose another run name",
+                run_dir.display(),
+                ckpt.display()
+            )))
+        }
+        (None, false, Some(init)) => model = load_init(init, model_config, &device)?,
+        (None, false, None) => {}
+    }
+
+    let log_path = run_dir.join("metrics.jsonl");
+    let mut log = OpenOptions::new().create(true).append(true).open(&log_path).map_err(|e| TrainError::Io { path: log_path.display().to_string(), message: e.to_string() })?;
+    let val_iterations = config.data.val_iterations.unwrap_or(10 * config.data.sources);
+    let initial_validation = if state.step == 0 { validate(&model, val, val_iterations) } else { None };
+    if let Some(m) = &initial_validation {
+        writeln!(log, "{}", serde_json::json!({"step": 0, "val": m})).ok();
+    }
+
+    let total = config.train.steps;
+    let end = options.stop_after.map_or(total, |s| s.min(total));
+    let bar = if options.quiet { ProgressBar::hidden() } else { ProgressBar::new(total as u64) };
+    bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("template"));
+    bar.set_position(state.step as u64);
+    let (mut first_loss, mut last_loss, mut nonfinite_run) = (None, None, 0usize);
+    let start = Instant::now();
+    let deadline = config.train.max_minutes.map(|m| m * 60.0);
+    let gamma = config.optim.gamma as f32;
+    let batch_items = config.train.batch_size as f64;
+    let first_step = state.step;
+    bar.reset_eta();
+
+    while state.step < end {
+        let step = state.step;
+        let lr = config.schedule.lr(config.optim.lr, step, total);
+        let batch = source.batch(step, &device)?;
+        let prediction = model.forward(&batch.views, config.data.iterations, Upsampling::EveryIteration);
+        let loss = sequence_loss(&prediction.depths, batch.gt, gamma);
+        let loss_value = loss.clone().into_scalar::<f32>() as f64;
+        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+        let norm = clip_global_norm(&model, &mut grads, config.optim.clip_norm);
+        let finite = loss_value.is_finite() && norm.is_finite();
+        if finite {
+            model = optim.step(lr, model, grads);
+            nonfinite_run = 0;
+            first_loss.get_or_insert(loss_value);
+            last_loss = Some(loss_value);
+        } else {
+            state.skipped_steps += 1;
+            nonfinite_run += 1;
+            bar.println(format!("warning: step {step}: non-finite loss {loss_value} or gradient norm {norm}; step skipped"));
+            if nonfinite_run >= config.train.max_nonfinite {
+                let last = checkpoint::step_checkpoints(&ckpt_dir).pop().map_or("none".into(), |p| p.display().to_string());
+                return Err(TrainError::NonFinite { count: nonfinite_run, last_checkpoint: last });
+            }
+        }
+        state.step += 1;
+        let elapsed = start.elapsed().as_secs_f64();
+        if state.step % config.train.log_every == 0 || !finite {
+            let line = LogLine { step: state.step, loss: finite.then_some(loss_value), lr, grad_norm: norm, seconds: elapsed, skipped: !finite };
+            writeln!(log, "{}", serde_json::to_string(&line).expect("log line")).ok();
+        }
+        bar.set_position(state.step as u64);
+        bar.set_message(format!(
+            "loss {loss_value:.4} lr {lr:.1e} |g| {norm:.3} {:.1} samples/s",
+            (state.step - first_step) as f64 * batch_items / elapsed.max(1e-9)
+        ));
+
+        let out_of_time = deadline.is_some_and(|d| elapsed >= d);
+        let last_step = state.step == end || out_of_time;
+        if state.step % config.train.val_every == 0 || last_step {
+            if let Some(m) = validate(&model, val, val_iterations) {
+                writeln!(log, "{}", serde_json::json!({"step": state.step, "val": m})).ok();
+                bar.println(format!("step {}: validation MAE {:.4} RMSE {:.4}", state.step, m.mae, m.rmse));
+                if state.best_mae.is_none_or(|(b, _)| m.mae < b) {
+                    state.best_mae = Some((m.mae, state.step));
+                    checkpoint::save_checkpoint(&run_dir, "best", &model, model_config, &optim, &state, &run_toml)?;
+                }
+            }
+            plot_curves(&log_path, &run_dir.join("loss.svg"))?;
+        }
+        if state.step % config.train.checkpoint_every == 0 || last_step {
+            checkpoint::save_checkpoint(&ckpt_dir, &checkpoint::step_name(state.step), &model, model_config, &optim, &state, &run_toml)?;
+            checkpoint::prune(&ckpt_dir, config.train.keep_last)?;
+        }
+        if out_of_time {
+            bar.println(format!("time budget of {} min reached at step {}", config.train.max_minutes.unwrap_or(0.0), state.step));
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    let final_validation = validate(&model, val, val_iterations);
+    Ok(TrainReport {
+        steps: state.step,
+        seconds: start.elapsed().as_secs_f64(),
+        skipped_steps: state.skipped_steps,
+        first_loss,
+        last_loss,
+        initial_validation,
+        final_validation,
+        run_dir,
+    })
+}
+
+/// `--init`: a checkpoint folder (config checked) or an interchange
+/// safetensors file (shapes checked).
+pub fn load_init(path: &Path, config: &RamDepthConfig, device: &Device) -> Result<RamDepth, TrainError> {
+    if path.is_dir() {
+        return checkpoint::load_checkpoint_model(path, config, device);
+    }
+    let mut model = config.init(device);
+    ramdepth_model::load_safetensors(&mut model, path, "")?;
+    Ok(model)
+}
