@@ -2,6 +2,8 @@
 
 mod bench;
 mod demo;
+mod synth;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -19,6 +21,10 @@ enum Command {
     Demo(demo::Args),
     /// Time the network: inference and one training step.
     Bench(bench::Args),
+    /// Train as a TOML run description says (see configs/).
+    Train(train::Args),
+    /// Write a synthetic dataset in one of the four real layouts.
+    Synth(synth::Args),
 }
 
 fn main() {
@@ -26,6 +32,8 @@ fn main() {
     let result = match cli.command {
         Command::Demo(args) => demo::run(args),
         Command::Bench(args) => bench::run(args),
+        Command::Train(args) => train::run(args),
+        Command::Synth(args) => synth::run(args),
     };
     if let Err(e) = result {
         eprintln!("error: {e}");

@@ -1,6 +1,7 @@
 //! Loading throughput: BlendedMVS layout at 768×576, reference + 4 sources,
 //! written by the synthetic writer into a temp dir, read back with 1 and 2
-//! workers. Run: `cargo bench -p ramdepth-data --profile dev` (the release
+//! workers; then the time to write the default synthetic dataset of each
+//! format. Run: `cargo bench -p ramdepth-data --profile dev` (the release
 //! profile would rebuild all of burn).
 
 use std::time::Instant;
@@ -57,5 +58,17 @@ fn main() {
             let what = if tensors { "decode + batch to tensors (B = 1)" } else { "decode to samples" };
             println!("| {workers:>7} | {what:<33} | {rate:>9.1} |");
         }
+    }
+    let default = SynthConfig::default();
+    println!(
+        "\ndefault synthetic dataset ({} scenes × {} views, {}×{}, {}×{} samples a pixel), generate + write:\n",
+        default.scenes, default.views, default.width, default.height, default.supersample, default.supersample
+    );
+    println!("| format     | seconds | views |");
+    println!("|------------|--------:|------:|");
+    for format in [Format::BlendedMvs, Format::Dtu, Format::TartanAir, Format::UnrealStereo4k] {
+        let out = tempfile::tempdir().expect("temp dir");
+        let s = ramdepth_data::write_dataset(format, &default, out.path()).expect("synthetic dataset");
+        println!("| {:<10} | {:>7.2} | {:>5} |", format.name(), s.seconds, s.views);
     }
 }

@@ -13,8 +13,25 @@ pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 /// (v − mean) / std per channel of a [0, 1] image, CHW.
 pub fn normalise_imagenet(img: &Image) -> Vec<f32> {
+    let mut out = Vec::with_capacity(img.data.len());
+    push_normalised(&mut out, img);
+    out
+}
+
+/// Appends the normalised image to `dst` (multiplying by 1/std: a plain
+/// loop the compiler vectorises).
+fn push_normalised(dst: &mut Vec<f32>, img: &Image) {
     let plane = img.width * img.height;
-    img.data.iter().enumerate().map(|(i, v)| (v - IMAGENET_MEAN[i / plane]) / IMAGENET_STD[i / plane]).collect()
+    let start = dst.len();
+    dst.resize(start + 3 * plane, 0.0);
+    for c in 0..3 {
+        let (m, inv) = (IMAGENET_MEAN[c], 1.0 / IMAGENET_STD[c]);
+        let src = &img.data[c * plane..(c + 1) * plane];
+        let out = &mut dst[start + c * plane..start + (c + 1) * plane];
+        for i in 0..plane {
+            out[i] = (src[i] - m) * inv;
+        }
+    }
 }
 
 /// A batch of B samples with N sources each, all H×W.
@@ -125,11 +142,7 @@ impl MultiViewBatcher {
         };
         let push_image = |dst: &mut Vec<f32>, img: &Image| {
             if self.normalise {
-                let plane = img.width * img.height;
-                for c in 0..3 {
-                    let (m, sd) = (IMAGENET_MEAN[c], IMAGENET_STD[c]);
-                    dst.extend(img.data[c * plane..(c + 1) * plane].iter().map(|v| (v - m) / sd));
-                }
+                push_normalised(dst, img);
             } else {
                 dst.extend_from_slice(&img.data);
             }

@@ -8,6 +8,8 @@
 //! pixel centres at integers); extrinsics world-to-camera; poses
 //! T_src_from_ref = E_src · E_ref⁻¹; invalid depth is 0 with `valid = false`.
 
+#![warn(missing_docs)]
+
 pub mod batch;
 pub mod datasets;
 pub mod error;

@@ -112,7 +112,7 @@ pub struct GenerateSection {
     pub width: usize,
     #[serde(default)]
     pub seed: u64,
-    /// Scene kind of the synthetic writer (e.g. `flying` or `ground`).
+    /// Scene kind of the synthetic writer (`room` or `ground-boxes`).
     #[serde(default = "default_scene_kind")]
     pub scene: String,
 }
@@ -170,7 +170,7 @@ fn default_val_split() -> String {
     "val".into()
 }
 fn default_scene_kind() -> String {
-    "flying".into()
+    "room".into()
 }
 fn yes() -> bool {
     true

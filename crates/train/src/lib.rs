@@ -3,6 +3,7 @@
 pub mod checkpoint;
 pub mod clip;
 pub mod config;
+pub mod data;
 pub mod error;
 pub mod grads;
 pub mod loss;

@@ -11,6 +11,9 @@ pub const THRESHOLDS: [f64; 5] = [1.0, 2.0, 3.0, 4.0, 8.0];
 pub struct DepthMetrics {
     pub mae: f64,
     pub rmse: f64,
+    /// MAE divided by the image's mean valid ground truth: comparable across
+    /// scenes of different scale (not one of the paper's metrics).
+    pub rel_mae: f64,
     /// Fractions (0–1) above each of [`THRESHOLDS`].
     pub above: [f64; 5],
     /// Valid pixels (summed over images for a mean).
@@ -23,7 +26,7 @@ pub struct DepthMetrics {
 /// empty mask never becomes a number.
 pub fn image_metrics(pred: &[f32], gt: &[f32]) -> Option<DepthMetrics> {
     assert_eq!(pred.len(), gt.len(), "prediction and ground truth differ in size");
-    let (mut n, mut abs, mut sq, mut above) = (0usize, 0f64, 0f64, [0usize; 5]);
+    let (mut n, mut abs, mut sq, mut above, mut gt_sum) = (0usize, 0f64, 0f64, [0usize; 5], 0f64);
     for (&p, &g) in pred.iter().zip(gt) {
         if !(g.is_finite() && g > 0.0) {
             continue;
@@ -31,6 +34,7 @@ pub fn image_metrics(pred: &[f32], gt: &[f32]) -> Option<DepthMetrics> {
         let e = (p as f64 - g as f64).abs();
         let e = if e.is_nan() { f64::INFINITY } else { e };
         n += 1;
+        gt_sum += g as f64;
         abs += e;
         sq += e * e;
         for (count, t) in above.iter_mut().zip(THRESHOLDS) {
@@ -40,6 +44,7 @@ pub fn image_metrics(pred: &[f32], gt: &[f32]) -> Option<DepthMetrics> {
     (n > 0).then(|| DepthMetrics {
         mae: abs / n as f64,
         rmse: (sq / n as f64).sqrt(),
+        rel_mae: abs / gt_sum,
         above: above.map(|c| c as f64 / n as f64),
         pixels: n,
         images: 1,
@@ -56,6 +61,7 @@ impl MetricsMean {
     pub fn add(&mut self, m: &DepthMetrics) {
         self.sum.mae += m.mae;
         self.sum.rmse += m.rmse;
+        self.sum.rel_mae += m.rel_mae;
         for (s, a) in self.sum.above.iter_mut().zip(m.above) {
             *s += a;
         }
@@ -69,6 +75,7 @@ impl MetricsMean {
         (self.sum.images > 0).then(|| DepthMetrics {
             mae: self.sum.mae / k,
             rmse: self.sum.rmse / k,
+            rel_mae: self.sum.rel_mae / k,
             above: self.sum.above.map(|a| a / k),
             pixels: self.sum.pixels,
             images: self.sum.images,
@@ -99,6 +106,7 @@ mod tests {
         assert!((m.mae - 13.5 / 4.0).abs() < 1e-12);
         assert!((m.rmse - ((0.25 + 2.25 + 6.25 + 81.0) / 4.0f64).sqrt()).abs() < 1e-12);
         assert_eq!(m.above, [0.75, 0.5, 0.25, 0.25, 0.25]);
+        assert!((m.rel_mae - 13.5 / 16.0).abs() < 1e-12);
     }
 
     #[test]
@@ -124,4 +132,22 @@ mod tests {
         let d = depth_to_disparity(&[2.0, 0.05, 0.0], 100.0, 0.5);
         assert_eq!(d, vec![25.0, 500.0, 0.0]);
     }
+}
+
+/// A metrics table: one row per (label, metrics).
+pub fn table(rows: &[(String, Option<DepthMetrics>)]) -> String {
+    let mut out = String::from("| | images | MAE | RMSE | rel. MAE | >1 | >2 | >3 | >4 | >8 |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    for (label, m) in rows {
+        match m {
+            Some(m) => {
+                out += &format!("| {label} | {} | {:.4} | {:.4} | {:.4} |", m.images, m.mae, m.rmse, m.rel_mae);
+                for a in m.above {
+                    out += &format!(" {:.3} |", a);
+                }
+                out += "\n";
+            }
+            None => out += &format!("| {label} | 0 | no valid pixel | | | | | | | |\n"),
+        }
+    }
+    out
 }

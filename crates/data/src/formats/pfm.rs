@@ -66,12 +66,15 @@ pub fn decode_pfm(bytes: &[u8], path: &Path) -> Result<Pfm> {
     }
     let mut data = vec![0f32; n];
     let row = width * channels;
-    for (i, chunk) in body[..4 * n].chunks_exact(4).enumerate() {
-        let b = [chunk[0], chunk[1], chunk[2], chunk[3]];
-        let v = if little { f32::from_le_bytes(b) } else { f32::from_be_bytes(b) };
-        // File row i/row counts from the bottom.
-        let (file_row, col) = (i / row, i % row);
-        data[(height - 1 - file_row) * row + col] = v;
+    if row > 0 {
+        // The file's first row is the image's bottom row.
+        for (file_row, bytes) in body[..4 * n].chunks_exact(4 * row).enumerate() {
+            let dst = &mut data[(height - 1 - file_row) * row..(height - file_row) * row];
+            for (d, c) in dst.iter_mut().zip(bytes.chunks_exact(4)) {
+                let b = [c[0], c[1], c[2], c[3]];
+                *d = if little { f32::from_le_bytes(b) } else { f32::from_be_bytes(b) };
+            }
+        }
     }
     Ok(Pfm { width, height, channels, data })
 }

@@ -28,19 +28,24 @@ pub fn read_image(path: &Path) -> Result<Image> {
         DynamicImage::ImageLuma16(_) | DynamicImage::ImageLumaA16(_) | DynamicImage::ImageRgb16(_) | DynamicImage::ImageRgba16(_)
     );
     let mut out = Image::zeros(w, h);
+    let n = w * h;
+    // Plain indexed loops over the raw bytes: this runs for every image
+    // loaded, in a crate built at opt-level 1.
+    let (r, rest) = out.data.split_at_mut(n);
+    let (g, b) = rest.split_at_mut(n);
     if sixteen {
-        let rgb = img.into_rgb16();
-        for (i, p) in rgb.pixels().enumerate() {
-            for c in 0..3 {
-                out.data[c * w * h + i] = f32::from(p[c]) / 65535.0;
-            }
+        let raw = img.into_rgb16().into_raw();
+        for i in 0..n {
+            r[i] = f32::from(raw[3 * i]) / 65535.0;
+            g[i] = f32::from(raw[3 * i + 1]) / 65535.0;
+            b[i] = f32::from(raw[3 * i + 2]) / 65535.0;
         }
     } else {
-        let rgb = img.into_rgb8();
-        for (i, p) in rgb.pixels().enumerate() {
-            for c in 0..3 {
-                out.data[c * w * h + i] = f32::from(p[c]) / 255.0;
-            }
+        let raw = img.into_rgb8().into_raw();
+        for i in 0..n {
+            r[i] = f32::from(raw[3 * i]) / 255.0;
+            g[i] = f32::from(raw[3 * i + 1]) / 255.0;
+            b[i] = f32::from(raw[3 * i + 2]) / 255.0;
         }
     }
     Ok(out)

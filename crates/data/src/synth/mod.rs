@@ -198,6 +198,24 @@ pub struct SynthSummary {
     pub seconds: f64,
 }
 
+impl std::fmt::Display for SynthSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} synthetic {} scenes ({} train, {} val, {} test), {} views, {} files in {} ({:.1} s)",
+            self.train.len() + self.val.len() + self.test.len(),
+            self.format.name(),
+            self.train.len(),
+            self.val.len(),
+            self.test.len(),
+            self.views,
+            self.files,
+            self.root.display(),
+            self.seconds
+        )
+    }
+}
+
 /// Split of scene `i` of `n`: the last is Test and the one before Val once
 /// there are enough scenes; the rest Train.
 fn split_of(i: usize, n: usize) -> Split {

@@ -1,0 +1,51 @@
+use std::path::PathBuf;
+
+use ramdepth_data::{Format, SceneKind, SynthConfig};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Layout: blendedmvs, dtu, tartanair or unreal.
+    #[arg(long)]
+    format: Format,
+    /// Output folder (the dataset root).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 8)]
+    scenes: usize,
+    #[arg(long, default_value_t = 6)]
+    views: usize,
+    #[arg(long, default_value_t = 160)]
+    width: usize,
+    #[arg(long, default_value_t = 128)]
+    height: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// room (floating objects in textured walls) or ground-boxes.
+    #[arg(long, default_value = "room")]
+    scene: SceneKind,
+}
+
+pub fn run(args: Args) -> Result<(), String> {
+    let config = SynthConfig {
+        scenes: args.scenes,
+        views: args.views,
+        width: args.width,
+        height: args.height,
+        seed: args.seed,
+        kind: args.scene,
+        ..SynthConfig::default()
+    };
+    let s = ramdepth_data::write_dataset(args.format, &config, &args.out).map_err(|e| e.to_string())?;
+    println!(
+        "wrote {} views ({} files) of {} scenes to {} in {:.1} s: train {:?}, val {:?}, test {:?}",
+        s.views,
+        s.files,
+        s.train.len() + s.val.len() + s.test.len(),
+        s.root.display(),
+        s.seconds,
+        s.train,
+        s.val,
+        s.test
+    );
+    Ok(())
+}

@@ -1,0 +1,52 @@
+use std::path::PathBuf;
+
+use ramdepth_train::config::RunConfig;
+use ramdepth_train::metrics::table;
+use ramdepth_train::trainer::{train, StartOptions};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Run description (TOML), e.g. configs/sample.toml.
+    #[arg(long)]
+    config: PathBuf,
+    /// Continue from the newest checkpoint of the run folder.
+    #[arg(long)]
+    resume: bool,
+    /// Start from other weights: a checkpoint folder or an interchange
+    /// safetensors file (e.g. the BlendedMVS checkpoint for DTU).
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+pub fn run(args: Args) -> Result<(), String> {
+    let config = RunConfig::from_file(&args.config).map_err(|e| e.to_string())?;
+    let model_config = config.model.resolve()?;
+    let inner = ramdepth_model::device_by_name(&config.device)?;
+    if ramdepth_train::data::ensure_generated(&config.data).map_err(|e| e.to_string())? {
+        println!("generated a synthetic {:?} dataset at {}", config.data.kind, config.data.root.display());
+    }
+    let (mut source, val) =
+        ramdepth_train::data::prepare(&config.data, config.train.batch_size, config.seed, &inner).map_err(|e| e.to_string())?;
+    println!(
+        "training {} ({} parameters) on {} for {} steps; {} validation samples; run folder {}",
+        config.model.preset,
+        model_config.init(&inner).parameter_count(),
+        config.device,
+        config.train.steps,
+        val.len(),
+        config.run_dir().display()
+    );
+    let options = StartOptions { resume: args.resume, init: args.init, stop_after: None, quiet: args.quiet };
+    let report = train(&config, &model_config, &mut source, &val, &options).map_err(|e| e.to_string())?;
+    println!("\n{} steps in {:.0} s ({} skipped as non-finite)", report.steps, report.seconds, report.skipped_steps);
+    println!("validation on scenes never trained on:\n");
+    print!(
+        "{}",
+        table(&[("untrained".into(), report.initial_validation.clone()), ("trained".into(), report.final_validation.clone())])
+    );
+    println!("\nlog {0}/metrics.jsonl, curve {0}/loss.svg, checkpoints {0}/checkpoints", report.run_dir.display());
+    Ok(())
+}

@@ -1,0 +1,192 @@
+//! Joins the data layer to the trainer: opens the configured dataset
+//! (generating a synthetic one first if asked), and serves batches that
+//! depend only on (seed, step), so that a resumed run sees what an
+//! uninterrupted one would have.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use burn::tensor::{Device, Tensor, TensorData};
+use ramdepth_data::loader::sample_rng;
+use ramdepth_data::{
+    BlendedMvs, BlendedMvsOptions, Dtu, DtuOptions, EpochIter, Fit, Format, HostBatch, LoaderConfig, MultiViewBatcher,
+    MultiViewDataset, Pipeline, SampleLoader, Split, SynthConfig, TartanAir, TartanAirOptions, UnrealOptions,
+    UnrealProtocol, UnrealStereo4k,
+};
+use ramdepth_model::Views;
+
+use crate::config::{DataSection, DatasetKind};
+use crate::error::TrainError;
+use crate::trainer::{Batch, BatchSource, ValSample};
+
+fn data_err(e: ramdepth_data::DataError) -> TrainError {
+    TrainError::Data(e.to_string())
+}
+
+fn split(name: &str) -> Split {
+    match name {
+        "train" => Split::Train,
+        "val" => Split::Val,
+        "test" => Split::Test,
+        "all" => Split::All,
+        other => Split::Scenes(other.split(',').map(str::to_string).collect()),
+    }
+}
+
+/// Writes the synthetic dataset of `data.generate` at `data.root` unless
+/// something is there already. Returns whether it generated.
+pub fn ensure_generated(data: &DataSection) -> Result<bool, TrainError> {
+    let Some(g) = &data.generate else { return Ok(false) };
+    if data.root.exists() {
+        return Ok(false);
+    }
+    let format = match data.kind {
+        DatasetKind::Blendedmvs => Format::BlendedMvs,
+        DatasetKind::Dtu => Format::Dtu,
+        DatasetKind::Tartanair => Format::TartanAir,
+        DatasetKind::Unreal => Format::UnrealStereo4k,
+    };
+    let config = SynthConfig {
+        scenes: g.scenes,
+        views: g.views,
+        width: g.width,
+        height: g.height,
+        seed: g.seed,
+        kind: g.scene.parse().map_err(|e: String| TrainError::Config { path: "data.generate.scene".into(), message: e })?,
+        ..SynthConfig::default()
+    };
+    ramdepth_data::write_dataset(format, &config, &data.root).map_err(data_err)?;
+    Ok(true)
+}
+
+/// Opens the dataset of `data` for a split.
+pub fn open_dataset(data: &DataSection, split_name: &str) -> Result<Arc<dyn MultiViewDataset>, TrainError> {
+    let (root, s, n) = (data.root.clone(), split(split_name), data.sources);
+    Ok(match data.kind {
+        DatasetKind::Blendedmvs => Arc::new(BlendedMvs::open(BlendedMvsOptions { num_sources: n, ..BlendedMvsOptions::new(root, s) }).map_err(data_err)?),
+        DatasetKind::Dtu => Arc::new(Dtu::open(DtuOptions { num_sources: n, ..DtuOptions::new(root, s) }).map_err(data_err)?),
+        DatasetKind::Tartanair => Arc::new(TartanAir::open(TartanAirOptions { num_sources: n, ..TartanAirOptions::new(root, s) }).map_err(data_err)?),
+        DatasetKind::Unreal => Arc::new(
+            UnrealStereo4k::open(UnrealOptions { num_sources: n, ..UnrealOptions::new(root, s, UnrealProtocol::Video { successor: false }) }).map_err(data_err)?,
+        ),
+    })
+}
+
+/// Resize (to the training size times `crop_scale`), random crop, fit to a
+/// multiple of 8, pose normalisation.
+pub fn pipeline(data: &DataSection, train: bool) -> Pipeline {
+    let scale = if train { data.crop_scale } else { 1.0 };
+    let big = |v: usize| ((v as f64 * scale).round() as usize).max(v);
+    Pipeline {
+        resize: Some((big(data.width), big(data.height))),
+        random_crop: (train && scale > 1.0).then_some((data.width, data.height)),
+        fit_multiple: Some((8, Fit::Crop)),
+        normalise_poses: data.normalize_poses,
+    }
+}
+
+fn tensor<const D: usize>(v: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
+    Tensor::from_data(TensorData::new(v, shape), device)
+}
+
+fn to_batch(host: HostBatch, device: &Device) -> Batch {
+    let b = host.to_tensors(device);
+    Batch { views: Views { reference: b.reference, sources: b.sources, intrinsics: b.intrinsics, poses: b.poses }, gt: b.depth }
+}
+
+/// Training batches: epoch e, batch i for step = e·(batches per epoch) + i.
+pub struct LoaderSource {
+    loader: SampleLoader<Arc<dyn MultiViewDataset>>,
+    batcher: MultiViewBatcher,
+    pipeline: Pipeline,
+    seed: u64,
+    current: Option<(u64, usize, EpochIter<HostBatch>)>,
+}
+
+impl LoaderSource {
+    pub fn new(dataset: Arc<dyn MultiViewDataset>, data: &DataSection, batch_size: usize, seed: u64) -> Result<Self, TrainError> {
+        if dataset.is_empty() {
+            return Err(TrainError::Data(format!("{}: the training split has no sample", data.root.display())));
+        }
+        let pipeline = pipeline(data, true);
+        let config = LoaderConfig { batch_size, workers: data.workers, shuffle: true, seed, drop_last: true, prefetch: 4 };
+        let loader = SampleLoader::new(dataset, pipeline.clone(), config);
+        if loader.num_batches() == 0 {
+            return Err(TrainError::Data(format!("{}: fewer samples than one batch", data.root.display())));
+        }
+        Ok(Self { loader, batcher: MultiViewBatcher::default(), pipeline, seed, current: None })
+    }
+
+    /// A batch loaded on this thread, exactly as a worker would.
+    fn load_direct(&self, epoch: u64, index: usize) -> Result<HostBatch, TrainError> {
+        let ids = &self.loader.batch_indices(epoch)[index];
+        let samples = ids
+            .iter()
+            .map(|&i| self.pipeline.apply(self.loader.dataset().sample(i)?, &mut sample_rng(self.seed, epoch, i)))
+            .collect::<ramdepth_data::Result<Vec<_>>>()
+            .map_err(data_err)?;
+        self.batcher.prepare(&samples).map_err(data_err)
+    }
+}
+
+impl BatchSource for LoaderSource {
+    fn batch(&mut self, step: usize, device: &Device) -> Result<Batch, TrainError> {
+        let per_epoch = self.loader.num_batches();
+        let (epoch, index) = ((step / per_epoch) as u64, step % per_epoch);
+        // Workers serve whole epochs from their start; a run resumed in the
+        // middle of an epoch loads the rest of it directly.
+        if index == 0 && self.current.as_ref().is_none_or(|(e, _, _)| *e != epoch) {
+            self.current = Some((epoch, 0, self.loader.epoch_host(epoch, &self.batcher)));
+        }
+        let host = match &mut self.current {
+            Some((e, next, iter)) if *e == epoch && *next == index => {
+                *next += 1;
+                iter.next().ok_or_else(|| TrainError::Data("loader ended early".into()))?.map_err(data_err)?
+            }
+            _ => self.load_direct(epoch, index)?,
+        };
+        Ok(to_batch(host, device))
+    }
+
+    fn len(&self) -> usize {
+        self.loader.num_batches()
+    }
+}
+
+/// Validation samples, in order, on `device` (the trainer's inner device).
+pub fn validation_samples(dataset: &dyn MultiViewDataset, data: &DataSection, device: &Device) -> Result<Vec<ValSample>, TrainError> {
+    let pipeline = pipeline(data, false);
+    let batcher = MultiViewBatcher::default();
+    let count = data.val_samples.map_or(dataset.len(), |n| n.min(dataset.len()));
+    (0..count)
+        .map(|i| {
+            let sample = pipeline.apply(dataset.sample(i).map_err(data_err)?, &mut sample_rng(0, 0, i)).map_err(data_err)?;
+            let scene = sample.id.scene.clone();
+            let host = batcher.prepare(std::slice::from_ref(&sample)).map_err(data_err)?;
+            let scale = host.scales[0] as f32;
+            let gt: Vec<f32> = host.depth.iter().map(|d| d * scale).collect();
+            let (_, n, h, w) = host.dims;
+            let views = Views {
+                reference: tensor(host.reference, [1, 3, h, w], device),
+                sources: tensor(host.sources, [1, n, 3, h, w], device),
+                intrinsics: tensor(host.intrinsics, [1, n + 1, 3, 3], device),
+                poses: tensor(host.poses, [1, n, 4, 4], device),
+            };
+            Ok(ValSample { views, gt, scale, scene })
+        })
+        .collect()
+}
+
+/// Everything `ramdepth train` does before the loop: generate if asked,
+/// open the splits, check the ground-truth units agree.
+pub fn prepare(data: &DataSection, batch_size: usize, seed: u64, device: &Device) -> Result<(LoaderSource, Vec<ValSample>), TrainError> {
+    ensure_generated(data)?;
+    if !Path::new(&data.root).exists() {
+        return Err(TrainError::Data(format!("{}: dataset root does not exist", data.root.display())));
+    }
+    let train = open_dataset(data, &data.train_split)?;
+    let val = open_dataset(data, &data.val_split)?;
+    let source = LoaderSource::new(train, data, batch_size, seed)?;
+    let val = validation_samples(&*val, data, device)?;
+    Ok((source, val))
+}
