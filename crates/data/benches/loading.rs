@@ -38,24 +38,19 @@ fn main() {
     let device = Device::flex();
     let batcher = MultiViewBatcher::default();
     for workers in [1, 2] {
-        for tensors in [false, true] {
+        for what in ["decode to samples", "+ host batch (normalised)", "+ burn tensors (B = 1)"] {
             let cfg = LoaderConfig { batch_size: 1, workers, shuffle: true, seed: 0, drop_last: false, prefetch: 4 };
             let loader = SampleLoader::new(open(), Pipeline::default(), cfg);
             let start = Instant::now();
             let mut n = 0;
             for epoch in 0..epochs {
-                if tensors {
-                    for b in loader.epoch(epoch, &batcher, &device) {
-                        n += b.expect("batch").ids.len();
-                    }
-                } else {
-                    for b in loader.epoch_samples(epoch) {
-                        n += b.expect("samples").len();
-                    }
+                match what {
+                    "decode to samples" => n += loader.epoch_samples(epoch).map(|b| b.expect("samples").len()).sum::<usize>(),
+                    "+ host batch (normalised)" => n += loader.epoch_host(epoch, &batcher).map(|b| b.expect("host batch").ids.len()).sum::<usize>(),
+                    _ => n += loader.epoch(epoch, &batcher, &device).map(|b| b.expect("batch").ids.len()).sum::<usize>(),
                 }
             }
             let rate = n as f64 / start.elapsed().as_secs_f64();
-            let what = if tensors { "decode + batch to tensors (B = 1)" } else { "decode to samples" };
             println!("| {workers:>7} | {what:<33} | {rate:>9.1} |");
         }
     }

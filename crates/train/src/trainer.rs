@@ -118,6 +118,11 @@ pub fn train(
     val: &[ValSample],
     options: &StartOptions,
 ) -> Result<TrainReport, TrainError> {
+    if config.device == "ndarray" && !model_config.convex_upsampling {
+        return Err(TrainError::Other(
+            "the ndarray backend has no backward for bilinear interpolation, which `convex_upsampling = false` trains through: use flex or wgpu".into(),
+        ));
+    }
     let device = ramdepth_model::device_by_name(&config.device).map_err(TrainError::Other)?.autodiff();
     // The optimizer record loads onto burn's default device; pin it to ours.
     if std::env::var_os("BURN_DEVICE").is_none() {
