@@ -57,9 +57,12 @@ fn peak_gib() -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+/// The median time of `times` against `flops`, with the peak since the
+/// last [`reset_peak`].
+fn result(name: String, mut times: Vec<f64>, flops: f64) -> BenchResult {
+    times.sort_by(f64::total_cmp);
+    let seconds = times[times.len() / 2];
+    BenchResult { name, seconds, gflops_per_s: flops / seconds / 1e9, peak_gib: peak_gib() }
 }
 
 /// Inference with `iterations` updates, upsampling only the last.
@@ -83,14 +86,8 @@ pub fn bench_inference(
             start.elapsed().as_secs_f64()
         })
         .collect();
-    let seconds = median(times);
     let flops = forward_flops(config, height, width, sources, iterations, 1) as f64;
-    BenchResult {
-        name: format!("inference {height}×{width}, {sources} sources, {iterations} iterations"),
-        seconds,
-        gflops_per_s: flops / seconds / 1e9,
-        peak_gib: peak_gib(),
-    }
+    result(format!("inference {height}×{width}, {sources} sources, {iterations} iterations"), times, flops)
 }
 
 /// One training step. GFLOP/s counts the backward as twice the forward.
@@ -122,12 +119,6 @@ pub fn bench_train_step(
         let _ = model.valid().update.head1.bias.as_ref().map(|b| b.val().into_data());
         times.push(start.elapsed().as_secs_f64());
     }
-    let seconds = median(times);
     let flops = 3.0 * forward_flops(config, height, width, sources, iterations, iterations) as f64;
-    BenchResult {
-        name: format!("training step {height}×{width}, {sources} sources, {iterations} iterations"),
-        seconds,
-        gflops_per_s: flops / seconds / 1e9,
-        peak_gib: peak_gib(),
-    }
+    result(format!("training step {height}×{width}, {sources} sources, {iterations} iterations"), times, flops)
 }

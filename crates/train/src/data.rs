@@ -6,7 +6,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::Device;
 use ramdepth_data::loader::sample_rng;
 use ramdepth_data::{
     BlendedMvs, BlendedMvsOptions, Dtu, DtuOptions, EpochIter, Fit, Format, HostBatch, LoaderConfig, MultiViewBatcher,
@@ -85,10 +85,6 @@ pub fn pipeline(data: &DataSection, train: bool) -> Pipeline {
     }
 }
 
-fn tensor<const D: usize>(v: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
-    Tensor::from_data(TensorData::new(v, shape), device)
-}
-
 fn to_batch(host: HostBatch, device: &Device) -> Batch {
     let b = host.to_tensors(device);
     Batch { views: Views { reference: b.reference, sources: b.sources, intrinsics: b.intrinsics, poses: b.poses }, gt: b.depth }
@@ -165,14 +161,7 @@ pub fn validation_samples(dataset: &dyn MultiViewDataset, data: &DataSection, de
             let host = batcher.prepare(std::slice::from_ref(&sample)).map_err(data_err)?;
             let scale = host.scales[0] as f32;
             let gt: Vec<f32> = host.depth.iter().map(|d| d * scale).collect();
-            let (_, n, h, w) = host.dims;
-            let views = Views {
-                reference: tensor(host.reference, [1, 3, h, w], device),
-                sources: tensor(host.sources, [1, n, 3, h, w], device),
-                intrinsics: tensor(host.intrinsics, [1, n + 1, 3, 3], device),
-                poses: tensor(host.poses, [1, n, 4, 4], device),
-            };
-            Ok(ValSample { views, gt, scale, scene })
+            Ok(ValSample { views: to_batch(host, device).views, gt, scale, scene })
         })
         .collect()
 }
