@@ -1,6 +1,9 @@
 //! Helpers shared by the cross-crate tests.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+
+use ramdepth_train::config::RunConfig;
+use ramdepth_train::trainer::{train, StartOptions, TrainReport};
 
 use burn::tensor::{Device, Tensor, TensorData};
 use safetensors::SafeTensors;
@@ -97,3 +100,68 @@ pub fn devices() -> Vec<(&'static str, Device)> {
     }
     names.into_iter().map(|n| (n, ramdepth_model::device_by_name(n).unwrap())).collect()
 }
+
+/// A tiny-model run on a generated 3-scene dataset, for the training tests.
+pub fn training_config(dir: &Path, data: &Path, name: &str, steps: usize, checkpoint_every: usize) -> RunConfig {
+    let text = format!(
+        r#"
+name = "{name}"
+device = "flex"
+output_dir = "{out}"
+seed = 7
+[model]
+preset = "tiny"
+[data]
+kind = "blendedmvs"
+root = "{data}"
+height = 64
+width = 80
+sources = 2
+iterations = 4
+val_iterations = 4
+val_samples = 2
+workers = 2
+[data.generate]
+scenes = 3
+views = 5
+height = 64
+width = 80
+seed = 3
+scene = "room"
+[optim]
+lr = 1e-3
+weight_decay = 1e-5
+beta1 = 0.9
+beta2 = 0.999
+eps = 1e-8
+clip_norm = 1.0
+gamma = 0.8
+[train]
+steps = {steps}
+val_every = 1000
+checkpoint_every = {checkpoint_every}
+keep_last = 10
+log_every = 1
+"#,
+        out = dir.display(),
+        data = data.display()
+    );
+    RunConfig::from_toml(&text, Path::new("test.toml")).unwrap()
+}
+
+/// Prepares the data and trains without a progress bar.
+pub fn train_quietly(cfg: &RunConfig, options: StartOptions) -> TrainReport {
+    let model_config = cfg.model.resolve().unwrap();
+    let (mut source, val) = ramdepth_train::data::prepare(&cfg.data, 1, cfg.seed, &Device::flex()).unwrap();
+    train(cfg, &model_config, &mut source, &val, &StartOptions { quiet: true, ..options }).unwrap()
+}
+
+/// The per-step losses of a run's metrics log.
+pub fn logged_losses(run_dir: &Path) -> Vec<f64> {
+    std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?["loss"].as_f64())
+        .collect()
+}
+

@@ -31,8 +31,8 @@ fn main() {
     println!("generated {} views at 768×576 in {:.1} s ({} files)", summary.views, start.elapsed().as_secs_f64(), summary.files);
     let open = || BlendedMvs::open(BlendedMvsOptions::new(dir.path(), Split::All)).expect("open");
     let samples = open().len();
-    let epochs = 3;
-    println!("{samples} samples (1 reference + 4 sources each), {epochs} epochs per row\n");
+    let epochs = 4;
+    println!("{samples} samples (1 reference + 4 sources each), {epochs} timed epochs per row after one warm-up epoch\n");
     println!("| workers | what                              | samples/s |");
     println!("|--------:|-----------------------------------|----------:|");
     let device = Device::flex();
@@ -41,6 +41,10 @@ fn main() {
         for what in ["decode to samples", "+ host batch (normalised)", "+ burn tensors (B = 1)"] {
             let cfg = LoaderConfig { batch_size: 1, workers, shuffle: true, seed: 0, drop_last: false, prefetch: 4 };
             let loader = SampleLoader::new(open(), Pipeline::default(), cfg);
+            // One untimed epoch first: file cache and allocator warm-up.
+            for b in loader.epoch_host(epochs, &batcher) {
+                b.expect("warm-up");
+            }
             let start = Instant::now();
             let mut n = 0;
             for epoch in 0..epochs {
