@@ -38,7 +38,7 @@ fn main() {
     let device = Device::flex();
     let batcher = MultiViewBatcher::default();
     for workers in [1, 2] {
-        for what in ["decode to samples", "+ host batch (normalised)", "+ burn tensors (B = 1)"] {
+        for what in ["decode to samples", "+ host batch", "+ burn tensors (B = 1)"] {
             let cfg = LoaderConfig { batch_size: 1, workers, shuffle: true, seed: 0, drop_last: false, prefetch: 4 };
             let loader = SampleLoader::new(open(), Pipeline::default(), cfg);
             // One untimed epoch first: file cache and allocator warm-up.
@@ -50,7 +50,7 @@ fn main() {
             for epoch in 0..epochs {
                 match what {
                     "decode to samples" => n += loader.epoch_samples(epoch).map(|b| b.expect("samples").len()).sum::<usize>(),
-                    "+ host batch (normalised)" => n += loader.epoch_host(epoch, &batcher).map(|b| b.expect("host batch").ids.len()).sum::<usize>(),
+                    "+ host batch" => n += loader.epoch_host(epoch, &batcher).map(|b| b.expect("host batch").ids.len()).sum::<usize>(),
                     _ => n += loader.epoch(epoch, &batcher, &device).map(|b| b.expect("batch").ids.len()).sum::<usize>(),
                 }
             }
@@ -58,6 +58,18 @@ fn main() {
             println!("| {workers:>7} | {what:<33} | {rate:>9.1} |");
         }
     }
+    // Where the time goes, on one thread.
+    let ds = open();
+    let t = Instant::now();
+    let samples: Vec<_> = (0..samples).map(|i| ds.sample(i).expect("sample")).collect();
+    let load_ms = t.elapsed().as_secs_f64() * 1e3 / samples.len() as f64;
+    let t = Instant::now();
+    let hosts: Vec<_> = samples.iter().map(|s| batcher.prepare(std::slice::from_ref(s)).expect("prepare")).collect();
+    let prep_ms = t.elapsed().as_secs_f64() * 1e3 / samples.len() as f64;
+    let t = Instant::now();
+    let n_tensors = hosts.into_iter().map(|h| h.to_tensors(&device)).count();
+    let tensor_ms = t.elapsed().as_secs_f64() * 1e3 / n_tensors as f64;
+    println!("\nper sample on one thread: load {load_ms:.1} ms, host batch {prep_ms:.1} ms, to normalised tensors {tensor_ms:.1} ms");
     let default = SynthConfig::default();
     println!(
         "\ndefault synthetic dataset ({} scenes × {} views, {}×{}, {}×{} samples a pixel), generate + write:\n",

@@ -11,27 +11,11 @@ pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 /// ImageNet channel standard deviations (RGB).
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
-/// (v − mean) / std per channel of a [0, 1] image, CHW.
+/// (v − mean) · (1 / std) per channel of a [0, 1] image, CHW: what
+/// batching applies (on the device), here on the host.
 pub fn normalise_imagenet(img: &Image) -> Vec<f32> {
-    let mut out = Vec::with_capacity(img.data.len());
-    push_normalised(&mut out, img);
-    out
-}
-
-/// Appends the normalised image to `dst` (multiplying by 1/std: a plain
-/// loop the compiler vectorises).
-fn push_normalised(dst: &mut Vec<f32>, img: &Image) {
     let plane = img.width * img.height;
-    let start = dst.len();
-    dst.resize(start + 3 * plane, 0.0);
-    for c in 0..3 {
-        let (m, inv) = (IMAGENET_MEAN[c], 1.0 / IMAGENET_STD[c]);
-        let src = &img.data[c * plane..(c + 1) * plane];
-        let out = &mut dst[start + c * plane..start + (c + 1) * plane];
-        for i in 0..plane {
-            out[i] = (src[i] - m) * inv;
-        }
-    }
+    img.data.iter().enumerate().map(|(i, v)| (v - IMAGENET_MEAN[i / plane]) * (1.0 / IMAGENET_STD[i / plane])).collect()
 }
 
 /// A batch of B samples with N sources each, all H×W.
@@ -69,15 +53,19 @@ impl Default for MultiViewBatcher {
 }
 
 /// A batch as plain host buffers: everything [`MultiViewBatcher`] computes
-/// (checks, normalisation, poses) without touching a device, so loader
-/// threads can do it; [`HostBatch::to_tensors`] then only moves data.
+/// (checks, poses, masks) without touching a device, so loader threads can
+/// do it; [`HostBatch::to_tensors`] then moves the data and normalises the
+/// images with tensor ops (the backend's kernels are built at opt-level 3,
+/// this crate at 1).
 #[derive(Clone, Debug, PartialEq)]
 pub struct HostBatch {
     /// (B, N, H, W).
     pub dims: (usize, usize, usize, usize),
-    /// `[B, 3, H, W]`.
+    /// Whether `to_tensors` applies ImageNet normalisation.
+    pub normalise: bool,
+    /// `[B, 3, H, W]`, in [0, 1].
     pub reference: Vec<f32>,
-    /// `[B, N, 3, H, W]`.
+    /// `[B, N, 3, H, W]`, in [0, 1].
     pub sources: Vec<f32>,
     /// `[B, N+1, 3, 3]`.
     pub intrinsics: Vec<f32>,
@@ -94,12 +82,21 @@ pub struct HostBatch {
 }
 
 impl HostBatch {
-    /// The tensors on `device`.
+    /// The tensors on `device`, images normalised if `normalise`.
     pub fn to_tensors(self, device: &Device) -> MultiViewBatch {
         let (b, n, h, w) = self.dims;
+        let mut reference = Tensor::<4>::from_data(TensorData::new(self.reference, [b, 3, h, w]), device);
+        let mut sources = Tensor::<5>::from_data(TensorData::new(self.sources, [b, n, 3, h, w]), device);
+        if self.normalise {
+            let inv_std: Vec<f32> = IMAGENET_STD.iter().map(|s| 1.0 / s).collect();
+            let mean = Tensor::<1>::from_data(TensorData::new(IMAGENET_MEAN.to_vec(), [3]), device);
+            let inv = Tensor::<1>::from_data(TensorData::new(inv_std, [3]), device);
+            reference = (reference - mean.clone().reshape([1, 3, 1, 1])) * inv.clone().reshape([1, 3, 1, 1]);
+            sources = (sources - mean.reshape([1, 1, 3, 1, 1])) * inv.reshape([1, 1, 3, 1, 1]);
+        }
         MultiViewBatch {
-            reference: Tensor::from_data(TensorData::new(self.reference, [b, 3, h, w]), device),
-            sources: Tensor::from_data(TensorData::new(self.sources, [b, n, 3, h, w]), device),
+            reference,
+            sources,
             intrinsics: Tensor::from_data(TensorData::new(self.intrinsics, [b, n + 1, 3, 3]), device),
             poses: Tensor::from_data(TensorData::new(self.poses, [b, n, 4, 4]), device),
             depth: Tensor::from_data(TensorData::new(self.depth, [b, 1, h, w]), device),
@@ -131,6 +128,7 @@ impl MultiViewBatcher {
         let b = items.len();
         let mut out = HostBatch {
             dims: (b, n, h, w),
+            normalise: self.normalise,
             reference: Vec::with_capacity(b * 3 * h * w),
             sources: Vec::with_capacity(b * n * 3 * h * w),
             intrinsics: Vec::with_capacity(b * (n + 1) * 9),
@@ -140,17 +138,10 @@ impl MultiViewBatcher {
             scales: items.iter().map(|s| s.scale).collect(),
             ids: items.iter().map(|s| s.id.clone()).collect(),
         };
-        let push_image = |dst: &mut Vec<f32>, img: &Image| {
-            if self.normalise {
-                push_normalised(dst, img);
-            } else {
-                dst.extend_from_slice(&img.data);
-            }
-        };
         for s in items {
-            push_image(&mut out.reference, &s.reference);
+            out.reference.extend_from_slice(&s.reference.data);
             for src in &s.sources {
-                push_image(&mut out.sources, src);
+                out.sources.extend_from_slice(&src.data);
             }
             out.intrinsics.extend(s.intrinsics.iter().flatten().flatten().map(|&v| v as f32));
             out.poses.extend(s.poses().iter().flatten().flatten().map(|&v| v as f32));
@@ -214,7 +205,8 @@ mod tests {
         assert_eq!(batch.valid.dims(), [2, 1, 3, 4]);
         let r = host(&batch.reference);
         assert!(r[0].abs() < 1e-6, "R = mean → 0");
-        assert_eq!(r[36..72], normalise_imagenet(&sample(4, 3, 2, 1.0).reference)[..]);
+        let want = normalise_imagenet(&sample(4, 3, 2, 1.0).reference);
+        assert!(r[36..72].iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-6));
         assert!((r[36 + 2 * 12 + 5] - (1.0 - 0.406) / 0.225).abs() < 1e-5, "second sample, B channel");
         let v = host(&batch.valid);
         let d = host(&batch.depth);
