@@ -9,7 +9,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::batch_norm::BatchNorm2d;
 use crate::config::RamDepthConfig;
-use crate::layers::{conv_k};
+use crate::layers::conv_k;
 
 /// conv + BN, the unit of the stem and of each downsample branch.
 #[derive(Module, Debug)]
