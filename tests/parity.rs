@@ -7,46 +7,19 @@
 
 use burn::tensor::{Device, Tensor};
 use ramdepth_model::geometry::{project, source_geometries};
-use ramdepth_model::weights::load_safetensors_bytes;
-use ramdepth_model::{RamDepth, RamDepthConfig, Upsampling, Views};
-use ramdepth_tests::{devices, host, max_abs_error, relative_l2, Fixture};
+use ramdepth_model::{RamDepth, Upsampling, Views};
+use ramdepth_tests::{devices, fixture_model, fixture_views, host, max_abs_error, relative_l2, Fixture};
 
 const EVAL_TOL: f32 = 1e-4;
 const LOSS_TOL: f32 = 1e-5;
 const GRAD_TOL: f32 = 1e-3;
 
 fn model(fx: &Fixture, device: &Device) -> RamDepth {
-    let mut model = RamDepthConfig::tiny().init(device);
-    let weights = strip_prefix(fx, "weights.");
-    load_safetensors_bytes(&mut model, weights, "fixture weights").expect("fixture weights load");
-    model
-}
-
-/// The fixture's `weights.*` entries as a state dict of their own.
-fn strip_prefix(fx: &Fixture, prefix: &str) -> Vec<u8> {
-    let tensors: Vec<(String, Vec<u8>, Vec<usize>)> = fx
-        .keys()
-        .into_iter()
-        .filter_map(|k| k.strip_prefix(prefix).map(|s| (k.clone(), s.to_string())))
-        .map(|(k, name)| {
-            let (data, shape) = fx.array(&k);
-            (name, data.iter().flat_map(|v| v.to_le_bytes()).collect(), shape)
-        })
-        .collect();
-    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
-        .iter()
-        .map(|(n, b, s)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap()))
-        .collect();
-    safetensors::serialize(views, &None).unwrap()
+    fixture_model(fx, device)
 }
 
 fn views(fx: &Fixture, device: &Device) -> Views {
-    Views {
-        reference: fx.tensor("input.reference", device),
-        sources: fx.tensor("input.sources", device),
-        intrinsics: fx.tensor("input.intrinsics", device),
-        poses: fx.tensor("input.poses", device),
-    }
+    fixture_views(fx, device)
 }
 
 fn check(name: &str, actual: &Tensor<4>, fx: &Fixture, key: &str) {

@@ -165,3 +165,129 @@ pub fn logged_losses(run_dir: &Path) -> Vec<f64> {
         .collect()
 }
 
+
+/// The tiny model with the fixture's `weights.*`.
+pub fn fixture_model(fx: &Fixture, device: &Device) -> ramdepth_model::RamDepth {
+    let mut model = ramdepth_model::RamDepthConfig::tiny().init(device);
+    let weights = strip_prefix(fx, "weights.");
+    ramdepth_model::weights::load_safetensors_bytes(&mut model, weights, "fixture weights").expect("fixture weights load");
+    model
+}
+
+/// The fixture's `weights.*` entries as a state dict of their own.
+pub fn strip_prefix(fx: &Fixture, prefix: &str) -> Vec<u8> {
+    let tensors: Vec<(String, Vec<f32>, Vec<usize>)> = fx
+        .keys()
+        .into_iter()
+        .filter_map(|k| k.strip_prefix(prefix).map(|s| (k.clone(), s.to_string())))
+        .map(|(k, name)| {
+            let (data, shape) = fx.array(&k);
+            (name, data, shape)
+        })
+        .collect();
+    safetensors_f32(&tensors)
+}
+
+/// Serialises f32 tensors as safetensors.
+pub fn safetensors_f32(tensors: &[(String, Vec<f32>, Vec<usize>)]) -> Vec<u8> {
+    let bytes: Vec<Vec<u8>> = tensors.iter().map(|(_, d, _)| d.iter().flat_map(|v| v.to_le_bytes()).collect()).collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((n, _, s), b)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap()))
+        .collect();
+    safetensors::serialize(views, &None).unwrap()
+}
+
+/// The fixture's input views.
+pub fn fixture_views(fx: &Fixture, device: &Device) -> ramdepth_model::Views {
+    ramdepth_model::Views {
+        reference: fx.tensor("input.reference", device),
+        sources: fx.tensor("input.sources", device),
+        intrinsics: fx.tensor("input.intrinsics", device),
+        poses: fx.tensor("input.poses", device),
+    }
+}
+
+/// Writes f32 tensors as PyTorch does for `torch.save(state_dict, path)`
+/// (zip container, pickle protocol 2, one storage per tensor), so the
+/// `.pth` import is tested without PyTorch on the machine.
+pub fn write_pth(path: &Path, tensors: &[(String, Vec<f32>, Vec<usize>)], top_level_key: Option<&str>) {
+    use std::io::Write;
+    fn string(p: &mut Vec<u8>, s: &str) {
+        p.push(b'X');
+        p.extend((s.len() as u32).to_le_bytes());
+        p.extend(s.as_bytes());
+    }
+    fn int(p: &mut Vec<u8>, v: usize) {
+        p.push(b'J');
+        p.extend((v as i32).to_le_bytes());
+    }
+    fn ints_tuple(p: &mut Vec<u8>, vs: &[usize]) {
+        p.push(b'(');
+        vs.iter().for_each(|&v| int(p, v));
+        p.push(b't');
+    }
+    let ordered_dict = |p: &mut Vec<u8>| {
+        p.extend(b"ccollections\nOrderedDict\n)R");
+    };
+    let mut p = vec![0x80, 2];
+    if let Some(k) = top_level_key {
+        p.push(b'}');
+        string(&mut p, k);
+    }
+    ordered_dict(&mut p);
+    p.push(b'(');
+    for (i, (name, _, shape)) in tensors.iter().enumerate() {
+        string(&mut p, name);
+        p.extend(b"ctorch._utils\n_rebuild_tensor_v2\n(");
+        p.push(b'(');
+        string(&mut p, "storage");
+        p.extend(b"ctorch\nFloatStorage\n");
+        string(&mut p, &i.to_string());
+        string(&mut p, "cpu");
+        int(&mut p, shape.iter().product());
+        p.extend(b"tQ");
+        int(&mut p, 0);
+        ints_tuple(&mut p, shape);
+        let strides: Vec<usize> = (0..shape.len()).map(|d| shape[d + 1..].iter().product()).collect();
+        ints_tuple(&mut p, &strides);
+        p.push(0x89); // False: requires_grad
+        ordered_dict(&mut p);
+        p.extend(b"tR");
+    }
+    p.push(b'u');
+    if top_level_key.is_some() {
+        p.push(b's');
+    }
+    p.push(b'.');
+    let mut zip = zip::ZipWriter::new(std::fs::File::create(path).unwrap());
+    let options = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    let mut entry = |name: &str, bytes: &[u8]| {
+        zip.start_file(format!("archive/{name}"), options).unwrap();
+        zip.write_all(bytes).unwrap();
+    };
+    entry("data.pkl", &p);
+    entry("byteorder", b"little");
+    for (i, (_, data, _)) in tensors.iter().enumerate() {
+        entry(&format!("data/{i}"), &data.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>());
+    }
+    entry("version", b"3\n");
+    zip.finish().unwrap();
+}
+
+/// The state dict of a model: (name, values, shape) per tensor.
+pub fn state_dict(model: &ramdepth_model::RamDepth) -> Vec<(String, Vec<f32>, Vec<usize>)> {
+    let bytes = ramdepth_model::weights::to_safetensors_bytes(model).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let mut out: Vec<_> = st
+        .tensors()
+        .into_iter()
+        .map(|(name, view)| {
+            let data = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            (name, data, view.shape().to_vec())
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}

@@ -2,6 +2,8 @@
 
 mod bench;
 mod demo;
+mod eval;
+mod export;
 mod synth;
 mod train;
 
@@ -23,6 +25,11 @@ enum Command {
     Bench(bench::Args),
     /// Train as a TOML run description says (see configs/).
     Train(train::Args),
+    /// Evaluate weights with a dataset's protocol (see configs/eval/).
+    Eval(eval::Args),
+    /// Export weights as interchange safetensors and burnpack; also imports
+    /// PyTorch .pth state dicts.
+    Export(export::Args),
     /// Write a synthetic dataset in one of the four real layouts.
     Synth(synth::Args),
 }
@@ -33,6 +40,8 @@ fn main() {
         Command::Demo(args) => demo::run(args),
         Command::Bench(args) => bench::run(args),
         Command::Train(args) => train::run(args),
+        Command::Eval(args) => eval::run(args),
+        Command::Export(args) => export::run(args),
         Command::Synth(args) => synth::run(args),
     };
     if let Err(e) = result {

@@ -122,3 +122,188 @@ pub fn bench_train_step(
     let flops = 3.0 * forward_flops(config, height, width, sources, iterations, iterations) as f64;
     result(format!("training step {height}×{width}, {sources} sources, {iterations} iterations"), times, flops)
 }
+
+/// Where the time of one forward goes (for BENCHMARKS.md, "Profile"):
+/// `cargo test --workspace --lib stage_profile -- --ignored --nocapture`,
+/// size and iterations from `RAMDEPTH_PROFILE` (`HxW,iterations`, default
+/// `384x512,8`). flex is eager, but each timer still stops after reading a
+/// value back.
+#[cfg(test)]
+mod stage_profile {
+    use std::time::Instant;
+
+    use burn::tensor::activation::{relu, tanh};
+    use burn::tensor::{Device, Tensor};
+    use ramdepth_model::correlation::CorrelationVolume;
+    use ramdepth_model::geometry::{project, source_geometries};
+    use ramdepth_model::layers::conv_forward;
+    use ramdepth_model::RamDepthConfig;
+
+    use super::random_views;
+
+    fn sync<const D: usize>(t: &Tensor<D>) {
+        let _ = t.clone().slice_dim(0, 0..1).into_data();
+    }
+
+    fn timed<const D: usize>(acc: &mut f64, f: impl FnOnce() -> Tensor<D>) -> Tensor<D> {
+        let start = Instant::now();
+        let t = f();
+        sync(&t);
+        *acc += start.elapsed().as_secs_f64();
+        t
+    }
+
+    fn settings() -> (usize, usize, usize) {
+        let s = std::env::var("RAMDEPTH_PROFILE").unwrap_or_else(|_| "384x512,8".into());
+        let (size, it) = s.split_once(',').unwrap_or((&s, "8"));
+        let (h, w) = size.split_once('x').expect("HxW");
+        (h.parse().unwrap(), w.parse().unwrap(), it.parse().unwrap())
+    }
+
+    #[test]
+    #[ignore]
+    fn stage_profile() {
+        let (height, width, iterations) = settings();
+        let device = Device::flex();
+        let config = RamDepthConfig::paper();
+        let model = config.init(&device);
+        let views = random_views(4, height, width, &device);
+        let _ = model.infer(&views, 1).depth().into_data();
+        let n = views.num_sources();
+        let mut t = [0f64; 12];
+        let total = Instant::now();
+        let [b, _, _, _] = views.reference.dims();
+        let [_, _, c, hh, ww] = views.sources.dims();
+        let all = Tensor::cat(vec![views.reference.clone(), views.sources.clone().reshape([b * n, c, hh, ww])], 0);
+        let features = timed(&mut t[0], || model.feature_encoder.forward(all));
+        let reference_output = timed(&mut t[1], || model.reference_encoder.forward(views.reference.clone()));
+        let [_, f, h, w] = features.dims();
+        let f0 = features.clone().slice_dim(0, 0..b);
+        let geometry = source_geometries(&views.intrinsics, &views.poses, h, w);
+        let volumes: Vec<CorrelationVolume> = (0..n)
+            .map(|i| {
+                let fi = features.clone().slice_dim(0, b * (i + 1)..b * (i + 2));
+                let start = Instant::now();
+                let v = CorrelationVolume::new(f0.clone(), fi.reshape([b, f, h, w]));
+                sync(&v.volume);
+                t[2] += start.elapsed().as_secs_f64();
+                v
+            })
+            .collect();
+        let hd = config.hidden_dim;
+        let mut hidden = tanh(reference_output.clone().slice_dim(1, 0..hd));
+        let context = relu(reference_output.clone().slice_dim(1, hd..reference_output.dims()[1]));
+        let mut depth = Tensor::<4>::zeros([b, 1, h, w], &device);
+        let up = &model.update;
+        for s in 0..iterations {
+            let i = s % n;
+            let coords = timed(&mut t[3], || project(depth.clone(), &geometry[i]));
+            let offsets =
+                timed(&mut t[4], || model.offsets.as_ref().unwrap().forward(context.clone(), hidden.clone(), depth.clone()));
+            let corr = timed(&mut t[5], || volumes[i].lookup(coords, Some(offsets), model.radius));
+            let cf = timed(&mut t[6], || relu(up.corr1.forward(relu(up.corr0.forward(corr)))));
+            let d = timed(&mut t[7], || relu(up.depth1.forward(relu(up.depth0.forward(depth.clone())))));
+            let m = timed(&mut t[8], || relu(up.motion.forward(Tensor::cat(vec![cf, d], 1))));
+            let x = Tensor::cat(vec![context.clone(), m, depth.clone()], 1);
+            let hnew = timed(&mut t[9], || up.gru_v.forward(up.gru_h.forward(hidden.clone(), x.clone()), x));
+            hidden = hnew;
+            let delta = timed(&mut t[10], || up.head1.forward(relu(up.head0.forward(hidden.clone()))));
+            depth = depth + delta;
+        }
+        let _ = timed(&mut t[11], || {
+            model.upsample.as_ref().unwrap().forward(depth.clone(), hidden.clone(), reference_output.clone())
+        });
+        let total = total.elapsed().as_secs_f64();
+        let names = [
+            "feature encoder (5 views)",
+            "reference encoder",
+            "correlation volumes (4)",
+            "projection",
+            "offset head",
+            "lookup",
+            "corr0+corr1",
+            "depth0+depth1",
+            "motion",
+            "ConvGRU h+v",
+            "depth head",
+            "convex upsampling (once)",
+        ];
+        println!("{height}x{width}, {iterations} iterations: total {total:.3} s");
+        for (name, v) in names.iter().zip(t) {
+            println!("| {name} | {v:.3} s | {:.1} % |", 100.0 * v / total);
+        }
+    }
+
+    /// Each convolution of the update at 1/8 of 384×512, alone.
+    #[test]
+    #[ignore]
+    fn conv_profile() {
+        let device = Device::flex();
+        let config = RamDepthConfig::paper();
+        let model = config.init(&device);
+        let (h, w) = (48, 64);
+        let up = &model.update;
+        let o = model.offsets.as_ref().unwrap();
+        let u = model.upsample.as_ref().unwrap();
+        let convs = [
+            ("corr0 1x1 81→256", &up.corr0),
+            ("corr1 3x3 256→192", &up.corr1),
+            ("depth0 7x7 1→128", &up.depth0),
+            ("depth1 3x3 128→64", &up.depth1),
+            ("motion 3x3 256→127", &up.motion),
+            ("gru convz 1x5 384→128", &up.gru_h.convz),
+            ("gru convz 5x1 384→128", &up.gru_v.convz),
+            ("head0 3x3 128→64", &up.head0),
+            ("head1 3x3 64→1", &up.head1),
+            ("offset 3x3 257→256", &o.conv.conv),
+            ("offset out 1x1 256→162", &o.out),
+            ("upsample 3x3 384→384", &u.conv0),
+            ("upsample 1x1 384→576", &u.conv1),
+        ];
+        for (name, conv) in convs {
+            let [_, cin, kh, kw] = conv.weight.val().dims();
+            let x = Tensor::<4>::random([1, cin, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+            let _ = conv.forward(x.clone()).into_data();
+            let reps = 10;
+            let start = Instant::now();
+            for _ in 0..reps {
+                sync(&conv.forward(x.clone()));
+            }
+            let s = start.elapsed().as_secs_f64() / reps as f64;
+            let start = Instant::now();
+            for _ in 0..reps {
+                sync(&conv_forward(conv, x.clone()));
+            }
+            let s2 = start.elapsed().as_secs_f64() / reps as f64;
+            let diff = (conv.forward(x.clone()) - conv_forward(conv, x.clone())).abs().max().into_scalar::<f32>();
+            let [cout, ..] = conv.weight.val().dims();
+            let flops = 2.0 * (cin * cout * kh * kw * h * w) as f64;
+            println!(
+                "| {name} | {:.2} ms | {:.1} GFLOP/s | matmul {:.2} ms | {:.1} GFLOP/s | max diff {diff:.2e} |",
+                1e3 * s,
+                flops / s / 1e9,
+                1e3 * s2,
+                flops / s2 / 1e9
+            );
+        }
+    }
+
+    /// Raw matmul throughput of flex at a few shapes.
+    #[test]
+    #[ignore]
+    fn matmul_profile() {
+        let device = Device::flex();
+        for (m, k, n) in [(1024, 1024, 1024), (128, 1920, 3072), (256, 81, 3072), (256, 2304, 3072), (3072, 256, 3072)] {
+            let a = Tensor::<2>::random([m, k], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+            let b = Tensor::<2>::random([k, n], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+            sync(&a.clone().matmul(b.clone()));
+            let reps = 10;
+            let start = Instant::now();
+            for _ in 0..reps {
+                sync(&a.clone().matmul(b.clone()));
+            }
+            let s = start.elapsed().as_secs_f64() / reps as f64;
+            println!("| matmul {m}x{k}x{n} | {:.2} ms | {:.1} GFLOP/s |", 1e3 * s, 2.0 * (m * n * k) as f64 / s / 1e9);
+        }
+    }
+}

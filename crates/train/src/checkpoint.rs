@@ -116,19 +116,10 @@ pub fn checkpoint_model_config(ckpt: &Path) -> Result<RamDepthConfig, TrainError
 /// that differs.
 pub fn check_config(ckpt: &Path, expected: &RamDepthConfig) -> Result<(), TrainError> {
     let found = checkpoint_model_config(ckpt)?;
-    if &found == expected {
-        return Ok(());
+    match crate::interchange::config_mismatch(&found, expected) {
+        None => Ok(()),
+        Some(message) => Err(TrainError::ConfigMismatch { path: ckpt.display().to_string(), message }),
     }
-    let a = serde_json::to_value(expected).expect("config serialises");
-    let b = serde_json::to_value(&found).expect("config serialises");
-    let field = a
-        .as_object()
-        .and_then(|a| a.iter().find(|(k, v)| b.get(k.as_str()) != Some(v)).map(|(k, v)| (k.clone(), v.clone(), b[k.as_str()].clone())));
-    let (key, want, got) = field.unwrap_or_default();
-    Err(TrainError::ConfigMismatch {
-        path: ckpt.display().to_string(),
-        message: format!("model.{key} is {got} in the checkpoint but {want} in the config"),
-    })
 }
 
 /// Loads the model of a checkpoint directory (config checked first).

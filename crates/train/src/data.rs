@@ -9,13 +9,13 @@ use std::sync::Arc;
 use burn::tensor::Device;
 use ramdepth_data::loader::sample_rng;
 use ramdepth_data::{
-    BlendedMvs, BlendedMvsOptions, Dtu, DtuOptions, EpochIter, Fit, Format, HostBatch, LoaderConfig, MultiViewBatcher,
-    MultiViewDataset, Pipeline, SampleLoader, Split, SynthConfig, TartanAir, TartanAirOptions, UnrealOptions,
+    BlendedMvs, BlendedMvsOptions, Dtu, DtuDepthSource, DtuOptions, EpochIter, Fit, Format, HostBatch, LoaderConfig, MultiViewBatcher,
+    MultiViewDataset, MultiViewSample, Pipeline, SampleLoader, Split, SynthConfig, TartanAir, TartanAirOptions, UnrealOptions,
     UnrealProtocol, UnrealStereo4k,
 };
 use ramdepth_model::Views;
 
-use crate::config::{DataSection, DatasetKind};
+use crate::config::{DataSection, DatasetKind, GenerateSection};
 use crate::error::TrainError;
 use crate::trainer::{Batch, BatchSource, ValSample};
 
@@ -36,11 +36,17 @@ fn split(name: &str) -> Split {
 /// Writes the synthetic dataset of `data.generate` at `data.root` unless
 /// something is there already. Returns whether it generated.
 pub fn ensure_generated(data: &DataSection) -> Result<bool, TrainError> {
-    let Some(g) = &data.generate else { return Ok(false) };
-    if data.root.exists() {
+    ensure_generated_at(data.kind, &data.root, data.generate.as_ref())
+}
+
+/// As [`ensure_generated`], for any config that names a kind, a root and
+/// an optional `generate` section.
+pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&GenerateSection>) -> Result<bool, TrainError> {
+    let Some(g) = generate else { return Ok(false) };
+    if root.exists() {
         return Ok(false);
     }
-    let format = match data.kind {
+    let format = match kind {
         DatasetKind::Blendedmvs => Format::BlendedMvs,
         DatasetKind::Dtu => Format::Dtu,
         DatasetKind::Tartanair => Format::TartanAir,
@@ -55,20 +61,55 @@ pub fn ensure_generated(data: &DataSection) -> Result<bool, TrainError> {
         kind: g.scene.parse().map_err(|e: String| TrainError::Config { path: "data.generate.scene".into(), message: e })?,
         ..SynthConfig::default()
     };
-    ramdepth_data::write_dataset(format, &config, &data.root).map_err(data_err)?;
+    ramdepth_data::write_dataset(format, &config, root).map_err(data_err)?;
     Ok(true)
+}
+
+/// Which dataset to open and how: the keys of a `[data]` section that
+/// select samples (shared by training and evaluation configs).
+#[derive(Clone, Debug)]
+pub struct DatasetSpec {
+    pub kind: DatasetKind,
+    pub root: std::path::PathBuf,
+    pub split: String,
+    pub sources: usize,
+    /// UnrealStereo4K: stereo (one source, the other camera) instead of video.
+    pub stereo: bool,
+    /// UnrealStereo4K video: target the successor of each listed frame.
+    pub successor: bool,
+    /// UnrealStereo4K: RAMDepth's quarter-resolution PNG copy instead of npy.
+    pub quarter_png: bool,
+    /// DTU: depth from `Depths_raw` instead of `Depths`.
+    pub dtu_raw_depth: bool,
+}
+
+impl DatasetSpec {
+    pub fn new(kind: DatasetKind, root: impl Into<std::path::PathBuf>, split: &str, sources: usize) -> Self {
+        Self { kind, root: root.into(), split: split.into(), sources, stereo: false, successor: false, quarter_png: false, dtu_raw_depth: false }
+    }
 }
 
 /// Opens the dataset of `data` for a split.
 pub fn open_dataset(data: &DataSection, split_name: &str) -> Result<Arc<dyn MultiViewDataset>, TrainError> {
-    let (root, s, n) = (data.root.clone(), split(split_name), data.sources);
-    Ok(match data.kind {
+    open_spec(&DatasetSpec::new(data.kind, data.root.clone(), split_name, data.sources))
+}
+
+/// Opens a dataset as `spec` describes.
+pub fn open_spec(spec: &DatasetSpec) -> Result<Arc<dyn MultiViewDataset>, TrainError> {
+    let (root, s, n) = (spec.root.clone(), split(&spec.split), spec.sources);
+    Ok(match spec.kind {
         DatasetKind::Blendedmvs => Arc::new(BlendedMvs::open(BlendedMvsOptions { num_sources: n, ..BlendedMvsOptions::new(root, s) }).map_err(data_err)?),
-        DatasetKind::Dtu => Arc::new(Dtu::open(DtuOptions { num_sources: n, ..DtuOptions::new(root, s) }).map_err(data_err)?),
+        DatasetKind::Dtu => {
+            let depth = if spec.dtu_raw_depth { DtuDepthSource::DepthsRaw } else { DtuDepthSource::Depths };
+            Arc::new(Dtu::open(DtuOptions { num_sources: n, depth, ..DtuOptions::new(root, s) }).map_err(data_err)?)
+        }
         DatasetKind::Tartanair => Arc::new(TartanAir::open(TartanAirOptions { num_sources: n, ..TartanAirOptions::new(root, s) }).map_err(data_err)?),
-        DatasetKind::Unreal => Arc::new(
-            UnrealStereo4k::open(UnrealOptions { num_sources: n, ..UnrealOptions::new(root, s, UnrealProtocol::Video { successor: false }) }).map_err(data_err)?,
-        ),
+        DatasetKind::Unreal => {
+            let protocol = if spec.stereo { UnrealProtocol::Stereo } else { UnrealProtocol::Video { successor: spec.successor } };
+            let options =
+                if spec.quarter_png { UnrealOptions::ramdepth_quarter(root, s, protocol) } else { UnrealOptions::new(root, s, protocol) };
+            Arc::new(UnrealStereo4k::open(UnrealOptions { num_sources: n, ..options }).map_err(data_err)?)
+        }
     })
 }
 
@@ -149,19 +190,36 @@ impl BatchSource for LoaderSource {
     }
 }
 
+/// One sample ready for the network: views on a device, and the ground
+/// truth and scale that turn a prediction back into the dataset's units.
+pub struct Prepared {
+    pub views: Views,
+    /// Reference ground truth in the dataset's unit, 0 where invalid.
+    pub gt: Vec<f32>,
+    /// Multiply a prediction by this to get the dataset's unit.
+    pub scale: f32,
+    /// The sample after the pipeline (resized, cropped, normalised).
+    pub sample: MultiViewSample,
+}
+
+/// Runs `sample` through `pipeline` (deterministically: crops, if any,
+/// use the rng of index `i`) and the batcher.
+pub fn prepare_sample(sample: MultiViewSample, pipeline: &Pipeline, i: usize, device: &Device) -> Result<Prepared, TrainError> {
+    let sample = pipeline.apply(sample, &mut sample_rng(0, 0, i)).map_err(data_err)?;
+    let host = MultiViewBatcher::default().prepare(std::slice::from_ref(&sample)).map_err(data_err)?;
+    let scale = host.scales[0] as f32;
+    let gt: Vec<f32> = host.depth.iter().map(|d| d * scale).collect();
+    Ok(Prepared { views: to_batch(host, device).views, gt, scale, sample })
+}
+
 /// Validation samples, in order, on `device` (the trainer's inner device).
 pub fn validation_samples(dataset: &dyn MultiViewDataset, data: &DataSection, device: &Device) -> Result<Vec<ValSample>, TrainError> {
     let pipeline = pipeline(data, false);
-    let batcher = MultiViewBatcher::default();
     let count = data.val_samples.map_or(dataset.len(), |n| n.min(dataset.len()));
     (0..count)
         .map(|i| {
-            let sample = pipeline.apply(dataset.sample(i).map_err(data_err)?, &mut sample_rng(0, 0, i)).map_err(data_err)?;
-            let scene = sample.id.scene.clone();
-            let host = batcher.prepare(std::slice::from_ref(&sample)).map_err(data_err)?;
-            let scale = host.scales[0] as f32;
-            let gt: Vec<f32> = host.depth.iter().map(|d| d * scale).collect();
-            Ok(ValSample { views: to_batch(host, device).views, gt, scale, scene })
+            let p = prepare_sample(dataset.sample(i).map_err(data_err)?, &pipeline, i, device)?;
+            Ok(ValSample { views: p.views, gt: p.gt, scale: p.scale, scene: p.sample.id.scene })
         })
         .collect()
 }

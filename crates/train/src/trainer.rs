@@ -249,13 +249,8 @@ pub fn train(
     })
 }
 
-/// `--init`: a checkpoint folder (config checked) or an interchange
-/// safetensors file (shapes checked).
+/// `--init`: any weights [`crate::interchange::load_model`] reads (a
+/// checkpoint folder, safetensors, burnpack, .pth), config checked.
 pub fn load_init(path: &Path, config: &RamDepthConfig, device: &Device) -> Result<RamDepth, TrainError> {
-    if path.is_dir() {
-        return checkpoint::load_checkpoint_model(path, config, device);
-    }
-    let mut model = config.init(device);
-    ramdepth_model::load_safetensors(&mut model, path, "")?;
-    Ok(model)
+    crate::interchange::load_model(path, Some(config), device).map(|(model, _)| model)
 }

@@ -1,0 +1,54 @@
+use std::path::PathBuf;
+
+use ramdepth_train::eval::{report_table, run_eval, EvalConfig};
+use ramdepth_train::interchange::load_model;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Evaluation description (TOML), e.g. configs/eval/blendedmvs.toml.
+    #[arg(long)]
+    config: PathBuf,
+    /// Weights: a checkpoint folder, .safetensors, .bpk or PyTorch .pth.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Backend, overriding the config: flex, ndarray or wgpu.
+    #[arg(long)]
+    device: Option<String>,
+    /// Evaluate only the first N samples, overriding the config.
+    #[arg(long)]
+    max_samples: Option<usize>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+pub fn run(args: Args) -> Result<(), String> {
+    let mut config = EvalConfig::from_file(&args.config).map_err(|e| e.to_string())?;
+    if let Some(d) = args.device {
+        config.device = d;
+    }
+    if args.max_samples.is_some() {
+        config.data.max_samples = args.max_samples;
+    }
+    let device = ramdepth_model::device_by_name(&config.device)?;
+    let expected = config.model.as_ref().map(|m| m.resolve()).transpose()?;
+    let (model, _) = load_model(&args.checkpoint, expected.as_ref(), &device).map_err(|e| e.to_string())?;
+    println!(
+        "evaluating {} ({} parameters) on {:?} `{}` at {}: {} sources, {} iterations, metrics in {}",
+        args.checkpoint.display(),
+        model.parameter_count(),
+        config.data.kind,
+        config.data.split,
+        config.data.root.display(),
+        config.sources(),
+        config.iterations(),
+        config.unit()
+    );
+    let report = run_eval(&config, &model, &args.checkpoint, args.quiet).map_err(|e| e.to_string())?;
+    println!("\n{}", report_table(&report));
+    if report.images_without_valid_pixels > 0 {
+        println!("{} image(s) without a valid ground-truth pixel were left out", report.images_without_valid_pixels);
+    }
+    println!("{} images in {:.1} s; written {2}/metrics.json and {2}/metrics.csv", report.images.len(), report.seconds, config.run_dir().display());
+    Ok(())
+}

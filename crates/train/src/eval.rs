@@ -1,0 +1,439 @@
+//! `ramdepth eval`: a dataset's evaluation protocol (sources, cycles,
+//! units) over a split, metrics per image averaged over images, reported
+//! overall and per scene as a table, JSON and CSV.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use indicatif::{ProgressBar, ProgressStyle};
+use ramdepth_data::{Fit, MultiViewDataset, Pipeline};
+use ramdepth_model::RamDepth;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{DatasetKind, GenerateSection, ModelSection};
+use crate::data::{self, DatasetSpec};
+use crate::error::TrainError;
+use crate::metrics::{depth_to_disparity, image_metrics, table, DepthMetrics, MetricsMean};
+
+/// The TOML of `ramdepth eval --config` (see `configs/eval/`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    /// Results go to `output_dir/name`.
+    pub name: String,
+    #[serde(default = "default_device")]
+    pub device: String,
+    #[serde(default = "default_output")]
+    pub output_dir: PathBuf,
+    /// The model, for weights that do not record their config (`.pth`);
+    /// checked against the checkpoint's config otherwise.
+    pub model: Option<ModelSection>,
+    pub data: EvalData,
+}
+
+/// Protocol of UnrealStereo4K.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Protocol {
+    /// Sources are other frames (every dataset).
+    #[default]
+    Video,
+    /// One source, the other camera of the frame; metrics in disparity pixels.
+    Stereo,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalData {
+    pub kind: DatasetKind,
+    pub root: PathBuf,
+    #[serde(default = "default_split")]
+    pub split: String,
+    /// Sources per reference (4 in the paper; stereo always uses 1).
+    #[serde(default = "four")]
+    pub sources: usize,
+    /// Refinement iterations; default 10 cycles over the sources (40 for stereo).
+    pub iterations: Option<usize>,
+    /// Resize to this size first; without it the native size is used,
+    /// cropped to a multiple of 8.
+    pub height: Option<usize>,
+    pub width: Option<usize>,
+    /// Must match the training setting of the checkpoint.
+    #[serde(default = "yes")]
+    pub normalize_poses: bool,
+    /// Evaluate only the first N samples of the split.
+    pub max_samples: Option<usize>,
+    #[serde(default)]
+    pub protocol: Protocol,
+    /// UnrealStereo4K video: target the successor of each listed frame, as
+    /// RAMDepth's code does.
+    #[serde(default)]
+    pub successor: bool,
+    /// UnrealStereo4K: read RAMDepth's quarter-resolution PNG copy.
+    #[serde(default)]
+    pub quarter_png: bool,
+    /// DTU: ground truth from `Depths_raw` (full resolution).
+    #[serde(default)]
+    pub dtu_raw_depth: bool,
+    /// Generate a synthetic dataset at `root` first if it does not exist.
+    pub generate: Option<GenerateSection>,
+}
+
+fn default_device() -> String {
+    "flex".into()
+}
+fn default_output() -> PathBuf {
+    "runs/eval".into()
+}
+fn default_split() -> String {
+    "test".into()
+}
+fn four() -> usize {
+    4
+}
+fn yes() -> bool {
+    true
+}
+
+impl EvalConfig {
+    pub fn from_file(path: &Path) -> Result<Self, TrainError> {
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::Config { path: path.display().to_string(), message: e.to_string() })?;
+        Self::from_toml(&text, path)
+    }
+
+    pub fn from_toml(text: &str, path: &Path) -> Result<Self, TrainError> {
+        let err = |message: String| TrainError::Config { path: path.display().to_string(), message };
+        let config: EvalConfig = toml::from_str(text).map_err(|e| err(e.to_string()))?;
+        if let Some(m) = &config.model {
+            m.resolve().map_err(err)?;
+        }
+        let d = &config.data;
+        match (d.height, d.width) {
+            (Some(h), Some(w)) => ramdepth_model::model::check_input_size(h, w).map_err(|m| err(format!("data.height/width: {m}")))?,
+            (None, None) => {}
+            _ => return Err(err("data.height and data.width go together".into())),
+        }
+        if d.sources == 0 || d.iterations == Some(0) {
+            return Err(err("data.sources and data.iterations must be at least 1".into()));
+        }
+        if d.protocol == Protocol::Stereo && d.kind != DatasetKind::Unreal {
+            return Err(err("data.protocol = \"stereo\" exists for UnrealStereo4K only".into()));
+        }
+        if !ramdepth_model::device::DEVICE_NAMES.contains(&config.device.as_str()) {
+            return Err(err(format!("device: unknown device `{}` (expected one of {:?})", config.device, ramdepth_model::device::DEVICE_NAMES)));
+        }
+        Ok(config)
+    }
+
+    pub fn run_dir(&self) -> PathBuf {
+        self.output_dir.join(&self.name)
+    }
+
+    /// Sources actually used: one for stereo.
+    pub fn sources(&self) -> usize {
+        if self.data.protocol == Protocol::Stereo {
+            1
+        } else {
+            self.data.sources
+        }
+    }
+
+    /// The paper's default: 10 cycles over the sources, 40 for stereo.
+    pub fn iterations(&self) -> usize {
+        self.data.iterations.unwrap_or(if self.data.protocol == Protocol::Stereo { 40 } else { 10 * self.sources() })
+    }
+
+    /// The unit the metrics are in.
+    pub fn unit(&self) -> &'static str {
+        match (self.data.kind, self.data.protocol) {
+            (DatasetKind::Unreal, Protocol::Stereo) => "disparity px",
+            (DatasetKind::Dtu, _) => "mm",
+            (DatasetKind::Blendedmvs, _) => "scene units",
+            _ => "m",
+        }
+    }
+
+    pub fn spec(&self) -> DatasetSpec {
+        let d = &self.data;
+        DatasetSpec {
+            stereo: d.protocol == Protocol::Stereo,
+            successor: d.successor,
+            quarter_png: d.quarter_png,
+            dtu_raw_depth: d.dtu_raw_depth,
+            ..DatasetSpec::new(d.kind, d.root.clone(), &d.split, self.sources())
+        }
+    }
+
+    /// Resize if asked, crop to a multiple of 8, normalise poses if asked.
+    pub fn pipeline(&self) -> Pipeline {
+        Pipeline {
+            resize: self.data.width.zip(self.data.height),
+            random_crop: None,
+            fit_multiple: Some((8, Fit::Crop)),
+            normalise_poses: self.data.normalize_poses,
+        }
+    }
+
+    /// Opens the split (generating synthetic data first if configured).
+    pub fn open(&self) -> Result<std::sync::Arc<dyn MultiViewDataset>, TrainError> {
+        data::ensure_generated_at(self.data.kind, &self.data.root, self.data.generate.as_ref())?;
+        if !self.data.root.exists() {
+            return Err(TrainError::Data(format!("{}: dataset root does not exist", self.data.root.display())));
+        }
+        data::open_spec(&self.spec())
+    }
+}
+
+/// One evaluated image; `metrics` is `None` when it has no valid pixel.
+#[derive(Clone, Debug, Serialize)]
+pub struct ImageResult {
+    pub id: String,
+    pub scene: String,
+    pub metrics: Option<DepthMetrics>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalReport {
+    pub name: String,
+    pub checkpoint: String,
+    pub unit: String,
+    pub iterations: usize,
+    pub sources: usize,
+    /// Mean over images with at least one valid pixel; `None` if there is none.
+    pub overall: Option<DepthMetrics>,
+    pub scenes: BTreeMap<String, Option<DepthMetrics>>,
+    /// Images left out for having no valid pixel.
+    pub images_without_valid_pixels: usize,
+    pub images: Vec<ImageResult>,
+    pub seconds: f64,
+}
+
+/// What [`evaluate`] needs besides the model and the data.
+#[derive(Clone, Debug)]
+pub struct EvalSettings {
+    pub iterations: usize,
+    pub pipeline: Pipeline,
+    /// Convert prediction and ground truth to disparity pixels (stereo).
+    pub stereo: bool,
+    pub max_samples: Option<usize>,
+    pub quiet: bool,
+}
+
+/// Runs `model` (in inference mode) over `dataset` and measures it.
+pub fn evaluate(model: &RamDepth, dataset: &dyn MultiViewDataset, settings: &EvalSettings) -> Result<(Vec<ImageResult>, f64), TrainError> {
+    let device = model.devices().first().cloned().ok_or_else(|| TrainError::Other("model has no device".into()))?;
+    let count = settings.max_samples.map_or(dataset.len(), |n| n.min(dataset.len()));
+    if count == 0 {
+        return Err(TrainError::Data("the evaluation split has no sample".into()));
+    }
+    let bar = if settings.quiet { ProgressBar::hidden() } else { ProgressBar::new(count as u64) };
+    bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("template"));
+    let start = std::time::Instant::now();
+    let mut results = Vec::with_capacity(count);
+    let mut running = MetricsMean::default();
+    for i in 0..count {
+        let sample = dataset.sample(i).map_err(|e| TrainError::Data(format!("sample {i} ({}): {e}", dataset.sample_id(i))))?;
+        let p = data::prepare_sample(sample, &settings.pipeline, i, &device)?;
+        let depth = model.infer(&p.views, settings.iterations).depth();
+        let mut pred: Vec<f32> = depth.try_to_vec_as::<f32>().expect("f32 depth").iter().map(|d| d * p.scale).collect();
+        let mut gt = p.gt;
+        if settings.stereo {
+            let fx = p.sample.intrinsics[0][0][0];
+            let baseline = p.sample.poses()[0][0][3].abs() * p.sample.scale;
+            pred = depth_to_disparity(&pred, fx, baseline);
+            gt = depth_to_disparity(&gt, fx, baseline);
+        }
+        let metrics = image_metrics(&pred, &gt);
+        if let Some(m) = &metrics {
+            running.add(m);
+        }
+        if let Some(m) = running.mean() {
+            bar.set_message(format!("MAE {:.4} RMSE {:.4}", m.mae, m.rmse));
+        }
+        results.push(ImageResult { id: p.sample.id.to_string(), scene: p.sample.id.scene.clone(), metrics });
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok((results, start.elapsed().as_secs_f64()))
+}
+
+/// Overall and per-scene means of per-image results.
+pub fn summarise(images: &[ImageResult]) -> (Option<DepthMetrics>, BTreeMap<String, Option<DepthMetrics>>) {
+    let mut overall = MetricsMean::default();
+    let mut scenes: BTreeMap<String, MetricsMean> = BTreeMap::new();
+    for r in images {
+        let scene = scenes.entry(r.scene.clone()).or_default();
+        if let Some(m) = &r.metrics {
+            overall.add(m);
+            scene.add(m);
+        }
+    }
+    (overall.mean(), scenes.into_iter().map(|(k, v)| (k, v.mean())).collect())
+}
+
+/// Evaluates as `config` says and writes `metrics.json` and `metrics.csv`
+/// into its run folder.
+pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet: bool) -> Result<EvalReport, TrainError> {
+    let dataset = config.open()?;
+    let settings = EvalSettings {
+        iterations: config.iterations(),
+        pipeline: config.pipeline(),
+        stereo: config.data.protocol == Protocol::Stereo,
+        max_samples: config.data.max_samples,
+        quiet,
+    };
+    let (images, seconds) = evaluate(&model.valid(), &*dataset, &settings)?;
+    let (overall, scenes) = summarise(&images);
+    let report = EvalReport {
+        name: config.name.clone(),
+        checkpoint: checkpoint.display().to_string(),
+        unit: config.unit().into(),
+        iterations: settings.iterations,
+        sources: config.sources(),
+        overall,
+        scenes,
+        images_without_valid_pixels: images.iter().filter(|r| r.metrics.is_none()).count(),
+        images,
+        seconds,
+    };
+    write_report(&report, &config.run_dir())?;
+    Ok(report)
+}
+
+/// `metrics.json` (everything) and `metrics.csv` (one row per image, scene
+/// and the overall mean; empty cells where no pixel was valid).
+pub fn write_report(report: &EvalReport, dir: &Path) -> Result<(), TrainError> {
+    let io = |p: &Path| {
+        let p = p.display().to_string();
+        move |e: std::io::Error| TrainError::Io { path: p.clone(), message: e.to_string() }
+    };
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let json = dir.join("metrics.json");
+    std::fs::write(&json, serde_json::to_string_pretty(report).expect("report serialises")).map_err(io(&json))?;
+    let mut csv = String::from("level,name,scene,images,pixels,mae,rmse,rel_mae,above_1,above_2,above_3,above_4,above_8\n");
+    let mut row = |level: &str, name: &str, scene: &str, m: &Option<DepthMetrics>| {
+        csv += &format!("{level},{name},{scene},");
+        match m {
+            Some(m) => {
+                csv += &format!("{},{},{},{},{}", m.images, m.pixels, m.mae, m.rmse, m.rel_mae);
+                for a in m.above {
+                    csv += &format!(",{a}");
+                }
+            }
+            None => csv += "0,0,,,,,,,,",
+        }
+        csv += "\n";
+    };
+    for r in &report.images {
+        row("image", &r.id.replace(',', ";"), &r.scene, &r.metrics);
+    }
+    for (scene, m) in &report.scenes {
+        row("scene", scene, scene, m);
+    }
+    row("overall", "overall", "", &report.overall);
+    let path = dir.join("metrics.csv");
+    std::fs::write(&path, csv).map_err(io(&path))
+}
+
+/// The table `ramdepth eval` prints: overall, then each scene.
+pub fn report_table(report: &EvalReport) -> String {
+    let mut rows = vec![("overall".to_string(), report.overall.clone())];
+    rows.extend(report.scenes.iter().map(|(k, v)| (k.clone(), v.clone())));
+    table(&rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+name = "e"
+[data]
+kind = "unreal"
+root = "x"
+protocol = "stereo"
+"#;
+
+    #[test]
+    fn protocol_defaults() {
+        let c = EvalConfig::from_toml(GOOD, Path::new("e.toml")).unwrap();
+        assert_eq!((c.sources(), c.iterations(), c.unit()), (1, 40, "disparity px"));
+        let video = EvalConfig::from_toml(&GOOD.replace("protocol = \"stereo\"", ""), Path::new("e.toml")).unwrap();
+        assert_eq!((video.sources(), video.iterations(), video.unit()), (4, 40, "m"));
+        let dtu = EvalConfig::from_toml(&GOOD.replace("unreal", "dtu").replace("protocol = \"stereo\"", "sources = 3"), Path::new("e.toml")).unwrap();
+        assert_eq!((dtu.sources(), dtu.iterations(), dtu.unit()), (3, 30, "mm"));
+    }
+
+    #[test]
+    fn bad_keys_are_named() {
+        let e = EvalConfig::from_toml(&GOOD.replace("protocol", "protocl"), Path::new("e.toml")).unwrap_err().to_string();
+        assert!(e.contains("e.toml") && e.contains("protocl"), "{e}");
+        let e = EvalConfig::from_toml(&GOOD.replace("unreal", "dtu"), Path::new("e.toml")).unwrap_err().to_string();
+        assert!(e.contains("stereo"), "{e}");
+    }
+
+    #[test]
+    fn summary_skips_images_without_valid_pixels() {
+        let m = |mae| Some(DepthMetrics { mae, rmse: mae, images: 1, pixels: 1, ..Default::default() });
+        let images = vec![
+            ImageResult { id: "a0".into(), scene: "a".into(), metrics: m(1.0) },
+            ImageResult { id: "a1".into(), scene: "a".into(), metrics: None },
+            ImageResult { id: "b0".into(), scene: "b".into(), metrics: m(3.0) },
+            ImageResult { id: "c0".into(), scene: "c".into(), metrics: None },
+        ];
+        let (overall, scenes) = summarise(&images);
+        let overall = overall.unwrap();
+        assert_eq!((overall.mae, overall.images), (2.0, 2));
+        assert_eq!(scenes["a"].as_ref().unwrap().mae, 1.0);
+        assert!(scenes["c"].is_none(), "a scene with no valid pixel has no number");
+        let (none, _) = summarise(&images[1..2]);
+        assert!(none.is_none());
+    }
+
+    #[test]
+    fn csv_leaves_empty_cells_for_no_pixels() {
+        let dir = tempfile::tempdir().unwrap();
+        let images = vec![ImageResult { id: "x".into(), scene: "s".into(), metrics: None }];
+        let (overall, scenes) = summarise(&images);
+        let report = EvalReport {
+            name: "t".into(),
+            checkpoint: "c".into(),
+            unit: "m".into(),
+            iterations: 1,
+            sources: 1,
+            overall,
+            scenes,
+            images_without_valid_pixels: 1,
+            images,
+            seconds: 0.0,
+        };
+        write_report(&report, dir.path()).unwrap();
+        let csv = std::fs::read_to_string(dir.path().join("metrics.csv")).unwrap();
+        let last = csv.lines().last().unwrap();
+        assert_eq!(last, "overall,overall,,0,0,,,,,,,,");
+        assert!(!csv.contains("NaN"));
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("metrics.json")).unwrap()).unwrap();
+        assert!(json["overall"].is_null());
+    }
+}
+
+#[cfg(test)]
+mod shipped {
+    use super::*;
+
+    /// Every config in `configs/eval/` parses and checks out.
+    #[test]
+    fn shipped_eval_configs_parse() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/eval");
+        let mut kinds = std::collections::BTreeSet::new();
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let c = EvalConfig::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
+                kinds.insert(format!("{:?}", c.data.kind));
+            }
+        }
+        assert_eq!(kinds.len(), 4, "one eval config per dataset at least: {kinds:?}");
+    }
+}

@@ -1,0 +1,179 @@
+//! Weights in and out of ramdepth: checkpoint folders, interchange
+//! safetensors (PyTorch state-dict names, loadable by `load_state_dict`),
+//! burnpack records and PyTorch `.pth` / `.pt` state dicts.
+//!
+//! Exports record the model config in the file's metadata (safetensors
+//! `__metadata__`, burnpack metadata), so importing into another config is
+//! refused with the differing field named; a file without it (one written
+//! by PyTorch) is checked key by key and shape by shape instead.
+
+use std::path::{Path, PathBuf};
+
+use burn::store::{BurnpackStore, ModuleSnapshot, PytorchStore};
+use burn::tensor::Device;
+use ramdepth_model::{RamDepth, RamDepthConfig};
+
+use crate::checkpoint;
+use crate::error::TrainError;
+
+/// Metadata key holding the model config (JSON) in exported files.
+pub const CONFIG_KEY: &str = "ramdepth.model_config";
+
+/// What a weights path holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WeightsKind {
+    /// A checkpoint folder of `ramdepth train` (`model.bpk`, `model_config.json`, …).
+    Checkpoint,
+    /// Interchange safetensors.
+    Safetensors,
+    /// burn's burnpack record.
+    Burnpack,
+    /// A PyTorch pickle (`torch.save(model.state_dict())`).
+    Pytorch,
+}
+
+fn io(path: &Path, message: impl ToString) -> TrainError {
+    TrainError::Io { path: path.display().to_string(), message: message.to_string() }
+}
+
+/// Recognises a weights path by its layout or extension.
+pub fn weights_kind(path: &Path) -> Result<WeightsKind, TrainError> {
+    if !path.exists() {
+        return Err(io(path, "no such checkpoint or weights file"));
+    }
+    if path.is_dir() {
+        return if path.join("model.bpk").is_file() {
+            Ok(WeightsKind::Checkpoint)
+        } else {
+            Err(io(path, "a folder but not a checkpoint (no model.bpk inside)"))
+        };
+    }
+    match path.extension().and_then(|e| e.to_str()).unwrap_or("") {
+        "safetensors" => Ok(WeightsKind::Safetensors),
+        "bpk" | "burnpack" => Ok(WeightsKind::Burnpack),
+        "pth" | "pt" => Ok(WeightsKind::Pytorch),
+        other => Err(io(path, format!("unknown weights extension `.{other}` (expected a checkpoint folder, .safetensors, .bpk or .pth)"))),
+    }
+}
+
+/// The model config stored with the weights, if the format records one.
+pub fn recorded_config(path: &Path) -> Result<Option<RamDepthConfig>, TrainError> {
+    let json = match weights_kind(path)? {
+        WeightsKind::Checkpoint => return checkpoint::checkpoint_model_config(path).map(Some),
+        WeightsKind::Pytorch => return Ok(None),
+        WeightsKind::Safetensors => {
+            let bytes = std::fs::read(path).map_err(|e| io(path, e))?;
+            let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| io(path, format!("not a safetensors file: {e}")))?;
+            meta.metadata().as_ref().and_then(|m| m.get(CONFIG_KEY).cloned())
+        }
+        WeightsKind::Burnpack => {
+            let reader = burn_pack::Reader::from_file_exact(path).map_err(|e| io(path, format!("not a burnpack file: {e}")))?;
+            reader.metadata().get(CONFIG_KEY).cloned()
+        }
+    };
+    json.map(|j| serde_json::from_str(&j).map_err(|e| io(path, format!("metadata `{CONFIG_KEY}`: {e}")))).transpose()
+}
+
+/// The first field where two configs differ, as "field is X in the
+/// checkpoint but Y in the config".
+pub fn config_mismatch(found: &RamDepthConfig, expected: &RamDepthConfig) -> Option<String> {
+    if found == expected {
+        return None;
+    }
+    let a = serde_json::to_value(expected).expect("config serialises");
+    let b = serde_json::to_value(found).expect("config serialises");
+    let (key, want, got) = a
+        .as_object()
+        .and_then(|a| a.iter().find(|(k, v)| b.get(k.as_str()) != Some(v)).map(|(k, v)| (k.clone(), v.clone(), b[k.as_str()].clone())))
+        .unwrap_or_default();
+    Some(format!("model.{key} is {got} in the checkpoint but {want} in the config"))
+}
+
+/// Loads weights of any [`WeightsKind`]. The config is the recorded one,
+/// checked against `expected` when both exist; a file that records none
+/// needs `expected`.
+pub fn load_model(path: &Path, expected: Option<&RamDepthConfig>, device: &Device) -> Result<(RamDepth, RamDepthConfig), TrainError> {
+    let kind = weights_kind(path)?;
+    let config = match (recorded_config(path)?, expected) {
+        (Some(found), Some(want)) => {
+            if let Some(message) = config_mismatch(&found, want) {
+                return Err(TrainError::ConfigMismatch { path: path.display().to_string(), message });
+            }
+            found
+        }
+        (Some(found), None) => found,
+        (None, Some(want)) => want.clone(),
+        (None, None) => {
+            return Err(io(path, "the file records no model config: name one (`--model tiny|paper` or a [model] section)"))
+        }
+    };
+    let mut model = config.init(device);
+    match kind {
+        WeightsKind::Checkpoint => model = checkpoint::load_checkpoint_model(path, &config, device)?,
+        WeightsKind::Safetensors => ramdepth_model::load_safetensors(&mut model, path, "")?,
+        WeightsKind::Burnpack => {
+            let mut store = BurnpackStore::from_file(path).auto_extension(false).allow_partial(true).validate(false);
+            let result = model.load_from(&mut store).map_err(|e| io(path, e))?;
+            check_applied(path, &model, result)?;
+        }
+        WeightsKind::Pytorch => model = load_pytorch(path, model)?,
+    }
+    Ok((model, config))
+}
+
+/// A PyTorch state dict, either saved bare or under a conventional key.
+fn load_pytorch(path: &Path, model: RamDepth) -> Result<RamDepth, TrainError> {
+    let mut last = None;
+    for key in [None, Some("state_dict"), Some("model_state_dict"), Some("model")] {
+        let mut candidate = model.clone();
+        let mut store = PytorchStore::from_file(path).allow_partial(true).validate(false).map_indices_contiguous(false);
+        if let Some(k) = key {
+            store = store.with_top_level_key(k);
+        }
+        let Ok(result) = candidate.load_from(&mut store) else { continue };
+        if result.applied.is_empty() {
+            continue;
+        }
+        match check_applied(path, &candidate, result) {
+            Ok(()) => return Ok(candidate),
+            Err(e) => last = Some(e),
+        }
+    }
+    Err(last.unwrap_or_else(|| io(path, "no RAMDepth state dict found (tried the top level and the keys state_dict, model_state_dict, model)")))
+}
+
+/// Turns a partial application into an error naming the first bad key.
+fn check_applied(path: &Path, model: &RamDepth, result: burn::store::ApplyResult) -> Result<(), TrainError> {
+    let file = path.display().to_string();
+    if let Some(err) = result.errors.first() {
+        return Err(match err {
+            burn::store::ApplyError::ShapeMismatch { path, expected, found } => {
+                ramdepth_model::WeightsError::Shape { file, key: path.clone(), expected: expected.to_vec(), found: found.to_vec() }.into()
+            }
+            other => io(path, other),
+        });
+    }
+    if let Some((key, _)) = result.missing.first() {
+        let expected = ramdepth_model::weights::state_shapes(model).get(key).cloned().unwrap_or_default();
+        return Err(ramdepth_model::WeightsError::Missing { file, key: key.clone(), expected }.into());
+    }
+    Ok(())
+}
+
+/// Writes `out` (`.safetensors`, interchange naming) and the burnpack
+/// record beside it (same stem, `.bpk`), both with the config recorded.
+pub fn export(model: &RamDepth, config: &RamDepthConfig, out: &Path) -> Result<Vec<PathBuf>, TrainError> {
+    if out.extension().and_then(|e| e.to_str()) != Some("safetensors") {
+        return Err(io(out, "the export target must end in .safetensors (the burnpack record is written beside it)"));
+    }
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+    }
+    let json = serde_json::to_string(config).expect("config serialises");
+    let mut st = burn::store::SafetensorsStore::from_file(out).overwrite(true).metadata(CONFIG_KEY, json.clone());
+    model.save_into(&mut st).map_err(|e| io(out, e))?;
+    let bpk = out.with_extension("bpk");
+    let mut bp = BurnpackStore::from_file(&bpk).auto_extension(false).overwrite(true).metadata(CONFIG_KEY, json);
+    model.save_into(&mut bp).map_err(|e| io(&bpk, e))?;
+    Ok(vec![out.to_path_buf(), bpk])
+}
