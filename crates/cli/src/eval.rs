@@ -17,6 +17,9 @@ pub struct Args {
     /// Evaluate only the first N samples, overriding the config.
     #[arg(long)]
     max_samples: Option<usize>,
+    /// A control: source images from another scene, cameras kept.
+    #[arg(long)]
+    foreign_sources: bool,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -27,6 +30,7 @@ pub fn run(args: Args) -> Result<(), String> {
     if let Some(d) = args.device {
         config.device = d;
     }
+    config.data.foreign_sources |= args.foreign_sources;
     if args.max_samples.is_some() {
         config.data.max_samples = args.max_samples;
     }

@@ -4,8 +4,11 @@ mod bench;
 mod demo;
 mod eval;
 mod export;
+mod predict;
+mod rank;
 mod synth;
 mod train;
+mod weights;
 
 use clap::{Parser, Subcommand};
 
@@ -30,6 +33,11 @@ enum Command {
     /// Export weights as interchange safetensors and burnpack; also imports
     /// PyTorch .pth state dicts.
     Export(export::Args),
+    /// Depth maps (PFM, EXR, npy, PNG) and a fused point cloud for posed
+    /// images: a COLMAP text model or a dataset sample.
+    Predict(predict::Args),
+    /// Keyframe ranking of a reference's sources; the view-pruning experiment.
+    Rank(rank::Args),
     /// Write a synthetic dataset in one of the four real layouts.
     Synth(synth::Args),
 }
@@ -42,6 +50,8 @@ fn main() {
         Command::Train(args) => train::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Export(args) => export::run(args),
+        Command::Predict(args) => predict::run(args),
+        Command::Rank(args) => rank::run(args),
         Command::Synth(args) => synth::run(args),
     };
     if let Err(e) = result {

@@ -4,7 +4,7 @@ use ramdepth_data::{Format, SceneKind, SynthConfig};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Layout: blendedmvs, dtu, tartanair or unreal.
+    /// Layout: blendedmvs, dtu, tartanair, unreal or colmap (a COLMAP text model with ground-truth depth).
     #[arg(long)]
     format: Format,
     /// Output folder (the dataset root).

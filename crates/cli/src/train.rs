@@ -43,10 +43,12 @@ pub fn run(args: Args) -> Result<(), String> {
     let report = train(&config, &model_config, &mut source, &val, &options).map_err(|e| e.to_string())?;
     println!("\n{} steps in {:.0} s ({} skipped as non-finite)", report.steps, report.seconds, report.skipped_steps);
     println!("validation on scenes never trained on:\n");
-    print!(
-        "{}",
-        table(&[("untrained".into(), report.initial_validation.clone()), ("trained".into(), report.final_validation.clone())])
-    );
+    let mut rows = vec![("untrained".into(), report.initial_validation.clone()), ("trained".into(), report.final_validation.clone())];
+    if report.final_foreign.is_some() {
+        rows.push(("untrained, foreign sources".into(), report.initial_foreign.clone()));
+        rows.push(("trained, foreign sources".into(), report.final_foreign.clone()));
+    }
+    print!("{}", table(&rows));
     println!("\nlog {0}/metrics.jsonl, curve {0}/loss.svg, checkpoints {0}/checkpoints", report.run_dir.display());
     Ok(())
 }

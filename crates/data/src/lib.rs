@@ -1,7 +1,9 @@
 //! Data layer of ramdepth: the on-disk formats and layouts of BlendedMVS,
 //! DTU, TartanAir and UnrealStereo4K (`shared/DATASETS.md`), a common
 //! multi-view sample, transforms, batching into burn tensors, seeded
-//! multi-threaded loading, and a synthetic writer of all four layouts.
+//! multi-threaded loading, and a synthetic writer of all four layouts; and
+//! for depth of a user's own photos, COLMAP text models, source selection by
+//! pose overlap, depth fusion into PLY point clouds and depth previews.
 //!
 //! Conventions: images RGB in [0, 1] until batching normalises them;
 //! intrinsics in pixels of the sample's resolution (u = column, v = row,
@@ -11,22 +13,31 @@
 #![warn(missing_docs)]
 
 pub mod batch;
+pub mod colmap_scene;
 pub mod datasets;
 pub mod error;
 pub mod formats;
+pub mod fusion;
 pub mod geometry;
 pub mod loader;
 pub mod sample;
 pub mod synth;
 pub mod transforms;
+pub mod view_selection;
 
 pub use batch::{normalise_imagenet, HostBatch, MultiViewBatch, MultiViewBatcher, IMAGENET_MEAN, IMAGENET_STD};
+pub use colmap_scene::{ColmapScene, ColmapView};
 pub use datasets::{
     BlendedMvs, BlendedMvsOptions, Dtu, DtuDepthSource, DtuLayout, DtuLight, DtuOptions, MultiViewDataset, QuarterDepth, Split,
     TartanAir, TartanAirOptions, UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k,
 };
 pub use error::{DataError, Result};
+pub use formats::colmap::{read_colmap_text, undistort_image, write_colmap_text, CameraModel, ColmapCamera, ColmapImage, ColmapModel, ColmapPoint};
+pub use formats::colormap::{colorize_depth, write_depth_png};
+pub use formats::ply::{read_ply_header, write_ply, PlyHeader};
+pub use fusion::{fuse, FusionOptions, PointCloud};
 pub use loader::{samples_in_order, EpochIter, LoaderConfig, SampleLoader};
 pub use sample::{DatasetKind, DepthMap, Image, MultiViewSample, SampleId, ViewId};
 pub use synth::{generate, write_dataset, Format, SceneKind, SynthConfig, SynthSummary};
 pub use transforms::{fit_to_multiple, normalise_poses, random_crop, resize, Fit, Pipeline};
+pub use view_selection::{select_sources, SourceCandidate, ViewSelectionOptions};

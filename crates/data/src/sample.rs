@@ -91,6 +91,8 @@ pub enum DatasetKind {
     TartanAir,
     /// UnrealStereo4K.
     UnrealStereo4k,
+    /// A COLMAP reconstruction (a user's own posed photos, no ground truth).
+    Colmap,
 }
 
 impl DatasetKind {
@@ -101,6 +103,7 @@ impl DatasetKind {
             DatasetKind::Dtu => "dtu",
             DatasetKind::TartanAir => "tartanair",
             DatasetKind::UnrealStereo4k => "unrealstereo4k",
+            DatasetKind::Colmap => "colmap",
         }
     }
 }

@@ -89,6 +89,11 @@ pub struct DataSection {
     pub val_iterations: Option<usize>,
     /// Validate on at most this many samples.
     pub val_samples: Option<usize>,
+    /// Also validate with each sample's source images swapped for another
+    /// scene's (cameras kept): only a gap between the two errors shows the
+    /// model matches views rather than guessing from the reference alone.
+    #[serde(default)]
+    pub val_foreign: bool,
     /// Divide translations (and the ground truth) by the mean baseline.
     #[serde(default = "yes")]
     pub normalize_poses: bool,
@@ -115,6 +120,10 @@ pub struct GenerateSection {
     /// Scene kind of the synthetic writer (`room` or `ground-boxes`).
     #[serde(default = "default_scene_kind")]
     pub scene: String,
+    /// Half-angle (radians) of the cone the views of a scene are placed in
+    /// (BlendedMVS layout): the baseline relative to depth.
+    #[serde(default = "default_spread")]
+    pub spread: f64,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -168,6 +177,9 @@ fn default_train_split() -> String {
 }
 fn default_val_split() -> String {
     "val".into()
+}
+fn default_spread() -> f64 {
+    0.55
 }
 fn default_scene_kind() -> String {
     "room".into()

@@ -58,6 +58,7 @@ pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&Gen
         width: g.width,
         height: g.height,
         seed: g.seed,
+        spread: g.spread,
         kind: g.scene.parse().map_err(|e: String| TrainError::Config { path: "data.generate.scene".into(), message: e })?,
         ..SynthConfig::default()
     };
@@ -212,14 +213,52 @@ pub fn prepare_sample(sample: MultiViewSample, pipeline: &Pipeline, i: usize, de
     Ok(Prepared { views: to_batch(host, device).views, gt, scale, sample })
 }
 
-/// Validation samples, in order, on `device` (the trainer's inner device).
+/// The sample with its source images taken from `donor` (another scene),
+/// its cameras kept: what matching sees when the sources show something else.
+pub fn with_foreign_sources(sample: &MultiViewSample, donor: &MultiViewSample) -> Result<MultiViewSample, TrainError> {
+    if (donor.width(), donor.height()) != (sample.width(), sample.height()) || donor.sources.is_empty() {
+        return Err(TrainError::Data(format!(
+            "{}: foreign sources from {} are {}×{}, the sample {}×{}",
+            sample.id,
+            donor.id,
+            donor.width(),
+            donor.height(),
+            sample.width(),
+            sample.height()
+        )));
+    }
+    let mut out = sample.clone();
+    for (k, s) in out.sources.iter_mut().enumerate() {
+        *s = donor.sources[k % donor.sources.len()].clone();
+    }
+    Ok(out)
+}
+
+/// The first sample after `i` (cyclically) from another scene.
+pub fn donor_index(dataset: &dyn MultiViewDataset, i: usize) -> Option<usize> {
+    let scene = dataset.sample_id(i).scene;
+    (1..dataset.len()).map(|k| (i + k) % dataset.len()).find(|&j| dataset.sample_id(j).scene != scene)
+}
+
+/// Validation samples, in order, on `device` (the trainer's inner device);
+/// with `data.val_foreign`, each also with another scene's source images.
 pub fn validation_samples(dataset: &dyn MultiViewDataset, data: &DataSection, device: &Device) -> Result<Vec<ValSample>, TrainError> {
     let pipeline = pipeline(data, false);
     let count = data.val_samples.map_or(dataset.len(), |n| n.min(dataset.len()));
     (0..count)
         .map(|i| {
-            let p = prepare_sample(dataset.sample(i).map_err(data_err)?, &pipeline, i, device)?;
-            Ok(ValSample { views: p.views, gt: p.gt, scale: p.scale, scene: p.sample.id.scene })
+            let sample = dataset.sample(i).map_err(data_err)?;
+            let foreign = match data.val_foreign {
+                false => None,
+                true => {
+                    let j = donor_index(dataset, i)
+                        .ok_or_else(|| TrainError::Data("data.val_foreign needs validation samples of at least two scenes".into()))?;
+                    let donor = dataset.sample(j).map_err(data_err)?;
+                    Some(prepare_sample(with_foreign_sources(&sample, &donor)?, &pipeline, i, device)?.views)
+                }
+            };
+            let p = prepare_sample(sample, &pipeline, i, device)?;
+            Ok(ValSample { views: p.views, foreign, gt: p.gt, scale: p.scale, scene: p.sample.id.scene })
         })
         .collect()
 }

@@ -76,6 +76,11 @@ pub struct EvalData {
     /// DTU: ground truth from `Depths_raw` (full resolution).
     #[serde(default)]
     pub dtu_raw_depth: bool,
+    /// A control: replace each sample's source images with another scene's
+    /// (cameras kept). A model that matches views does much worse so; one
+    /// that guesses from the reference alone does not.
+    #[serde(default)]
+    pub foreign_sources: bool,
     /// Generate a synthetic dataset at `root` first if it does not exist.
     pub generate: Option<GenerateSection>,
 }
@@ -217,6 +222,8 @@ pub struct EvalSettings {
     /// Convert prediction and ground truth to disparity pixels (stereo).
     pub stereo: bool,
     pub max_samples: Option<usize>,
+    /// Source images from another scene (see [`EvalData::foreign_sources`]).
+    pub foreign_sources: bool,
     pub quiet: bool,
 }
 
@@ -233,7 +240,12 @@ pub fn evaluate(model: &RamDepth, dataset: &dyn MultiViewDataset, settings: &Eva
     let mut results = Vec::with_capacity(count);
     let mut running = MetricsMean::default();
     for i in 0..count {
-        let sample = dataset.sample(i).map_err(|e| TrainError::Data(format!("sample {i} ({}): {e}", dataset.sample_id(i))))?;
+        let load = |i: usize| dataset.sample(i).map_err(|e| TrainError::Data(format!("sample {i} ({}): {e}", dataset.sample_id(i))));
+        let mut sample = load(i)?;
+        if settings.foreign_sources {
+            let j = data::donor_index(dataset, i).ok_or_else(|| TrainError::Data("foreign_sources needs samples of at least two scenes".into()))?;
+            sample = data::with_foreign_sources(&sample, &load(j)?)?;
+        }
         let p = data::prepare_sample(sample, &settings.pipeline, i, &device)?;
         let depth = model.infer(&p.views, settings.iterations).depth();
         let mut pred: Vec<f32> = depth.try_to_vec_as::<f32>().expect("f32 depth").iter().map(|d| d * p.scale).collect();
@@ -281,6 +293,7 @@ pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet:
         pipeline: config.pipeline(),
         stereo: config.data.protocol == Protocol::Stereo,
         max_samples: config.data.max_samples,
+        foreign_sources: config.data.foreign_sources,
         quiet,
     };
     let (images, seconds) = evaluate(&model.valid(), &*dataset, &settings)?;

@@ -11,6 +11,8 @@ pub mod interchange;
 pub mod loss;
 pub mod metrics;
 pub mod plot;
+pub mod predict;
+pub mod rank;
 pub mod schedule;
 pub mod trainer;
 

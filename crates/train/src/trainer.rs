@@ -35,6 +35,9 @@ pub struct Batch {
 /// scene units and the scale that turns the prediction back into them.
 pub struct ValSample {
     pub views: Views,
+    /// The same sample with another scene's source images (cameras kept),
+    /// when the config asks for that control.
+    pub foreign: Option<Views>,
     pub gt: Vec<f32>,
     pub scale: f32,
     pub scene: String,
@@ -71,6 +74,9 @@ pub struct TrainReport {
     /// Validation before training and at the end.
     pub initial_validation: Option<DepthMetrics>,
     pub final_validation: Option<DepthMetrics>,
+    /// The same with foreign sources (`data.val_foreign`).
+    pub initial_foreign: Option<DepthMetrics>,
+    pub final_foreign: Option<DepthMetrics>,
     pub run_dir: PathBuf,
 }
 
@@ -87,10 +93,20 @@ struct LogLine {
 /// Validation MAE and friends: inference (BatchNorm on running statistics)
 /// on every sample, metrics per image in scene units, then the mean.
 pub fn validate(model: &RamDepth, samples: &[ValSample], iterations: usize) -> Option<DepthMetrics> {
+    validate_views(model, samples, iterations, |s| Some(&s.views))
+}
+
+/// As [`validate`], with each sample's foreign sources (`None` without them).
+pub fn validate_foreign(model: &RamDepth, samples: &[ValSample], iterations: usize) -> Option<DepthMetrics> {
+    validate_views(model, samples, iterations, |s| s.foreign.as_ref())
+}
+
+fn validate_views(model: &RamDepth, samples: &[ValSample], iterations: usize, views: impl Fn(&ValSample) -> Option<&Views>) -> Option<DepthMetrics> {
     let model = model.valid();
     let mut mean = MetricsMean::default();
     for s in samples {
-        let depth = model.infer(&s.views, iterations).depth();
+        let Some(v) = views(s) else { continue };
+        let depth = model.infer(v, iterations).depth();
         let pred: Vec<f32> = depth.try_to_vec_as::<f32>().expect("f32 depth").iter().map(|d| d * s.scale).collect();
         if let Some(m) = image_metrics(&pred, &s.gt) {
             mean.add(&m);
@@ -160,8 +176,9 @@ pub fn train(
     let mut log = OpenOptions::new().create(true).append(true).open(&log_path).map_err(|e| TrainError::Io { path: log_path.display().to_string(), message: e.to_string() })?;
     let val_iterations = config.data.val_iterations.unwrap_or(10 * config.data.sources);
     let initial_validation = if state.step == 0 { validate(&model, val, val_iterations) } else { None };
+    let initial_foreign = if state.step == 0 { validate_foreign(&model, val, val_iterations) } else { None };
     if let Some(m) = &initial_validation {
-        writeln!(log, "{}", serde_json::json!({"step": 0, "val": m})).ok();
+        writeln!(log, "{}", serde_json::json!({"step": 0, "val": m, "val_foreign": initial_foreign})).ok();
     }
 
     let total = config.train.steps;
@@ -217,8 +234,10 @@ pub fn train(
         let last_step = state.step == end || out_of_time;
         if state.step % config.train.val_every == 0 || last_step {
             if let Some(m) = validate(&model, val, val_iterations) {
-                writeln!(log, "{}", serde_json::json!({"step": state.step, "val": m})).ok();
-                bar.println(format!("step {}: validation MAE {:.4} RMSE {:.4}", state.step, m.mae, m.rmse));
+                let foreign = validate_foreign(&model, val, val_iterations);
+                writeln!(log, "{}", serde_json::json!({"step": state.step, "seconds": elapsed, "val": m, "val_foreign": foreign})).ok();
+                let control = foreign.map_or(String::new(), |f| format!(" (foreign sources: MAE {:.4}, rel. {:.4})", f.mae, f.rel_mae));
+                bar.println(format!("step {}: validation MAE {:.4} RMSE {:.4} rel. {:.4}{control}", state.step, m.mae, m.rmse, m.rel_mae));
                 if state.best_mae.is_none_or(|(b, _)| m.mae < b) {
                     state.best_mae = Some((m.mae, state.step));
                     checkpoint::save_checkpoint(&run_dir, "best", &model, model_config, &optim, &state, &run_toml)?;
@@ -237,6 +256,7 @@ pub fn train(
     }
     bar.finish_and_clear();
     let final_validation = validate(&model, val, val_iterations);
+    let final_foreign = validate_foreign(&model, val, val_iterations);
     Ok(TrainReport {
         steps: state.step,
         seconds: start.elapsed().as_secs_f64(),
@@ -245,6 +265,8 @@ pub fn train(
         last_loss,
         initial_validation,
         final_validation,
+        initial_foreign,
+        final_foreign,
         run_dir,
     })
 }

@@ -1,10 +1,13 @@
 //! Readers and writers of the on-disk formats, one file per format.
 
 pub mod cam;
+pub mod colmap;
+pub mod colormap;
 pub mod exr;
 pub mod npy;
 pub mod pair;
 pub mod pfm;
+pub mod ply;
 pub mod raster;
 pub mod tartanair_pose;
 pub mod unreal;

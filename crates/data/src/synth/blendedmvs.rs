@@ -27,7 +27,7 @@ pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl R
     (0..config.scenes)
         .map(|i| {
             let name = format!("{:024x}", rng.random::<u128>() & ((1u128 << 96) - 1));
-            let (cams, target) = orbit_cluster(config.views, config.width, config.height, config.kind == SceneKind::GroundBoxes, rng);
+            let (cams, target) = orbit_cluster(config.views, config.width, config.height, config.kind == SceneKind::GroundBoxes, config.spread, rng);
             let centres: Vec<[f64; 3]> = cams.iter().map(|c| c.centre()).collect();
             let scene = build_scene(config.kind, &centres, &[target], rng);
             let scale = draw_scale(range, rng);

@@ -112,7 +112,7 @@ fn random_unit_in_cone(axis: V3, max_angle: f64, rng: &mut impl Rng) -> V3 {
 /// A cluster of views at random positions and distances looking at a common
 /// region; returns the cameras and the region's centre.
 /// `above_ground` keeps the views between 10° and 60° of elevation.
-pub fn orbit_cluster(views: usize, width: usize, height: usize, above_ground: bool, rng: &mut impl Rng) -> (Vec<Camera>, V3) {
+pub fn orbit_cluster(views: usize, width: usize, height: usize, above_ground: bool, spread: f64, rng: &mut impl Rng) -> (Vec<Camera>, V3) {
     let target = [rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3)];
     let elevation_range: std::ops::Range<f64> = if above_ground { 0.3..0.8 } else { -0.5..0.5 };
     let (az, el) = (rng.random_range(0.0..std::f64::consts::TAU), rng.random_range(elevation_range));
@@ -122,7 +122,7 @@ pub fn orbit_cluster(views: usize, width: usize, height: usize, above_ground: bo
     let k = pinhole(width, height, hfov, (rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0)));
     let cameras = (0..views)
         .map(|_| {
-            let mut dir = random_unit_in_cone(base, 0.55, rng);
+            let mut dir = random_unit_in_cone(base, spread, rng);
             if above_ground {
                 dir[2] = dir[2].clamp(0.17, 0.87);
                 dir = normalise(dir);
@@ -236,7 +236,7 @@ mod tests {
     #[test]
     fn rigs_look_at_their_region() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-        let (cams, target) = orbit_cluster(6, 160, 128, false, &mut rng);
+        let (cams, target) = orbit_cluster(6, 160, 128, false, 0.55, &mut rng);
         for c in &cams {
             let (u, v) = project(&c.k, transform_point(&c.e, target)).unwrap();
             assert!((0.0..160.0).contains(&u) && (0.0..128.0).contains(&v));

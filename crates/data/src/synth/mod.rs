@@ -1,6 +1,7 @@
 //! Synthetic scenes written in the four real on-disk layouts, with their
 //! units and conventions, so every loader can be exercised (and a model
-//! trained) without the real downloads.
+//! trained) without the real downloads; and as a COLMAP text model
+//! ([`colmap`]) for `ramdepth predict`.
 //!
 //! Scenes are textured boxes ray-cast on the CPU with exact depth and
 //! supersampled colour; [`generate`] renders them in memory (tests compare
@@ -9,6 +10,7 @@
 
 pub mod blendedmvs;
 pub mod camera;
+pub mod colmap;
 pub mod dtu;
 pub mod render;
 pub mod scene;
@@ -41,6 +43,9 @@ pub enum Format {
     TartanAir,
     /// UnrealStereo4K.
     UnrealStereo4k,
+    /// A COLMAP text model with its images (and our `depth_gt/`), as a
+    /// user's own reconstruction for `ramdepth predict`.
+    Colmap,
 }
 
 impl Format {
@@ -51,6 +56,7 @@ impl Format {
             Format::Dtu => "dtu",
             Format::TartanAir => "tartanair",
             Format::UnrealStereo4k => "unreal",
+            Format::Colmap => "colmap",
         }
     }
 
@@ -61,7 +67,7 @@ impl Format {
     /// being shared by all scans).
     pub fn default_scale_range(self) -> (f64, f64) {
         match self {
-            Format::BlendedMvs => (0.1, 100.0),
+            Format::BlendedMvs | Format::Colmap => (0.1, 100.0),
             Format::Dtu => (150.0, 150.0),
             Format::TartanAir | Format::UnrealStereo4k => (0.5, 4.0),
         }
@@ -76,7 +82,8 @@ impl std::str::FromStr for Format {
             "dtu" => Ok(Format::Dtu),
             "tartanair" => Ok(Format::TartanAir),
             "unreal" | "unrealstereo4k" => Ok(Format::UnrealStereo4k),
-            other => Err(format!("unknown format `{other}`: expected blendedmvs, dtu, tartanair or unreal")),
+            "colmap" => Ok(Format::Colmap),
+            other => Err(format!("unknown format `{other}`: expected blendedmvs, dtu, tartanair, unreal or colmap")),
         }
     }
 }
@@ -101,6 +108,10 @@ pub struct SynthConfig {
     pub scale_range: Option<(f64, f64)>,
     /// Sub-pixel samples per axis for anti-aliasing (3 → 9 per pixel).
     pub supersample: usize,
+    /// Half-angle (radians) of the cone around the scene's target that
+    /// BlendedMVS-like and COLMAP views are placed in: the baseline relative
+    /// to depth. 0.55 by default; small values give short baselines.
+    pub spread: f64,
     /// UnrealStereo4K disparity files: full-resolution `.npy` (K in the
     /// files at the image size) or RAMDepth's quarter-resolution PNG copy
     /// (K in the files at 4× the image size, as the real 4K files).
@@ -119,6 +130,7 @@ impl Default for SynthConfig {
             kind: SceneKind::Room,
             scale_range: None,
             supersample: 3,
+            spread: 0.55,
             unreal_disparity: UnrealDisparity::FullResNpy,
         }
     }
@@ -268,6 +280,7 @@ pub fn generate(format: Format, config: &SynthConfig) -> Result<SynthDataset> {
         Format::Dtu => dtu::generate(config, range, &mut rng)?,
         Format::TartanAir => tartanair::generate(config, range, &mut rng),
         Format::UnrealStereo4k => unreal::generate(config, range, &mut rng),
+        Format::Colmap => colmap::generate(config, range, &mut rng),
     };
     Ok(SynthDataset { format, config: config.clone(), scenes })
 }
@@ -294,6 +307,7 @@ pub fn write(dataset: &SynthDataset, out: &Path) -> Result<SynthSummary> {
         Format::Dtu => dtu::write(dataset, out, &mut files)?,
         Format::TartanAir => tartanair::write(dataset, out, &mut files)?,
         Format::UnrealStereo4k => unreal::write(dataset, out, &mut files)?,
+        Format::Colmap => colmap::write(dataset, out, &mut files)?,
     }
     let names = |s: Split| dataset.scenes.iter().filter(|sc| sc.split == s).map(|sc| sc.name.clone()).collect();
     Ok(SynthSummary {
@@ -332,10 +346,10 @@ mod tests {
 
     #[test]
     fn format_and_kind_names_parse() {
-        for f in [Format::BlendedMvs, Format::Dtu, Format::TartanAir, Format::UnrealStereo4k] {
+        for f in [Format::BlendedMvs, Format::Dtu, Format::TartanAir, Format::UnrealStereo4k, Format::Colmap] {
             assert_eq!(f.name().parse::<Format>().unwrap(), f);
         }
-        assert!("colmap".parse::<Format>().is_err());
+        assert!("eth3d".parse::<Format>().unwrap_err().contains("colmap"));
         assert_eq!("ground-boxes".parse::<SceneKind>().unwrap(), SceneKind::GroundBoxes);
         assert_eq!(SceneKind::Room.name().parse::<SceneKind>().unwrap(), SceneKind::Room);
     }

@@ -1,0 +1,146 @@
+use std::path::PathBuf;
+
+use ramdepth_data::{ColmapScene, DepthMap, FusionOptions};
+use ramdepth_train::eval::EvalConfig;
+use ramdepth_train::metrics::{image_metrics, table};
+use ramdepth_train::predict::{predict_scene, write_depth, Outputs, PredictOptions};
+use ramdepth_train::data::prepare_sample;
+use ramdepth_train::rank::infer_ranked;
+
+use crate::weights::{images_dir, size, Weights};
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    weights: Weights,
+    /// A COLMAP text model: the folder with cameras.txt and images.txt (or
+    /// its sparse/ or sparse/0/).
+    #[arg(long, conflicts_with = "config")]
+    colmap: Option<PathBuf>,
+    /// Images folder of the COLMAP model (default: `images` beside it).
+    #[arg(long)]
+    images: Option<PathBuf>,
+    /// Or a dataset sample: an eval config (configs/eval/) and --sample.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Sample index in the eval config's split.
+    #[arg(long, default_value_t = 0)]
+    sample: usize,
+    /// Output folder (default runs/predict).
+    #[arg(long, default_value = "runs/predict")]
+    out: PathBuf,
+    /// Only these references (image names; repeatable). Default: every view.
+    #[arg(long)]
+    reference: Vec<String>,
+    /// Sources per reference.
+    #[arg(long, default_value_t = 4)]
+    sources: usize,
+    /// Candidates by pose overlap, ranked by keyframe score before keeping --sources.
+    #[arg(long, default_value_t = 8)]
+    candidates: usize,
+    /// Iterations = cycles × sources.
+    #[arg(long, default_value_t = 10)]
+    cycles: usize,
+    /// Inference size WxH (multiples of 8); default: the images' size cropped to a multiple of 8.
+    #[arg(long)]
+    size: Option<String>,
+    /// Turn pose normalisation off (only for weights trained without it).
+    #[arg(long)]
+    no_normalize_poses: bool,
+    /// Depth files to write.
+    #[arg(long, value_delimiter = ',', default_value = "pfm,exr,npy,png")]
+    formats: Vec<String>,
+    /// Write no fused point cloud.
+    #[arg(long)]
+    no_ply: bool,
+    /// Fusion: other views a point must be consistent in.
+    #[arg(long, default_value_t = 2)]
+    min_views: usize,
+    /// Fusion: largest reprojection error in pixels.
+    #[arg(long, default_value_t = 1.0)]
+    max_reproj: f64,
+    /// Fusion: largest relative depth difference.
+    #[arg(long, default_value_t = 0.01)]
+    max_rel_depth: f64,
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn outputs(formats: &[String]) -> Result<Outputs, String> {
+    let mut o = Outputs { pfm: false, exr: false, npy: false, png: false };
+    for f in formats {
+        match f.as_str() {
+            "pfm" => o.pfm = true,
+            "exr" => o.exr = true,
+            "npy" => o.npy = true,
+            "png" => o.png = true,
+            other => return Err(format!("--formats: unknown format `{other}` (expected pfm, exr, npy, png)")),
+        }
+    }
+    Ok(o)
+}
+
+pub fn run(args: Args) -> Result<(), String> {
+    let (model, _, device) = args.weights.load()?;
+    let outputs = outputs(&args.formats)?;
+    let size = args.size.as_deref().map(size).transpose()?;
+    if let Some(config) = &args.config {
+        return predict_sample(&args, config, &model, &device, outputs);
+    }
+    let colmap = args.colmap.as_ref().ok_or("give --colmap DIR (a COLMAP text model) or --config EVAL.toml --sample I")?;
+    let scene = ColmapScene::open(colmap, &images_dir(colmap, args.images.as_deref())?).map_err(|e| e.to_string())?;
+    let options = PredictOptions {
+        sources: args.sources,
+        candidates: args.candidates,
+        cycles: args.cycles,
+        size,
+        normalize_poses: !args.no_normalize_poses,
+        references: args.reference.clone(),
+        outputs,
+        fusion: (!args.no_ply).then_some(FusionOptions {
+            min_views: args.min_views,
+            max_reproj_px: args.max_reproj,
+            max_rel_depth: args.max_rel_depth,
+            ..FusionOptions::default()
+        }),
+        quiet: args.quiet,
+    };
+    println!("predicting {} view(s) of {} with {} sources each", if args.reference.is_empty() { scene.len() } else { args.reference.len() }, scene.name(), args.sources);
+    let report = predict_scene(&model, &scene, &options, &args.out, &device).map_err(|e| e.to_string())?;
+    println!("| view | sources (by keyframe score) | median depth |\n|---|---|---|");
+    for v in &report.views {
+        let sources: Vec<String> = v.sources.iter().map(|s| format!("{} ({:.3})", s.view, s.score)).collect();
+        println!("| {} | {} | {:.4} |", v.name, sources.join(", "), v.median_depth);
+    }
+    if !report.skipped.is_empty() {
+        println!("skipped (no usable source): {}", report.skipped.join(", "));
+    }
+    if let Some(ply) = &report.point_cloud {
+        println!("point cloud: {} points in {}", report.points, ply.display());
+    }
+    println!("depth maps in {}/depth, report {}/predict.json ({:.1} s)", args.out.display(), args.out.display(), report.seconds);
+    Ok(())
+}
+
+/// A dataset sample: depth files and, where the sample has ground truth, its metrics.
+fn predict_sample(args: &Args, config: &std::path::Path, model: &ramdepth_model::RamDepth, device: &burn::tensor::Device, outputs: Outputs) -> Result<(), String> {
+    let eval = EvalConfig::from_file(config).map_err(|e| e.to_string())?;
+    let dataset = eval.open().map_err(|e| e.to_string())?;
+    if args.sample >= dataset.len() {
+        return Err(format!("--sample {}: the split has {} samples", args.sample, dataset.len()));
+    }
+    let sample = dataset.sample(args.sample).map_err(|e| e.to_string())?;
+    let id = sample.id.to_string();
+    let p = prepare_sample(sample, &eval.pipeline(), args.sample, device).map_err(|e| e.to_string())?;
+    let (depth, ranked) = infer_ranked(model, &p, eval.iterations());
+    let (w, h, gt) = (p.sample.width(), p.sample.height(), p.gt);
+    std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
+    let stem = format!("sample{:05}", args.sample);
+    let files = write_depth(&args.out, &stem, &DepthMap::from_raw(w, h, depth.clone()), outputs).map_err(|e| e.to_string())?;
+    println!("{id}: sources by keyframe score: {}", ranked.iter().map(|s| format!("{} ({:.3})", s.view, s.score)).collect::<Vec<_>>().join(", "));
+    print!("{}", table(&[(id, image_metrics(&depth, &gt))]));
+    for f in files {
+        println!("written {}", f.display());
+    }
+    Ok(())
+}

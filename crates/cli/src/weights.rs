@@ -1,0 +1,55 @@
+//! Options shared by the commands that load weights.
+
+use std::path::{Path, PathBuf};
+
+use ramdepth_model::{RamDepth, RamDepthConfig};
+
+#[derive(clap::Args)]
+pub struct Weights {
+    /// Weights: a checkpoint folder, .safetensors, .bpk or PyTorch .pth.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Model preset (tiny or paper), needed for weights that record no
+    /// config (.pth) and checked against those that do.
+    #[arg(long)]
+    pub model: Option<String>,
+    /// Backend: flex (default), ndarray or wgpu.
+    #[arg(long, default_value = "flex")]
+    pub device: String,
+}
+
+impl Weights {
+    pub fn load(&self) -> Result<(RamDepth, RamDepthConfig, burn::tensor::Device), String> {
+        let device = ramdepth_model::device_by_name(&self.device)?;
+        let expected = self
+            .model
+            .as_deref()
+            .map(|m| RamDepthConfig::preset(m).ok_or(format!("--model: unknown preset `{m}` (expected tiny or paper)")))
+            .transpose()?;
+        let (model, config) = ramdepth_train::interchange::load_model(&self.checkpoint, expected.as_ref(), &device).map_err(|e| e.to_string())?;
+        Ok((model, config, device))
+    }
+}
+
+/// The images folder of a COLMAP model folder: `--images`, else `images`
+/// beside the model or one or two levels up (`<scene>/sparse/0`).
+pub fn images_dir(colmap: &Path, images: Option<&Path>) -> Result<PathBuf, String> {
+    if let Some(i) = images {
+        return Ok(i.to_path_buf());
+    }
+    colmap
+        .ancestors()
+        .take(3)
+        .map(|d| d.join("images"))
+        .find(|d| d.is_dir())
+        .ok_or_else(|| format!("{}: no images folder found beside the model; pass --images", colmap.display()))
+}
+
+/// "WxH" → (W, H), multiples of 8.
+pub fn size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s.split_once('x').ok_or(format!("size `{s}` is not WxH"))?;
+    let p = |v: &str| v.parse::<usize>().map_err(|_| format!("size `{s}` is not WxH"));
+    let (w, h) = (p(w)?, p(h)?);
+    ramdepth_model::model::check_input_size(h, w)?;
+    Ok((w, h))
+}

@@ -1,0 +1,228 @@
+//! `ramdepth predict`: depth for a user's own posed photos (a COLMAP text
+//! model). For each reference: candidate sources by pose overlap, refined
+//! by keyframe score (a first pass over all candidates ranks them, the best
+//! N are kept), then the final pass; depth written as PFM, EXR, `.npy` and
+//! a colour-mapped PNG; at the end a point cloud fused from all depth maps
+//! with a geometric-consistency filter.
+
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::tensor::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use ramdepth_data::formats::{exr, npy, pfm};
+use ramdepth_data::fusion::fuse_view;
+use ramdepth_data::synth::Camera;
+use ramdepth_data::{write_depth_png, write_ply, ColmapScene, DepthMap, Fit, FusionOptions, Image, Pipeline, PointCloud, ViewSelectionOptions};
+use ramdepth_model::RamDepth;
+use serde::Serialize;
+
+use crate::error::TrainError;
+use crate::data::prepare_sample;
+use crate::rank::{infer_ranked, rank_sample, RankedSource};
+
+/// Which depth files to write per view.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Outputs {
+    pub pfm: bool,
+    pub exr: bool,
+    pub npy: bool,
+    pub png: bool,
+}
+
+impl Default for Outputs {
+    fn default() -> Self {
+        Self { pfm: true, exr: true, npy: true, png: true }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct PredictOptions {
+    /// Sources per reference in the final pass.
+    pub sources: usize,
+    /// Candidates by pose overlap ranked by keyframe score before keeping
+    /// `sources` of them (≤ `sources` skips the ranking pass).
+    pub candidates: usize,
+    /// Iterations = cycles × sources (the paper's default: 10).
+    pub cycles: usize,
+    /// Inference size (W, H), multiples of 8; `None`: the images' own size
+    /// cropped to a multiple of 8.
+    pub size: Option<(usize, usize)>,
+    /// Must match the training setting of the weights.
+    pub normalize_poses: bool,
+    /// Only these references (image names); all views when empty.
+    pub references: Vec<String>,
+    pub outputs: Outputs,
+    /// Point cloud fusion; `None` writes no PLY.
+    pub fusion: Option<FusionOptions>,
+    pub quiet: bool,
+}
+
+impl Default for PredictOptions {
+    fn default() -> Self {
+        Self {
+            sources: 4,
+            candidates: 8,
+            cycles: 10,
+            size: None,
+            normalize_poses: true,
+            references: Vec::new(),
+            outputs: Outputs::default(),
+            fusion: Some(FusionOptions::default()),
+            quiet: false,
+        }
+    }
+}
+
+/// What was predicted for one reference.
+#[derive(Clone, Debug, Serialize)]
+pub struct ViewReport {
+    pub name: String,
+    /// Pose-overlap candidates (name, overlap score), best first.
+    pub candidates: Vec<(String, f64)>,
+    /// The sources of the final pass ranked by keyframe score.
+    pub sources: Vec<RankedSource>,
+    pub files: Vec<PathBuf>,
+    /// Median predicted depth, in the model's units.
+    pub median_depth: f32,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct PredictReport {
+    pub views: Vec<ViewReport>,
+    /// References skipped for having no usable source.
+    pub skipped: Vec<String>,
+    pub point_cloud: Option<PathBuf>,
+    pub points: usize,
+    pub seconds: f64,
+}
+
+/// One predicted view at the inference resolution, for fusion.
+struct Predicted {
+    camera: Camera,
+    depth: DepthMap,
+    image: Image,
+}
+
+fn stem(name: &str) -> String {
+    Path::new(name).with_extension("").to_string_lossy().replace(['/', '\\'], "_")
+}
+
+/// Predicts depth for the references of `scene` and writes it under `out`
+/// (`depth/<stem>.{pfm,exr,npy,png}`, `points.ply`, `predict.json`).
+pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOptions, out: &Path, device: &Device) -> Result<PredictReport, TrainError> {
+    let io = |p: &Path, e: &dyn std::fmt::Display| TrainError::Io { path: p.display().to_string(), message: e.to_string() };
+    let data = |e: ramdepth_data::DataError| TrainError::Data(e.to_string());
+    if options.sources == 0 {
+        return Err(TrainError::Other("predict needs at least one source per reference".into()));
+    }
+    let references: Vec<usize> = if options.references.is_empty() {
+        (0..scene.len()).collect()
+    } else {
+        options
+            .references
+            .iter()
+            .map(|n| scene.index_of(n).ok_or_else(|| TrainError::Data(format!("{}: no image named `{n}` in images.txt", scene.model_dir().display()))))
+            .collect::<Result<_, _>>()?
+    };
+    let depth_dir = out.join("depth");
+    std::fs::create_dir_all(&depth_dir).map_err(|e| io(&depth_dir, &e))?;
+    let pipeline = Pipeline { resize: options.size, random_crop: None, fit_multiple: Some((8, Fit::Crop)), normalise_poses: options.normalize_poses };
+    let model = model.valid();
+    let bar = if options.quiet { ProgressBar::hidden() } else { ProgressBar::new(references.len() as u64) };
+    bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("template"));
+    let start = std::time::Instant::now();
+    let (mut views, mut skipped, mut predicted) = (Vec::new(), Vec::new(), Vec::new());
+
+    for &r in &references {
+        let name = scene.views()[r].name.clone();
+        bar.set_message(name.clone());
+        let selection = ViewSelectionOptions::default();
+        let candidates: Vec<_> = scene.select_sources(r, &selection).into_iter().filter(|c| c.score > 0.0).take(options.candidates.max(options.sources)).collect();
+        if candidates.is_empty() {
+            let message = format!("{name}: no usable source (no other view overlaps it)");
+            if !options.references.is_empty() {
+                return Err(TrainError::Data(message));
+            }
+            bar.println(format!("warning: {message}; skipped"));
+            skipped.push(name);
+            bar.inc(1);
+            continue;
+        }
+        let indices: Vec<usize> = candidates.iter().map(|c| c.index).collect();
+        // Refine by keyframe score: rank every candidate, keep the best N.
+        let chosen: Vec<usize> = if indices.len() > options.sources {
+            let sample = scene.sample(r, &indices).map_err(data)?;
+            let (_, _, ranked) = rank_sample(&model, sample, &pipeline, options.cycles * indices.len(), device)?;
+            ranked.iter().take(options.sources).map(|s| indices[s.source]).collect()
+        } else {
+            indices.clone()
+        };
+        let p = prepare_sample(scene.sample(r, &chosen).map_err(data)?, &pipeline, 0, device)?;
+        let camera = Camera { k: p.sample.intrinsics[0], e: scene.views()[r].extrinsic, width: p.sample.width(), height: p.sample.height() };
+        let (depth, ranked) = infer_ranked(&model, &p, options.cycles * chosen.len());
+        let image = p.sample.reference;
+        let (w, h) = (camera.width, camera.height);
+        let depth = DepthMap::from_raw(w, h, depth);
+        let files = write_depth(&depth_dir, &stem(&name), &depth, options.outputs)?;
+        let mut sorted: Vec<f32> = depth.values.iter().copied().filter(|d| *d > 0.0).collect();
+        sorted.sort_by(f32::total_cmp);
+        let median_depth = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0);
+        let sources = ranked
+            .into_iter()
+            .map(|s| RankedSource { view: scene.views()[chosen[s.source]].name.clone(), ..s })
+            .collect();
+        let candidates = candidates.iter().map(|c| (scene.views()[c.index].name.clone(), c.score)).collect();
+        views.push(ViewReport { name, candidates, sources, files, median_depth });
+        predicted.push(Predicted { camera, depth, image });
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if views.is_empty() {
+        return Err(TrainError::Data(format!("{}: no reference has a usable source", scene.model_dir().display())));
+    }
+
+    let (mut point_cloud, mut points) = (None, 0);
+    if let Some(fusion) = &options.fusion {
+        let cameras: Vec<Camera> = predicted.iter().map(|p| p.camera.clone()).collect();
+        let depths: Vec<DepthMap> = predicted.iter().map(|p| p.depth.clone()).collect();
+        let images: Vec<Image> = predicted.iter().map(|p| p.image.clone()).collect();
+        let mut cloud = PointCloud::default();
+        for i in 0..predicted.len() {
+            fuse_view(&cameras, &depths, &images, i, fusion, &mut cloud).map_err(data)?;
+        }
+        let path = out.join("points.ply");
+        write_ply(&path, &cloud.points, &cloud.colors).map_err(data)?;
+        points = cloud.len();
+        point_cloud = Some(path);
+    }
+    let report = PredictReport { views, skipped, point_cloud, points, seconds: start.elapsed().as_secs_f64() };
+    let json = out.join("predict.json");
+    std::fs::write(&json, serde_json::to_string_pretty(&report).expect("report serialises")).map_err(|e| io(&json, &e))?;
+    Ok(report)
+}
+
+/// Writes one depth map in the chosen formats; returns the files.
+pub fn write_depth(dir: &Path, stem: &str, depth: &DepthMap, outputs: Outputs) -> Result<Vec<PathBuf>, TrainError> {
+    let data = |e: ramdepth_data::DataError| TrainError::Data(e.to_string());
+    let (w, h) = (depth.width, depth.height);
+    let mut files = Vec::new();
+    let mut file = |ext: &str| {
+        let p = dir.join(format!("{stem}.{ext}"));
+        files.push(p.clone());
+        p
+    };
+    if outputs.pfm {
+        pfm::write_pfm(&file("pfm"), w, h, &depth.values).map_err(data)?;
+    }
+    if outputs.exr {
+        exr::write_exr_depth(&file("exr"), w, h, &depth.values).map_err(data)?;
+    }
+    if outputs.npy {
+        npy::write_npy_f32(&file("npy"), &[h, w], &depth.values).map_err(data)?;
+    }
+    if outputs.png {
+        write_depth_png(&file("png"), depth).map_err(data)?;
+    }
+    Ok(files)
+}

@@ -1,0 +1,203 @@
+//! Keyframe ranking (`ramdepth rank`): the score of each source is the mean
+//! of its last correlation lookup; higher means more useful. And the
+//! paper's view-pruning experiment: keep the k best-ranked sources versus k
+//! random ones and compare the error as k shrinks.
+
+use burn::module::Module;
+use burn::tensor::Device;
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use ramdepth_data::{MultiViewDataset, MultiViewSample, Pipeline};
+use ramdepth_model::RamDepth;
+use serde::Serialize;
+
+use crate::data::{prepare_sample, Prepared};
+use crate::error::TrainError;
+use crate::metrics::{image_metrics, MetricsMean};
+
+/// One source of a reference with its keyframe score.
+#[derive(Clone, Debug, Serialize)]
+pub struct RankedSource {
+    /// 1 = most useful.
+    pub rank: usize,
+    /// Position among the sample's sources.
+    pub source: usize,
+    /// The view's name in its dataset (frame index, image name).
+    pub view: String,
+    pub score: f32,
+}
+
+/// The sample restricted to the sources `keep` (in that order).
+pub fn select_sources(sample: &MultiViewSample, keep: &[usize]) -> MultiViewSample {
+    let mut out = sample.clone();
+    out.sources = keep.iter().map(|&i| sample.sources[i].clone()).collect();
+    out.intrinsics = std::iter::once(sample.intrinsics[0]).chain(keep.iter().map(|&i| sample.intrinsics[i + 1])).collect();
+    out.extrinsics = std::iter::once(sample.extrinsics[0]).chain(keep.iter().map(|&i| sample.extrinsics[i + 1])).collect();
+    out.id.sources = keep.iter().map(|&i| sample.id.sources[i].clone()).collect();
+    out
+}
+
+/// Runs the model on `sample` and returns its depth in the dataset's unit,
+/// the ground truth, and the sources ranked by score.
+pub fn rank_sample(
+    model: &RamDepth,
+    sample: MultiViewSample,
+    pipeline: &Pipeline,
+    iterations: usize,
+    device: &Device,
+) -> Result<(Vec<f32>, Vec<f32>, Vec<RankedSource>), TrainError> {
+    let p = prepare_sample(sample, pipeline, 0, device)?;
+    let (depth, ranked) = infer_ranked(model, &p, iterations);
+    Ok((depth, p.gt, ranked))
+}
+
+/// Inference on a prepared sample: depth in the dataset's unit and the
+/// sources ranked by keyframe score.
+pub fn infer_ranked(model: &RamDepth, p: &Prepared, iterations: usize) -> (Vec<f32>, Vec<RankedSource>) {
+    let names: Vec<String> =
+        p.sample.id.sources.iter().map(|v| if v.camera == 0 { v.index.to_string() } else { format!("{}c{}", v.index, v.camera) }).collect();
+    let prediction = model.valid().infer(&p.views, iterations);
+    let scores = prediction.scores.try_to_vec_as::<f32>().expect("f32 scores");
+    let ranked = prediction.ranking()[0]
+        .iter()
+        .enumerate()
+        .map(|(r, &i)| RankedSource { rank: r + 1, source: i, view: names[i].clone(), score: scores[i] })
+        .collect();
+    let depth = prediction.depth().try_to_vec_as::<f32>().expect("f32 depth").iter().map(|d| d * p.scale).collect();
+    (depth, ranked)
+}
+
+/// Errors with k of the sources kept.
+#[derive(Clone, Debug, Serialize)]
+pub struct PruningRow {
+    pub views: usize,
+    /// Keeping the k best-ranked sources.
+    pub rmse_ranked: f64,
+    pub mae_ranked: f64,
+    /// Keeping k random sources (mean over `random_draws` draws).
+    pub rmse_random: f64,
+    pub mae_random: f64,
+    /// References that contributed.
+    pub samples: usize,
+}
+
+/// The view-pruning experiment over the first `max_samples` samples:
+/// rank with all N sources (10 cycles), then for k = N … 1 rerun with the
+/// top-k and with random k sources (`cycles` × k iterations each).
+pub fn pruning_experiment(
+    model: &RamDepth,
+    dataset: &dyn MultiViewDataset,
+    pipeline: &Pipeline,
+    cycles: usize,
+    max_samples: usize,
+    random_draws: usize,
+    seed: u64,
+    device: &Device,
+) -> Result<Vec<PruningRow>, TrainError> {
+    let count = max_samples.min(dataset.len());
+    let n = if count > 0 { dataset.sample(0).map_err(|e| TrainError::Data(e.to_string()))?.num_sources() } else { 0 };
+    if n < 2 {
+        return Err(TrainError::Data(format!("view pruning needs samples with at least 2 sources (found {n})")));
+    }
+    let mut ranked = vec![MetricsMean::default(); n + 1];
+    let mut random = vec![MetricsMean::default(); n + 1];
+    let mut rng = StdRng::seed_from_u64(seed);
+    let model = model.valid();
+    let error = |sample: MultiViewSample, k: usize| -> Result<Option<crate::metrics::DepthMetrics>, TrainError> {
+        let (depth, gt, _) = rank_sample(&model, sample, pipeline, cycles * k, device)?;
+        Ok(image_metrics(&depth, &gt))
+    };
+    for i in 0..count {
+        let sample = dataset.sample(i).map_err(|e| TrainError::Data(e.to_string()))?;
+        if sample.num_sources() != n {
+            continue;
+        }
+        let (_, _, order) = rank_sample(&model, sample.clone(), pipeline, cycles * n, device)?;
+        let order: Vec<usize> = order.iter().map(|r| r.source).collect();
+        for k in 1..=n {
+            if let Some(m) = error(select_sources(&sample, &order[..k]), k)? {
+                ranked[k].add(&m);
+            }
+            let mut draws = MetricsMean::default();
+            for _ in 0..random_draws.max(1) {
+                let mut pick: Vec<usize> = (0..n).collect();
+                pick.shuffle(&mut rng);
+                if let Some(m) = error(select_sources(&sample, &pick[..k]), k)? {
+                    draws.add(&m);
+                }
+            }
+            if let Some(m) = draws.mean() {
+                random[k].add(&crate::metrics::DepthMetrics { images: 1, ..m });
+            }
+        }
+    }
+    Ok((1..=n)
+        .rev()
+        .filter_map(|k| {
+            let (r, q) = (ranked[k].mean()?, random[k].mean()?);
+            Some(PruningRow { views: k, rmse_ranked: r.rmse, mae_ranked: r.mae, rmse_random: q.rmse, mae_random: q.mae, samples: r.images })
+        })
+        .collect())
+}
+
+/// CSV of the pruning rows.
+pub fn pruning_csv(rows: &[PruningRow]) -> String {
+    let mut out = String::from("views,rmse_ranked,rmse_random,mae_ranked,mae_random,samples\n");
+    for r in rows {
+        out += &format!("{},{},{},{},{},{}\n", r.views, r.rmse_ranked, r.rmse_random, r.mae_ranked, r.mae_random, r.samples);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ramdepth_data::{DepthMap, Image, SampleId, ViewId};
+
+    #[test]
+    fn select_sources_keeps_cameras_with_their_images() {
+        let image = |v: f32| Image { width: 1, height: 1, data: vec![v; 3] };
+        let k = |f: f64| [[f, 0.0, 0.0], [0.0, f, 0.0], [0.0, 0.0, 1.0]];
+        let e = |t: f64| {
+            let mut m = ramdepth_data::geometry::IDENTITY4;
+            m[0][3] = t;
+            m
+        };
+        let sample = MultiViewSample {
+            reference: image(0.0),
+            sources: vec![image(1.0), image(2.0), image(3.0)],
+            intrinsics: vec![k(10.0), k(11.0), k(12.0), k(13.0)],
+            extrinsics: vec![e(0.0), e(1.0), e(2.0), e(3.0)],
+            depth: DepthMap::empty(1, 1),
+            scale: 1.0,
+            id: SampleId {
+                dataset: ramdepth_data::DatasetKind::BlendedMvs,
+                scene: "s".into(),
+                reference: ViewId::new(0),
+                sources: (1..4).map(ViewId::new).collect(),
+                light: None,
+            },
+        };
+        let s = select_sources(&sample, &[2, 0]);
+        assert_eq!(s.sources.iter().map(|i| i.data[0]).collect::<Vec<_>>(), vec![3.0, 1.0]);
+        assert_eq!(s.intrinsics.iter().map(|k| k[0][0]).collect::<Vec<_>>(), vec![10.0, 13.0, 11.0]);
+        assert_eq!(s.extrinsics.iter().map(|e| e[0][3]).collect::<Vec<_>>(), vec![0.0, 3.0, 1.0]);
+        assert_eq!(s.id.sources, vec![ViewId::new(3), ViewId::new(1)]);
+        assert!(s.check().is_ok());
+    }
+}
+
+/// Writes `pruning.csv` and `pruning.svg` (RMSE against views kept).
+pub fn write_pruning(rows: &[PruningRow], dir: &std::path::Path) -> Result<(), TrainError> {
+    std::fs::create_dir_all(dir).map_err(|e| TrainError::Io { path: dir.display().to_string(), message: e.to_string() })?;
+    let csv = dir.join("pruning.csv");
+    std::fs::write(&csv, pruning_csv(rows)).map_err(|e| TrainError::Io { path: csv.display().to_string(), message: e.to_string() })?;
+    let series = |f: fn(&PruningRow) -> f64| rows.iter().map(|r| (r.views as f64, f(r))).collect::<Vec<_>>();
+    crate::plot::line_chart(
+        "view pruning: RMSE keeping the best-ranked sources (blue) or random ones (orange)",
+        "views kept",
+        &[("by keyframe score", "#1f77b4", series(|r| r.rmse_ranked)), ("random", "#ff7f0e", series(|r| r.rmse_random))],
+        &dir.join("pruning.svg"),
+    )
+}

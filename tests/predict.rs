@@ -1,0 +1,226 @@
+//! `predict` and `rank` end to end with a briefly trained tiny model
+//! (trained once, shared by the tests of this binary): a generated scene
+//! written as a COLMAP text model is predicted close to its true depth, the
+//! fused PLY has the reported vertex count, a corrupted source drops in the
+//! keyframe ranking, and bad inputs give errors naming what is wrong.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use burn::tensor::Device;
+use ramdepth_data::formats::pfm::read_pfm;
+use ramdepth_data::{read_ply_header, write_dataset, ColmapScene, Format, Image, SynthConfig};
+use ramdepth_model::{RamDepth, RamDepthConfig};
+use ramdepth_tests::{train_quietly, training_config};
+use ramdepth_train::data::{open_spec, pipeline, DatasetSpec};
+use ramdepth_train::interchange::load_model;
+use ramdepth_train::predict::{predict_scene, PredictOptions};
+use ramdepth_train::rank::rank_sample;
+use ramdepth_train::trainer::StartOptions;
+
+/// The shared model: tiny, 300 steps at 128×96 (2 sources, 4 iterations),
+/// a few minutes on 2 cores. Its keyframe scores already tell a heavily
+/// blurred source apart (at 80×64 they do not yet).
+const STEPS: usize = 300;
+const SIZE: (usize, usize) = (128, 96);
+/// Mean relative depth error |D − D_gt| / D_gt over the COLMAP scene's
+/// views that the trained model must stay under; the untrained model
+/// scores 1.00 and the trained one 0.57 (measured).
+const REL_TOL: f64 = 0.7;
+
+struct Shared {
+    _dir: tempfile::TempDir,
+    checkpoint: PathBuf,
+    data: PathBuf,
+}
+
+/// Trains the tiny model once for all tests of this binary.
+fn shared() -> &'static Shared {
+    static SHARED: OnceLock<Shared> = OnceLock::new();
+    SHARED.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let data = dir.path().join("data");
+        let cfg = config(dir.path(), &data);
+        let report = train_quietly(&cfg, StartOptions::default());
+        let checkpoint = report.run_dir.join("checkpoints").join(ramdepth_train::checkpoint::step_name(STEPS));
+        Shared { _dir: dir, checkpoint, data }
+    })
+}
+
+fn config(dir: &Path, data: &Path) -> ramdepth_train::config::RunConfig {
+    let mut cfg = training_config(dir, data, "predict", STEPS, STEPS);
+    (cfg.data.width, cfg.data.height) = SIZE;
+    let g = cfg.data.generate.as_mut().unwrap();
+    (g.width, g.height) = SIZE;
+    cfg
+}
+
+fn trained() -> RamDepth {
+    load_model(&shared().checkpoint, Some(&RamDepthConfig::tiny()), &Device::flex()).unwrap().0
+}
+
+fn colmap_scene(root: &Path, seed: u64, views: usize) -> PathBuf {
+    let config = SynthConfig { scenes: 1, views, width: SIZE.0, height: SIZE.1, seed, ..SynthConfig::default() };
+    write_dataset(Format::Colmap, &config, root).unwrap();
+    root.join("scene000")
+}
+
+fn options() -> PredictOptions {
+    PredictOptions { sources: 2, candidates: 4, cycles: 2, quiet: true, ..PredictOptions::default() }
+}
+
+/// Mean over views of Σ|D − D_gt| / Σ D_gt on valid ground truth.
+fn relative_error(out: &Path, scene: &Path, names: &[String]) -> f64 {
+    let per_view: Vec<f64> = names
+        .iter()
+        .map(|n| {
+            let stem = Path::new(n).with_extension("");
+            let pred = read_pfm(&out.join("depth").join(&stem).with_extension("pfm")).unwrap();
+            let gt = read_pfm(&scene.join("depth_gt").join(&stem).with_extension("pfm")).unwrap();
+            assert_eq!((pred.width, pred.height), (gt.width, gt.height), "{n}: predicted at another size");
+            let (err, sum) = pred.data.iter().zip(&gt.data).filter(|(_, g)| **g > 0.0).fold((0.0, 0.0), |(e, s), (p, g)| (e + (p - g).abs() as f64, s + *g as f64));
+            err / sum
+        })
+        .collect();
+    per_view.iter().sum::<f64>() / per_view.len() as f64
+}
+
+#[test]
+fn colmap_round_trip_predicts_the_scene_depth_and_a_ply() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene_dir = colmap_scene(&dir.path().join("colmap"), 11, 5);
+    let scene = ColmapScene::open(&scene_dir, &scene_dir.join("images")).unwrap();
+    let names: Vec<String> = scene.views().iter().map(|v| v.name.clone()).collect();
+    let device = Device::flex();
+
+    let untrained_out = dir.path().join("untrained");
+    predict_scene(&RamDepthConfig::tiny().init(&device), &scene, &PredictOptions { fusion: None, ..options() }, &untrained_out, &device).unwrap();
+    let untrained = relative_error(&untrained_out, &scene_dir, &names);
+
+    let out = dir.path().join("out");
+    let report = predict_scene(&trained(), &scene, &options(), &out, &device).unwrap();
+    assert_eq!(report.views.len(), 5);
+    for v in &report.views {
+        assert_eq!(v.sources.len(), 2, "{}: two sources kept out of the candidates", v.name);
+        assert!(v.sources.iter().all(|s| s.view != v.name));
+        for ext in ["pfm", "exr", "npy", "png"] {
+            assert!(v.files.iter().any(|f| f.extension().unwrap() == ext && f.is_file()), "{}: no .{ext}", v.name);
+        }
+    }
+    let trained = relative_error(&out, &scene_dir, &names);
+    eprintln!("relative depth error on the COLMAP scene: untrained {untrained:.3}, trained {trained:.3}");
+    assert!(trained < REL_TOL, "trained model's relative error {trained:.3} ≥ {REL_TOL}");
+    assert!(trained < 0.8 * untrained, "training did not help: {trained:.3} vs untrained {untrained:.3}");
+
+    let ply = report.point_cloud.as_ref().unwrap();
+    let header = read_ply_header(ply).unwrap();
+    assert_eq!(header.vertex_count, report.points);
+    assert!(report.points > 0, "the consistency filter kept no point");
+    let (points, colors) = ramdepth_data::formats::ply::read_ply(ply).unwrap();
+    assert_eq!((points.len(), colors.len()), (report.points, report.points));
+}
+
+/// A heavy box blur: what a motion-blurred keyframe looks like to matching.
+fn blurred(img: &Image, radius: usize) -> Image {
+    let (w, h) = (img.width, img.height);
+    let mut out = img.clone();
+    for c in 0..3 {
+        for y in 0..h {
+            for x in 0..w {
+                let (mut s, mut n) = (0.0, 0.0);
+                for yy in y.saturating_sub(radius)..(y + radius + 1).min(h) {
+                    for xx in x.saturating_sub(radius)..(x + radius + 1).min(w) {
+                        s += img.at(c, xx, yy);
+                        n += 1.0;
+                    }
+                }
+                *out.at_mut(c, x, y) = s / n;
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn blurred_source_drops_in_the_ranking() {
+    let shared = shared();
+    let cfg = config(Path::new("unused"), &shared.data);
+    let dataset = open_spec(&DatasetSpec::new(cfg.data.kind, &shared.data, "val", 3)).unwrap();
+    let (model, device) = (trained(), Device::flex());
+    let pipeline = pipeline(&cfg.data, false);
+    let (mut trials, mut last) = (0, 0);
+    for i in 0..dataset.len().min(6) {
+        let sample = dataset.sample(i).unwrap();
+        for j in 0..sample.num_sources() {
+            let mut corrupted = sample.clone();
+            corrupted.sources[j] = blurred(&sample.sources[j], 8);
+            let (_, _, ranked) = rank_sample(&model, corrupted, &pipeline, 4 * 3, &device).unwrap();
+            trials += 1;
+            last += (ranked.last().unwrap().source == j) as usize;
+        }
+    }
+    eprintln!("blurred source ranked last in {last} of {trials} trials (chance: 1 in 3)");
+    assert!(trials >= 12);
+    // Measured 18 of 18 on the model of this setup (16 of 18 at radius 6).
+    assert!(last * 10 >= trials * 7, "a blurred source should rank last: only {last} of {trials} times");
+}
+
+#[test]
+fn bad_inputs_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    let model = RamDepthConfig::tiny().init(&device);
+
+    // A malformed line in images.txt: file and line named.
+    let scene_dir = colmap_scene(&dir.path().join("bad"), 3, 3);
+    let images_txt = scene_dir.join("sparse/images.txt");
+    let text = std::fs::read_to_string(&images_txt).unwrap();
+    let first_image_line = text.lines().position(|l| !l.starts_with('#')).unwrap() + 1;
+    let broken: Vec<String> =
+        text.lines().enumerate().map(|(i, l)| if i + 1 == first_image_line { l.replacen(' ', " x", 2) } else { l.to_string() }).collect();
+    std::fs::write(&images_txt, broken.join("\n") + "\n").unwrap();
+    let e = ColmapScene::open(&scene_dir, &scene_dir.join("images")).unwrap_err().to_string();
+    assert!(e.contains("images.txt") && e.contains(&format!(":{first_image_line}")), "{e}");
+    std::fs::write(&images_txt, &text).unwrap();
+
+    // An image listed but missing.
+    let scene = ColmapScene::open(&scene_dir, &scene_dir.join("images")).unwrap();
+    let missing = scene_dir.join("images").join(&scene.views()[1].name);
+    std::fs::remove_file(&missing).unwrap();
+    let e = predict_scene(&model, &scene, &options(), &dir.path().join("o1"), &device).unwrap_err().to_string();
+    assert!(e.contains(&missing.display().to_string()), "{e}");
+
+    // A reference whose only other view looks the other way: no usable source.
+    let lone = colmap_scene(&dir.path().join("lone"), 4, 2);
+    let images_txt = lone.join("sparse/images.txt");
+    let text = std::fs::read_to_string(&images_txt).unwrap();
+    let mut poses = 0;
+    let turned: Vec<String> = text
+        .lines()
+        .map(|l| {
+            let f: Vec<&str> = l.split_whitespace().collect();
+            // Pose lines have 10 fields (POINTS2D lines a multiple of 3).
+            if l.starts_with('#') || f.len() != 10 {
+                return l.to_string();
+            }
+            poses += 1;
+            if poses != 2 {
+                return l.to_string();
+            }
+            // Turn the second camera 180° about its own y axis, keeping its
+            // centre: q' = q_turn · q, t' = R_turn · t, q_turn = (0, 0, 1, 0).
+            let v: Vec<f64> = f[1..8].iter().map(|x| x.parse().unwrap()).collect();
+            let (w, x, y, z) = (v[0], v[1], v[2], v[3]);
+            format!("{} {} {} {} {} {} {} {} {} {}", f[0], -y, z, w, -x, -v[4], v[5], -v[6], f[8], f[9])
+        })
+        .collect();
+    assert_eq!(poses, 2);
+    std::fs::write(&images_txt, turned.join("\n") + "\n").unwrap();
+    let scene = ColmapScene::open(&lone, &lone.join("images")).unwrap();
+    let first = scene.views()[0].name.clone();
+    let e = predict_scene(&model, &scene, &PredictOptions { references: vec![first.clone()], ..options() }, &dir.path().join("o2"), &device)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains(&first) && e.contains("no usable source"), "{e}");
+}
+
