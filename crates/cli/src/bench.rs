@@ -1,4 +1,4 @@
-use ramdepth_model::{device_by_name, RamDepthConfig};
+use ramdepth_model::RamDepthConfig;
 use ramdepth_train::bench::{bench_inference, bench_train_step, BenchResult};
 
 #[derive(clap::Args)]
@@ -6,6 +6,9 @@ pub struct Args {
     /// Backend: flex (default), ndarray, wgpu.
     #[arg(long, default_value = "flex")]
     device: String,
+    /// Float precision: f32 (default), bf16 or f16.
+    #[arg(long, default_value = "f32")]
+    precision: String,
     /// Model preset: paper (default) or tiny.
     #[arg(long, default_value = "paper")]
     model: String,
@@ -37,9 +40,9 @@ fn print(r: &BenchResult) {
 }
 
 pub fn run(args: Args) -> Result<(), String> {
-    let device = device_by_name(&args.device)?;
+    let device = ramdepth_model::device::device_with_precision(&args.device, &args.precision)?;
     let config = RamDepthConfig::preset(&args.model).ok_or(format!("unknown model preset `{}`", args.model))?;
-    println!("model {}, device {}, median of {} runs", args.model, args.device, args.repeats);
+    println!("model {}, device {} ({}), median of {} runs", args.model, args.device, args.precision, args.repeats);
     println!("| measurement | time | achieved | peak RSS |");
     println!("|---|---|---|---|");
     for s in &args.inference {

@@ -24,17 +24,19 @@ pub struct Args {
 pub fn run(args: Args) -> Result<(), String> {
     let config = RunConfig::from_file(&args.config).map_err(|e| e.to_string())?;
     let model_config = config.model.resolve()?;
-    let inner = ramdepth_model::device_by_name(&config.device)?;
+    // Before anything runs on the device: a precision is set only once.
+    let inner = config.inner_device().map_err(|e| e.to_string())?;
     if ramdepth_train::data::ensure_generated(&config.data).map_err(|e| e.to_string())? {
         println!("generated a synthetic {:?} dataset at {}", config.data.kind, config.data.root.display());
     }
     let (mut source, val) =
         ramdepth_train::data::prepare(&config.data, config.train.batch_size, config.seed, &inner).map_err(|e| e.to_string())?;
     println!(
-        "training {} ({} parameters) on {} for {} steps; {} validation samples; run folder {}",
+        "training {} ({} parameters) on {} ({}) for {} steps; {} validation samples; run folder {}",
         config.model.preset,
         model_config.init(&inner).parameter_count(),
         config.device,
+        config.precision,
         config.train.steps,
         val.len(),
         config.run_dir().display()

@@ -19,3 +19,32 @@ pub fn device_by_name(name: &str) -> Result<Device, String> {
         other => Err(format!("unknown device `{other}`: expected one of {}", DEVICE_NAMES.join(", "))),
     }
 }
+
+/// Float precisions a run can ask for.
+pub const PRECISIONS: &[&str] = &["f32", "bf16", "f16"];
+
+/// The device for a name with its default float type set to `precision`
+/// (`f32`, `bf16`, `f16`). burn 0.22 has no autocast: a reduced precision
+/// applies to every float tensor, weights and optimizer state included.
+/// Refused where the device cannot compute in that type, or once the
+/// device has already been used at another precision.
+pub fn device_with_precision(name: &str, precision: &str) -> Result<Device, String> {
+    use burn::tensor::FloatDType;
+    let mut device = device_by_name(name)?;
+    let dtype = match precision {
+        "f32" => FloatDType::F32,
+        "bf16" => FloatDType::BF16,
+        "f16" => FloatDType::F16,
+        other => return Err(format!("unknown precision `{other}`: expected one of {}", PRECISIONS.join(", "))),
+    };
+    if device.settings().float_dtype == dtype {
+        return Ok(device);
+    }
+    if !device.supports_dtype(dtype) {
+        return Err(format!("the {name} device cannot compute in {precision}"));
+    }
+    device
+        .configure(dtype)
+        .map_err(|e| format!("cannot switch the {name} device to {precision} ({e}): set the precision before anything runs on it"))?;
+    Ok(device)
+}

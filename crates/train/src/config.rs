@@ -17,6 +17,11 @@ pub struct RunConfig {
     /// Backend: flex, ndarray or wgpu.
     #[serde(default = "default_device")]
     pub device: String,
+    /// Float precision: `f32` (default), `bf16` or `f16`, where the device
+    /// computes in it. burn 0.22 has no autocast, so this is the precision
+    /// of everything, weights and AdamW state included.
+    #[serde(default = "default_precision")]
+    pub precision: String,
     #[serde(default = "default_output")]
     pub output_dir: PathBuf,
     #[serde(default)]
@@ -166,8 +171,11 @@ pub struct TrainSection {
     pub max_nonfinite: usize,
 }
 
-fn default_device() -> String {
+pub(crate) fn default_device() -> String {
     "flex".into()
+}
+fn default_precision() -> String {
+    "f32".into()
 }
 fn default_output() -> PathBuf {
     "runs".into()
@@ -184,7 +192,7 @@ fn default_spread() -> f64 {
 fn default_scene_kind() -> String {
     "room".into()
 }
-fn yes() -> bool {
+pub(crate) fn yes() -> bool {
     true
 }
 fn one() -> f64 {
@@ -232,11 +240,19 @@ impl RunConfig {
         if !ramdepth_model::device::DEVICE_NAMES.contains(&config.device.as_str()) {
             return Err(err(format!("device: unknown device `{}` (expected one of {:?})", config.device, ramdepth_model::device::DEVICE_NAMES)));
         }
+        if !ramdepth_model::device::PRECISIONS.contains(&config.precision.as_str()) {
+            return Err(err(format!("precision: unknown precision `{}` (expected one of {:?})", config.precision, ramdepth_model::device::PRECISIONS)));
+        }
         Ok(config)
     }
 
     pub fn run_dir(&self) -> PathBuf {
         self.output_dir.join(&self.name)
+    }
+
+    /// The (inner, non-autodiff) device at the configured precision.
+    pub fn inner_device(&self) -> Result<burn::tensor::Device, TrainError> {
+        ramdepth_model::device::device_with_precision(&self.device, &self.precision).map_err(TrainError::Other)
     }
 
     pub fn to_toml(&self) -> String {

@@ -11,7 +11,7 @@ use ramdepth_data::{Fit, MultiViewDataset, Pipeline};
 use ramdepth_model::RamDepth;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{DatasetKind, GenerateSection, ModelSection};
+use crate::config::{default_device, yes, DatasetKind, GenerateSection, ModelSection};
 use crate::data::{self, DatasetSpec};
 use crate::error::TrainError;
 use crate::metrics::{depth_to_disparity, image_metrics, table, DepthMetrics, MetricsMean};
@@ -85,9 +85,6 @@ pub struct EvalData {
     pub generate: Option<GenerateSection>,
 }
 
-fn default_device() -> String {
-    "flex".into()
-}
 fn default_output() -> PathBuf {
     "runs/eval".into()
 }
@@ -96,9 +93,6 @@ fn default_split() -> String {
 }
 fn four() -> usize {
     4
-}
-fn yes() -> bool {
-    true
 }
 
 impl EvalConfig {

@@ -139,7 +139,7 @@ pub fn train(
             "the ndarray backend has no backward for bilinear interpolation, which `convex_upsampling = false` trains through: use flex or wgpu".into(),
         ));
     }
-    let device = ramdepth_model::device_by_name(&config.device).map_err(TrainError::Other)?.autodiff();
+    let device = config.inner_device()?.autodiff();
     // The optimizer record loads onto burn's default device; pin it to ours.
     if std::env::var_os("BURN_DEVICE").is_none() {
         std::env::set_var("BURN_DEVICE", &config.device);
