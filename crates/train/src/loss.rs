@@ -1,6 +1,6 @@
 //! The gamma-weighted L1 sequence loss (SPEC, "Loss and optimisation").
 
-use burn::tensor::Tensor;
+use burn::tensor::{FloatDType, Tensor};
 
 /// L = Σₛ γ^(S−1−s) · mean over valid pixels |D_gt − Dˢ|.
 ///
@@ -8,13 +8,17 @@ use burn::tensor::Tensor;
 /// valid where finite and > 0. The mean is taken per batch item and averaged
 /// over the items that have a valid pixel: an item with none contributes
 /// nothing, and a batch with none gives a loss of 0 (never NaN).
+///
+/// Computed in f32 whatever the run's precision: pixel counts and sums
+/// over a whole image do not fit a 16-bit float's mantissa.
 pub fn sequence_loss(depths: &[Tensor<4>], gt: Tensor<4>, gamma: f32) -> Tensor<1> {
     let [b, _, h, w] = gt.dims();
+    let gt = gt.cast(FloatDType::F32);
     let valid = gt.clone().is_finite().bool_and(gt.clone().greater_elem(0.0));
     // Invalid ground truth is replaced by 0 before any arithmetic so that NaN
     // and ±inf never reach the graph.
     let gt = gt.mask_fill(valid.clone().bool_not(), 0.0).reshape([b, h * w]);
-    let valid = valid.float().reshape([b, h * w]);
+    let valid = valid.float().cast(FloatDType::F32).reshape([b, h * w]);
     let count = valid.clone().sum_dim(1); // [B, 1]
     let has_pixels = count.clone().greater_elem(0.0).float();
     let items = has_pixels.clone().sum().clamp_min(1.0);
@@ -22,7 +26,7 @@ pub fn sequence_loss(depths: &[Tensor<4>], gt: Tensor<4>, gamma: f32) -> Tensor<
     let s = depths.len();
     let mut total: Option<Tensor<1>> = None;
     for (i, d) in depths.iter().enumerate() {
-        let err = (d.clone().reshape([b, h * w]) - gt.clone()).abs() * valid.clone();
+        let err = (d.clone().cast(FloatDType::F32).reshape([b, h * w]) - gt.clone()).abs() * valid.clone();
         let per_item = err.sum_dim(1) * weight.clone();
         let term = per_item.sum().div(items.clone()).mul_scalar(gamma.powi((s - 1 - i) as i32));
         total = Some(match total {
