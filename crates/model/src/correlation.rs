@@ -34,6 +34,9 @@ impl CorrelationVolume {
     /// coordinates, i.e. torch `grid_sample(align_corners=True,
     /// padding_mode="zeros")`, written as four gathers so that its backward
     /// is a scatter-add on every backend.
+    ///
+    /// The in-grid tests are made once per corner column and row, and the
+    /// bilinear weights once per axis, rather than once per corner.
     pub fn lookup(&self, coords: Tensor<4>, offsets: Option<Tensor<4>>, radius: usize) -> Tensor<4> {
         let (b, h, w) = (self.batch, self.height, self.width);
         let side = 2 * radius + 1;
@@ -54,25 +57,25 @@ impl CorrelationVolume {
         let y0 = y.clone().floor();
         let fx = x - x0.clone();
         let fy = y - y0.clone();
+        let x1 = x0.clone().add_scalar(1.0);
+        let y1 = y0.clone().add_scalar(1.0);
+        let within = |t: &Tensor<2>, last: usize| {
+            t.clone().greater_equal_elem(0.0).bool_and(t.clone().lower_equal_elem(last as f32))
+        };
+        let (in_x0, in_x1, in_y0, in_y1) = (within(&x0, w - 1), within(&x1, w - 1), within(&y0, h - 1), within(&y1, h - 1));
+        let col = |t: Tensor<2>| t.clamp(0.0, (w - 1) as f32);
+        let row = |t: Tensor<2>| t.clamp(0.0, (h - 1) as f32).mul_scalar(w as f32);
+        let (c0, c1, r0, r1) = (col(x0), col(x1), row(y0), row(y1));
+        let (wx0, wy0) = (fx.clone().neg().add_scalar(1.0), fy.clone().neg().add_scalar(1.0));
         let mut out: Option<Tensor<2>> = None;
-        for (cx, cy, wx, wy) in [
-            (0.0, 0.0, fx.clone().neg().add_scalar(1.0), fy.clone().neg().add_scalar(1.0)),
-            (1.0, 0.0, fx.clone(), fy.clone().neg().add_scalar(1.0)),
-            (0.0, 1.0, fx.clone().neg().add_scalar(1.0), fy.clone()),
-            (1.0, 1.0, fx, fy),
+        for (c, r, wx, wy, in_x, in_y) in [
+            (c0.clone(), r0.clone(), wx0.clone(), wy0.clone(), in_x0.clone(), in_y0.clone()),
+            (c1.clone(), r0, fx.clone(), wy0, in_x1.clone(), in_y0),
+            (c0, r1.clone(), wx0, fy.clone(), in_x0, in_y1.clone()),
+            (c1, r1, fx, fy, in_x1, in_y1),
         ] {
-            let xi = x0.clone().add_scalar(cx);
-            let yi = y0.clone().add_scalar(cy);
-            let inside = xi
-                .clone()
-                .greater_equal_elem(0.0)
-                .bool_and(xi.clone().lower_equal_elem((w - 1) as f32))
-                .bool_and(yi.clone().greater_equal_elem(0.0))
-                .bool_and(yi.clone().lower_equal_elem((h - 1) as f32));
-            let index: Tensor<2, Int> = (yi.clamp(0.0, (h - 1) as f32).mul_scalar(w as f32)
-                + xi.clamp(0.0, (w - 1) as f32))
-            .int();
-            let weight = (wx * wy).mask_fill(inside.bool_not(), 0.0);
+            let index: Tensor<2, Int> = (r + c).int();
+            let weight = (wx * wy).mask_fill(in_x.bool_and(in_y).bool_not(), 0.0);
             let v = self.volume.clone().gather(1, index) * weight;
             out = Some(match out {
                 Some(o) => o + v,

@@ -9,7 +9,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::batch_norm::BatchNorm2d;
 use crate::config::RamDepthConfig;
-use crate::layers::conv_k;
+use crate::layers::{conv_forward, conv_k};
 
 /// conv + BN, the unit of the stem and of each downsample branch.
 #[derive(Module, Debug)]
@@ -27,7 +27,7 @@ impl ConvBn {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward(self.conv.forward(x))
+        self.bn.forward(conv_forward(&self.conv, x))
     }
 }
 
@@ -54,8 +54,8 @@ impl ResidualBlock {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = relu(self.bn1.forward(self.conv1.forward(x.clone())));
-        let y = relu(self.bn2.forward(self.conv2.forward(y)));
+        let y = relu(self.bn1.forward(conv_forward(&self.conv1, x.clone())));
+        let y = relu(self.bn2.forward(conv_forward(&self.conv2, y)));
         let x = match &self.downsample {
             Some(d) => d.forward(x),
             None => x,
@@ -103,6 +103,6 @@ impl Encoder {
         for block in self.stages.iter().flatten() {
             x = block.forward(x);
         }
-        self.out.forward(x)
+        conv_forward(&self.out, x)
     }
 }

@@ -2,7 +2,9 @@
 
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::PaddingConfig2d;
-use burn::tensor::Device;
+use burn::tensor::module::conv2d;
+use burn::tensor::ops::ConvOptions;
+use burn::tensor::{Device, Slice, Tensor};
 
 /// A biased convolution with "same" padding for odd kernels (k/2 each side).
 pub fn conv(
@@ -22,4 +24,68 @@ pub fn conv(
 /// Square-kernel shorthand for [`conv`].
 pub fn conv_k(channels_in: usize, channels_out: usize, k: usize, stride: usize, device: &Device) -> Conv2d {
     conv(channels_in, channels_out, [k, k], stride, device)
+}
+
+/// `conv.forward(x)`, with 1×1 convolutions (any stride, no padding) as a
+/// matrix product `[C_out, C_in] · [C_in, H·W]`.
+///
+/// Same result as burn's convolution up to the order of the sums. burn-flex
+/// runs a strided 1×1 through its generic im2col path, and under autodiff
+/// every convolution's backward through `conv_transpose` and a convolution
+/// with the output gradient as its kernel; the matmul's backward is two
+/// matmuls, and it keeps only the input it would keep anyway. Larger kernels
+/// stay with burn: as a matmul they would keep the k²-times larger im2col
+/// matrix for the backward.
+pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let [kh, kw] = conv.kernel_size;
+    let unpadded = matches!(conv.padding, PaddingConfig2d::Valid | PaddingConfig2d::Explicit(0, 0, 0, 0));
+    if kh != 1 || kw != 1 || !unpadded || conv.groups != 1 {
+        return conv.forward(x);
+    }
+    let [sh, sw] = conv.stride;
+    let x = if sh != 1 || sw != 1 {
+        let [_, _, h, w] = x.dims();
+        x.slice([
+            Slice::from(..),
+            Slice::from(..),
+            Slice::new(0, Some(h as isize), sh as isize),
+            Slice::new(0, Some(w as isize), sw as isize),
+        ])
+    } else {
+        x
+    };
+    let [b, cin, h, w] = x.dims();
+    let weight = conv.weight.val();
+    let cout = weight.dims()[0];
+    let out = weight.reshape([1, cout, cin]).matmul(x.reshape([b, cin, h * w]));
+    let out = match &conv.bias {
+        Some(bias) => out + bias.val().reshape([1, cout, 1]),
+        None => out,
+    };
+    out.reshape([b, cout, h, w])
+}
+
+/// Several convolutions of the same input and geometry (kernel, stride,
+/// padding; biased) run as one, their output channels concatenated in order:
+/// one im2col and one larger GEMM instead of one each.
+pub fn fused_conv_forward(convs: &[&Conv2d], x: Tensor<4>) -> Tensor<4> {
+    let first = convs[0];
+    let PaddingConfig2d::Explicit(top, left, bottom, right) = first.padding else {
+        panic!("fused convolutions need explicit padding");
+    };
+    for c in convs {
+        assert!(
+            c.kernel_size == first.kernel_size
+                && c.stride == first.stride
+                && c.dilation == first.dilation
+                && c.groups == 1
+                && c.padding == first.padding
+                && c.bias.is_some(),
+            "fused convolutions must share their geometry"
+        );
+    }
+    let weight = Tensor::cat(convs.iter().map(|c| c.weight.val()).collect(), 0);
+    let bias = Tensor::cat(convs.iter().map(|c| c.bias.as_ref().expect("biased").val()).collect(), 0);
+    let options = ConvOptions::new_with_padding(first.stride, [(top, bottom), (left, right)], first.dilation, 1);
+    conv2d(x, weight, Some(bias), options)
 }

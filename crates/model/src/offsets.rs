@@ -7,7 +7,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::config::RamDepthConfig;
 use crate::encoder::ConvBn;
-use crate::layers::conv_k;
+use crate::layers::{conv_forward, conv_k};
 
 #[derive(Module, Debug)]
 pub struct OffsetHead {
@@ -28,6 +28,6 @@ impl OffsetHead {
 
     pub fn forward(&self, context: Tensor<4>, hidden: Tensor<4>, depth: Tensor<4>) -> Tensor<4> {
         let x = Tensor::cat(vec![context, hidden, depth], 1);
-        self.out.forward(relu(self.conv.forward(x)))
+        conv_forward(&self.out, relu(self.conv.forward(x)))
     }
 }

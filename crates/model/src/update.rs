@@ -7,7 +7,7 @@ use burn::tensor::activation::{relu, sigmoid, tanh};
 use burn::tensor::{Device, Tensor};
 
 use crate::config::RamDepthConfig;
-use crate::layers::{conv, conv_k};
+use crate::layers::{conv, conv_forward, conv_k, fused_conv_forward};
 
 /// One ConvGRU with a 1-D kernel (1×5 or 5×1).
 #[derive(Module, Debug)]
@@ -24,10 +24,13 @@ impl ConvGru {
     }
 
     pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
+        let hidden = h.dims()[1];
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
-        let z = sigmoid(self.convz.forward(hx.clone()));
-        let r = sigmoid(self.convr.forward(hx));
-        let q = tanh(self.convq.forward(Tensor::cat(vec![r * h.clone(), x], 1)));
+        // convz and convr read the same input: one convolution computes both.
+        let zr = sigmoid(fused_conv_forward(&[&self.convz, &self.convr], hx));
+        let z = zr.clone().slice_dim(1, 0..hidden);
+        let r = zr.slice_dim(1, hidden..2 * hidden);
+        let q = tanh(conv_forward(&self.convq, Tensor::cat(vec![r * h.clone(), x], 1)));
         // h = (1 − z)·h + z·q
         h.clone() + z * (q - h)
     }
@@ -72,12 +75,12 @@ impl UpdateBlock {
         corr: Tensor<4>,
         depth: Tensor<4>,
     ) -> (Tensor<4>, Tensor<4>) {
-        let c = relu(self.corr1.forward(relu(self.corr0.forward(corr))));
-        let d = relu(self.depth1.forward(relu(self.depth0.forward(depth.clone()))));
-        let m = relu(self.motion.forward(Tensor::cat(vec![c, d], 1)));
+        let c = relu(conv_forward(&self.corr1, relu(conv_forward(&self.corr0, corr))));
+        let d = relu(conv_forward(&self.depth1, relu(conv_forward(&self.depth0, depth.clone()))));
+        let m = relu(conv_forward(&self.motion, Tensor::cat(vec![c, d], 1)));
         let x = Tensor::cat(vec![context, m, depth], 1);
         let h = self.gru_v.forward(self.gru_h.forward(hidden, x.clone()), x);
-        let delta = self.head1.forward(relu(self.head0.forward(h.clone())));
+        let delta = conv_forward(&self.head1, relu(conv_forward(&self.head0, h.clone())));
         (h, delta)
     }
 }

@@ -9,7 +9,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::config::RamDepthConfig;
 use crate::geometry::SCALE;
-use crate::layers::conv_k;
+use crate::layers::{conv_forward, conv_k};
 
 /// Convex upsampling: each full-resolution pixel is a softmax-weighted
 /// combination of the 3×3 low-resolution neighbourhood.
@@ -34,7 +34,7 @@ impl ConvexUpsampler {
         let [b, _, h, w] = depth.dims();
         let s = SCALE;
         let x = Tensor::cat(vec![hidden, reference], 1);
-        let mask = self.conv1.forward(relu(self.conv0.forward(x))).mul_scalar(0.25);
+        let mask = conv_forward(&self.conv1, relu(conv_forward(&self.conv0, x))).mul_scalar(0.25);
         // channel k·64 + 8a + b → [B, k, a·8+b, h, w], softmax over k
         let mask = softmax(mask.reshape([b, 9, s * s, h, w]), 1);
         let padded = depth.pad([(1, 1), (1, 1)], PadMode::Constant(0.0));

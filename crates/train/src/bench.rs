@@ -123,11 +123,13 @@ pub fn bench_train_step(
     result(format!("training step {height}×{width}, {sources} sources, {iterations} iterations"), times, flops)
 }
 
-/// Where the time of one forward goes (for BENCHMARKS.md, "Profile"):
-/// `cargo test --workspace --lib stage_profile -- --ignored --nocapture`,
-/// size and iterations from `RAMDEPTH_PROFILE` (`HxW,iterations`, default
-/// `384x512,8`). flex is eager, but each timer still stops after reading a
-/// value back.
+/// Where the time goes (BENCHMARKS.md, "Profile"), as ignored tests:
+/// `cargo test --workspace --lib stage_profile -- --ignored --nocapture
+/// --test-threads=1` runs them all (one at a time: they time the machine).
+/// `stage_profile` breaks one inference down by stage, size and iterations
+/// from `RAMDEPTH_PROFILE` (`HxW,iterations`, default `384x512,8`); the
+/// others time single convolutions, raw matmuls and the fused GRU gates.
+/// flex is eager, but each timer still stops after reading a value back.
 #[cfg(test)]
 mod stage_profile {
     use std::time::Instant;
@@ -136,7 +138,7 @@ mod stage_profile {
     use burn::tensor::{Device, Tensor};
     use ramdepth_model::correlation::CorrelationVolume;
     use ramdepth_model::geometry::{project, source_geometries};
-    use ramdepth_model::layers::conv_forward;
+    use ramdepth_model::layers::{conv_forward, fused_conv_forward};
     use ramdepth_model::RamDepthConfig;
 
     use super::random_views;
@@ -304,6 +306,108 @@ mod stage_profile {
             }
             let s = start.elapsed().as_secs_f64() / reps as f64;
             println!("| matmul {m}x{k}x{n} | {:.2} ms | {:.1} GFLOP/s |", 1e3 * s, 2.0 * (m * n * k) as f64 / s / 1e9);
+        }
+    }
+
+    /// Forward + backward of single convolutions at 1/8 of 256×320 under
+    /// autodiff: burn's conv against [`conv_forward`].
+    #[test]
+    #[ignore]
+    fn conv_backward_profile() {
+        let device = Device::flex().autodiff();
+        let config = RamDepthConfig::paper();
+        let model = config.init(&device);
+        let (h, w) = (32, 40);
+        let up = &model.update;
+        let o = model.offsets.as_ref().unwrap();
+        let u = model.upsample.as_ref().unwrap();
+        let convs = [
+            ("corr0 1x1 81→256", &up.corr0),
+            ("corr1 3x3 256→192", &up.corr1),
+            ("depth0 7x7 1→128", &up.depth0),
+            ("motion 3x3 256→127", &up.motion),
+            ("gru convz 1x5 384→128", &up.gru_h.convz),
+            ("gru convz 5x1 384→128", &up.gru_v.convz),
+            ("head1 3x3 64→1", &up.head1),
+            ("offset 3x3 257→256", &o.conv.conv),
+            ("upsample 3x3 384→384", &u.conv0),
+            ("upsample 1x1 384→576", &u.conv1),
+        ];
+        for (name, conv) in convs {
+            let [cout, cin, kh, kw] = conv.weight.val().dims();
+            let x = Tensor::<4>::random([1, cin, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device)
+                .require_grad();
+            let g = Tensor::<4>::random([1, cout, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+            let run = |f: &dyn Fn(Tensor<4>) -> Tensor<4>| {
+                let grads = (f(x.clone()) * g.clone()).sum().backward();
+                let gx = x.grad(&grads).unwrap();
+                let gw = conv.weight.grad(&grads).unwrap();
+                let _ = gw.into_data();
+                gx
+            };
+            let burn_conv = |x: Tensor<4>| conv.forward(x);
+            let ours = |x: Tensor<4>| conv_forward(conv, x);
+            let a = run(&burn_conv);
+            let b = run(&ours);
+            let diff = (a - b).abs().max().into_scalar::<f32>();
+            let reps = 5;
+            let start = Instant::now();
+            for _ in 0..reps {
+                let _ = run(&burn_conv).into_data();
+            }
+            let s = start.elapsed().as_secs_f64() / reps as f64;
+            let start = Instant::now();
+            for _ in 0..reps {
+                let _ = run(&ours).into_data();
+            }
+            let s2 = start.elapsed().as_secs_f64() / reps as f64;
+            let flops = 6.0 * (cin * cout * kh * kw * h * w) as f64;
+            println!(
+                "| {name} | fwd+bwd {:.2} ms | {:.1} GFLOP/s | matmul {:.2} ms | {:.1} GFLOP/s | dx diff {diff:.2e} |",
+                1e3 * s,
+                flops / s / 1e9,
+                1e3 * s2,
+                flops / s2 / 1e9
+            );
+        }
+    }
+
+    /// The GRU's z and r convolutions: two calls against one fused call.
+    #[test]
+    #[ignore]
+    fn gru_fusion_profile() {
+        for (autodiff, (h, w)) in [(false, (48, 64)), (true, (32, 40))] {
+            let device = if autodiff { Device::flex().autodiff() } else { Device::flex() };
+            let model = RamDepthConfig::paper().init(&device);
+            let g = &model.update.gru_h;
+            let x = Tensor::<4>::random([1, 384, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+            let x = if autodiff { x.require_grad() } else { x };
+            let sep = |x: Tensor<4>| Tensor::cat(vec![g.convz.forward(x.clone()), g.convr.forward(x)], 1);
+            let fused = |x: Tensor<4>| fused_conv_forward(&[&g.convz, &g.convr], x);
+            let run = |f: &dyn Fn(Tensor<4>) -> Tensor<4>| {
+                let y = f(x.clone());
+                if autodiff {
+                    let grads = y.clone().sum().backward();
+                    let _ = g.convz.weight.grad(&grads).unwrap().into_data();
+                }
+                let _ = y.clone().into_data();
+                y
+            };
+            let diff = (run(&sep) - run(&fused)).abs().max().into_scalar::<f32>();
+            let reps = 5;
+            let mut t = [0.0; 2];
+            for _ in 0..reps {
+                for (k, f) in [&sep as &dyn Fn(Tensor<4>) -> Tensor<4>, &fused].into_iter().enumerate() {
+                    let start = Instant::now();
+                    run(f);
+                    t[k] += start.elapsed().as_secs_f64() / reps as f64;
+                }
+            }
+            println!(
+                "| z,r autodiff={autodiff} {h}x{w} | separate {:.2} ms | fused {:.2} ms | diff {diff:.2e} |",
+                1e3 * t[0],
+                1e3 * t[1]
+            );
         }
     }
 }
