@@ -276,16 +276,16 @@ pub fn write_pth(path: &Path, tensors: &[(String, Vec<f32>, Vec<usize>)], top_le
     zip.finish().unwrap();
 }
 
-/// The state dict of a model: (name, values, shape) per tensor.
+/// The state dict of a model as f32 (whatever its precision): (name,
+/// values, shape) per tensor, sorted by name.
 pub fn state_dict(model: &ramdepth_model::RamDepth) -> Vec<(String, Vec<f32>, Vec<usize>)> {
-    let bytes = ramdepth_model::weights::to_safetensors_bytes(model).unwrap();
-    let st = SafeTensors::deserialize(&bytes).unwrap();
-    let mut out: Vec<_> = st
-        .tensors()
-        .into_iter()
-        .map(|(name, view)| {
-            let data = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-            (name, data, view.shape().to_vec())
+    use burn::store::ModuleSnapshot;
+    let mut out: Vec<_> = model
+        .collect(None, None, false)
+        .iter()
+        .map(|t| {
+            let data = burn::store::bridge::to_data(t).unwrap().convert::<f32>();
+            (t.name.clone(), data.to_vec::<f32>().unwrap(), t.shape.to_vec())
         })
         .collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));

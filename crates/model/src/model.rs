@@ -3,7 +3,7 @@
 
 use burn::module::Module;
 use burn::tensor::activation::{relu, tanh};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, FloatDType, Tensor};
 
 use crate::config::RamDepthConfig;
 use crate::correlation::CorrelationVolume;
@@ -166,7 +166,10 @@ impl RamDepth {
         let reference_output = encoded.reference_output;
         let mut hidden = tanh(reference_output.clone().slice_dim(1, 0..self.hidden_dim));
         let context = relu(reference_output.clone().slice_dim(1, self.hidden_dim..reference_output.dims()[1]));
-        let mut depth = Tensor::<4>::zeros([b, 1, h, w], &device);
+        // The depth state is f32 at any precision (16-bit floats step by
+        // 1/8 at depth 16); the layers see it in their own precision.
+        let work = hidden.dtype();
+        let mut depth = Tensor::<4>::zeros([b, 1, h, w], &device).cast(FloatDType::F32);
         let mut scores: Vec<Option<Tensor<1>>> = vec![None; n];
         let mut depths = Vec::new();
 
@@ -174,20 +177,23 @@ impl RamDepth {
             let i = s % n;
             depth = depth.detach();
             let coords = project(depth.clone(), &geometry[i]);
-            let offsets = self.offsets.as_ref().map(|o| o.forward(context.clone(), hidden.clone(), depth.clone()));
+            let depth_in = depth.clone().cast(work);
+            let offsets = self.offsets.as_ref().map(|o| o.forward(context.clone(), hidden.clone(), depth_in.clone()));
             let corr = volumes[i].lookup(coords, offsets, self.radius);
-            scores[i] = Some(corr.clone().detach().reshape([b, corr.dims()[1] * h * w]).mean_dim(1).reshape([b]));
-            let (h_new, delta) = self.update.forward(hidden, context.clone(), corr, depth.clone());
+            let score = corr.clone().detach().cast(FloatDType::F32).reshape([b, corr.dims()[1] * h * w]).mean_dim(1).reshape([b]);
+            scores[i] = Some(score);
+            let (h_new, delta) = self.update.forward(hidden, context.clone(), corr, depth_in);
             hidden = h_new;
-            depth = depth + delta;
+            depth = depth + delta.cast(FloatDType::F32);
             if upsampling == Upsampling::EveryIteration || s + 1 == iterations {
-                depths.push(self.upsample_depth(depth.clone(), hidden.clone(), reference_output.clone()));
+                let up = self.upsample_depth(depth.clone().cast(work), hidden.clone(), reference_output.clone());
+                depths.push(up.cast(FloatDType::F32));
             }
         }
 
         let scores = scores
             .into_iter()
-            .map(|s| s.unwrap_or_else(|| Tensor::full([b], f32::NEG_INFINITY, &device)))
+            .map(|s| s.unwrap_or_else(|| Tensor::<1>::full([b], f32::NEG_INFINITY, &device).cast(FloatDType::F32)))
             .collect();
         Prediction { depths, depth_low: depth, scores: Tensor::stack(scores, 1) }
     }

@@ -20,7 +20,7 @@ pub fn sequence_loss(depths: &[Tensor<4>], gt: Tensor<4>, gamma: f32) -> Tensor<
     let gt = gt.mask_fill(valid.clone().bool_not(), 0.0).reshape([b, h * w]);
     let valid = valid.float().cast(FloatDType::F32).reshape([b, h * w]);
     let count = valid.clone().sum_dim(1); // [B, 1]
-    let has_pixels = count.clone().greater_elem(0.0).float();
+    let has_pixels = count.clone().greater_elem(0.0).float().cast(FloatDType::F32);
     let items = has_pixels.clone().sum().clamp_min(1.0);
     let weight = (has_pixels / count.clamp_min(1.0)).reshape([b, 1]);
     let s = depths.len();
