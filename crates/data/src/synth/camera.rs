@@ -127,7 +127,10 @@ pub fn orbit_cluster(views: usize, width: usize, height: usize, above_ground: bo
                 dir[2] = dir[2].clamp(0.17, 0.87);
                 dir = normalise(dir);
             }
-            let d = distance * rng.random_range(0.75..1.35);
+            // Radial jitter shrinks with the cone so that narrow clusters
+            // move sideways (stereo-like) rather than along the view axis.
+            let r = spread / 0.55;
+            let d = distance * rng.random_range(1.0 - 0.25 * r..1.0 + 0.35 * r);
             let centre = std::array::from_fn(|i| target[i] + d * dir[i]);
             let aim = std::array::from_fn(|i| target[i] + rng.random_range(-0.15..0.15) * d);
             Camera { k, e: look_at(centre, aim, rng.random_range(-0.15..0.15)), width, height }
