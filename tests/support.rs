@@ -285,7 +285,7 @@ pub fn state_dict(model: &ramdepth_model::RamDepth) -> Vec<(String, Vec<f32>, Ve
         .iter()
         .map(|t| {
             let data = burn::store::bridge::to_data(t).unwrap().convert::<f32>();
-            (t.name.clone(), data.to_vec::<f32>().unwrap(), t.shape.to_vec())
+            (t.name.clone(), data.try_to_vec::<f32>().unwrap(), t.shape.to_vec())
         })
         .collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));
