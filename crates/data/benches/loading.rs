@@ -1,7 +1,7 @@
 //! Loading throughput: BlendedMVS layout at 768×576, reference + 4 sources,
 //! written by the synthetic writer into a temp dir, read back with 1 and 2
 //! workers; then the time to write the default synthetic dataset of each
-//! format. Run: `cargo bench -p ramdepth-data --profile dev` (the release
+//! format. Run: `cargo bench --workspace --profile dev --bench loading` (the release
 //! profile would rebuild all of burn).
 
 use std::time::Instant;

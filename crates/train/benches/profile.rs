@@ -1,0 +1,290 @@
+//! Where the time goes (BENCHMARKS.md, "Profile"): a breakdown of one
+//! inference by stage, and the throughput of single convolutions, raw
+//! matmuls and the fused GRU gates. Run one at a time (they time the
+//! machine):
+//!
+//! `cargo bench --workspace --profile dev --bench profile -- stage|conv|matmul|conv_backward|gru_fusion`
+//!
+//! `stage` takes its size and iterations from `RAMDEPTH_PROFILE`
+//! (`HxW,iterations`, default `384x512,8`). flex is eager, but each timer
+//! still stops after reading a value back.
+use std::time::Instant;
+
+use burn::tensor::activation::{relu, tanh};
+use burn::tensor::{Device, Tensor};
+use ramdepth_model::correlation::CorrelationVolume;
+use ramdepth_model::geometry::{project, source_geometries};
+use ramdepth_model::layers::{conv_forward, fused_conv_forward};
+use ramdepth_model::RamDepthConfig;
+
+use ramdepth_train::bench::random_views;
+
+fn sync<const D: usize>(t: &Tensor<D>) {
+    let _ = t.clone().slice_dim(0, 0..1).into_data();
+}
+
+fn timed<const D: usize>(acc: &mut f64, f: impl FnOnce() -> Tensor<D>) -> Tensor<D> {
+    let start = Instant::now();
+    let t = f();
+    sync(&t);
+    *acc += start.elapsed().as_secs_f64();
+    t
+}
+
+fn settings() -> (usize, usize, usize) {
+    let s = std::env::var("RAMDEPTH_PROFILE").unwrap_or_else(|_| "384x512,8".into());
+    let (size, it) = s.split_once(',').unwrap_or((&s, "8"));
+    let (h, w) = size.split_once('x').expect("HxW");
+    (h.parse().unwrap(), w.parse().unwrap(), it.parse().unwrap())
+}
+
+fn stage_profile() {
+    let (height, width, iterations) = settings();
+    let device = Device::flex();
+    let config = RamDepthConfig::paper();
+    let model = config.init(&device);
+    let views = random_views(4, height, width, &device);
+    let _ = model.infer(&views, 1).depth().into_data();
+    let n = views.num_sources();
+    let mut t = [0f64; 12];
+    let total = Instant::now();
+    let [b, _, _, _] = views.reference.dims();
+    let [_, _, c, hh, ww] = views.sources.dims();
+    let all = Tensor::cat(vec![views.reference.clone(), views.sources.clone().reshape([b * n, c, hh, ww])], 0);
+    let features = timed(&mut t[0], || model.feature_encoder.forward(all));
+    let reference_output = timed(&mut t[1], || model.reference_encoder.forward(views.reference.clone()));
+    let [_, f, h, w] = features.dims();
+    let f0 = features.clone().slice_dim(0, 0..b);
+    let geometry = source_geometries(&views.intrinsics, &views.poses, h, w);
+    let volumes: Vec<CorrelationVolume> = (0..n)
+        .map(|i| {
+            let fi = features.clone().slice_dim(0, b * (i + 1)..b * (i + 2));
+            let start = Instant::now();
+            let v = CorrelationVolume::new(f0.clone(), fi.reshape([b, f, h, w]));
+            sync(&v.volume);
+            t[2] += start.elapsed().as_secs_f64();
+            v
+        })
+        .collect();
+    let hd = config.hidden_dim;
+    let mut hidden = tanh(reference_output.clone().slice_dim(1, 0..hd));
+    let context = relu(reference_output.clone().slice_dim(1, hd..reference_output.dims()[1]));
+    let mut depth = Tensor::<4>::zeros([b, 1, h, w], &device);
+    let up = &model.update;
+    for s in 0..iterations {
+        let i = s % n;
+        let coords = timed(&mut t[3], || project(depth.clone(), &geometry[i]));
+        let offsets =
+            timed(&mut t[4], || model.offsets.as_ref().unwrap().forward(context.clone(), hidden.clone(), depth.clone()));
+        let corr = timed(&mut t[5], || volumes[i].lookup(coords, Some(offsets), model.radius));
+        let cf = timed(&mut t[6], || relu(up.corr1.forward(relu(up.corr0.forward(corr)))));
+        let d = timed(&mut t[7], || relu(up.depth1.forward(relu(up.depth0.forward(depth.clone())))));
+        let m = timed(&mut t[8], || relu(up.motion.forward(Tensor::cat(vec![cf, d], 1))));
+        let x = Tensor::cat(vec![context.clone(), m, depth.clone()], 1);
+        let hnew = timed(&mut t[9], || up.gru_v.forward(up.gru_h.forward(hidden.clone(), x.clone()), x));
+        hidden = hnew;
+        let delta = timed(&mut t[10], || up.head1.forward(relu(up.head0.forward(hidden.clone()))));
+        depth = depth + delta;
+    }
+    let _ = timed(&mut t[11], || {
+        model.upsample.as_ref().unwrap().forward(depth.clone(), hidden.clone(), reference_output.clone())
+    });
+    let total = total.elapsed().as_secs_f64();
+    let names = [
+        "feature encoder (5 views)",
+        "reference encoder",
+        "correlation volumes (4)",
+        "projection",
+        "offset head",
+        "lookup",
+        "corr0+corr1",
+        "depth0+depth1",
+        "motion",
+        "ConvGRU h+v",
+        "depth head",
+        "convex upsampling (once)",
+    ];
+    println!("{height}x{width}, {iterations} iterations: total {total:.3} s");
+    for (name, v) in names.iter().zip(t) {
+        println!("| {name} | {v:.3} s | {:.1} % |", 100.0 * v / total);
+    }
+}
+
+/// Each convolution of the update at 1/8 of 384×512, alone.
+fn conv_profile() {
+    let device = Device::flex();
+    let config = RamDepthConfig::paper();
+    let model = config.init(&device);
+    let (h, w) = (48, 64);
+    let up = &model.update;
+    let o = model.offsets.as_ref().unwrap();
+    let u = model.upsample.as_ref().unwrap();
+    let convs = [
+        ("corr0 1x1 81→256", &up.corr0),
+        ("corr1 3x3 256→192", &up.corr1),
+        ("depth0 7x7 1→128", &up.depth0),
+        ("depth1 3x3 128→64", &up.depth1),
+        ("motion 3x3 256→127", &up.motion),
+        ("gru convz 1x5 384→128", &up.gru_h.convz),
+        ("gru convz 5x1 384→128", &up.gru_v.convz),
+        ("head0 3x3 128→64", &up.head0),
+        ("head1 3x3 64→1", &up.head1),
+        ("offset 3x3 257→256", &o.conv.conv),
+        ("offset out 1x1 256→162", &o.out),
+        ("upsample 3x3 384→384", &u.conv0),
+        ("upsample 1x1 384→576", &u.conv1),
+    ];
+    for (name, conv) in convs {
+        let [_, cin, kh, kw] = conv.weight.val().dims();
+        let x = Tensor::<4>::random([1, cin, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        let _ = conv.forward(x.clone()).into_data();
+        let reps = 10;
+        let start = Instant::now();
+        for _ in 0..reps {
+            sync(&conv.forward(x.clone()));
+        }
+        let s = start.elapsed().as_secs_f64() / reps as f64;
+        let start = Instant::now();
+        for _ in 0..reps {
+            sync(&conv_forward(conv, x.clone()));
+        }
+        let s2 = start.elapsed().as_secs_f64() / reps as f64;
+        let diff = (conv.forward(x.clone()) - conv_forward(conv, x.clone())).abs().max().into_scalar::<f32>();
+        let [cout, ..] = conv.weight.val().dims();
+        let flops = 2.0 * (cin * cout * kh * kw * h * w) as f64;
+        println!(
+            "| {name} | {:.2} ms | {:.1} GFLOP/s | matmul {:.2} ms | {:.1} GFLOP/s | max diff {diff:.2e} |",
+            1e3 * s,
+            flops / s / 1e9,
+            1e3 * s2,
+            flops / s2 / 1e9
+        );
+    }
+}
+
+/// Raw matmul throughput of flex at a few shapes.
+fn matmul_profile() {
+    let device = Device::flex();
+    for (m, k, n) in [(1024usize, 1024usize, 1024usize), (128, 1920, 3072), (256, 81, 3072), (256, 2304, 3072), (3072, 256, 3072)] {
+        let a = Tensor::<2>::random([m, k], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        let b = Tensor::<2>::random([k, n], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        sync(&a.clone().matmul(b.clone()));
+        let reps = 10;
+        let start = Instant::now();
+        for _ in 0..reps {
+            sync(&a.clone().matmul(b.clone()));
+        }
+        let s = start.elapsed().as_secs_f64() / reps as f64;
+        println!("| matmul {m}x{k}x{n} | {:.2} ms | {:.1} GFLOP/s |", 1e3 * s, 2.0 * (m * n * k) as f64 / s / 1e9);
+    }
+}
+
+/// Forward + backward of single convolutions at 1/8 of 256×320 under
+/// autodiff: burn's conv against [`conv_forward`].
+fn conv_backward_profile() {
+    let device = Device::flex().autodiff();
+    let config = RamDepthConfig::paper();
+    let model = config.init(&device);
+    let (h, w) = (32, 40);
+    let up = &model.update;
+    let o = model.offsets.as_ref().unwrap();
+    let u = model.upsample.as_ref().unwrap();
+    let convs = [
+        ("corr0 1x1 81→256", &up.corr0),
+        ("corr1 3x3 256→192", &up.corr1),
+        ("depth0 7x7 1→128", &up.depth0),
+        ("motion 3x3 256→127", &up.motion),
+        ("gru convz 1x5 384→128", &up.gru_h.convz),
+        ("gru convz 5x1 384→128", &up.gru_v.convz),
+        ("head1 3x3 64→1", &up.head1),
+        ("offset 3x3 257→256", &o.conv.conv),
+        ("upsample 3x3 384→384", &u.conv0),
+        ("upsample 1x1 384→576", &u.conv1),
+    ];
+    for (name, conv) in convs {
+        let [cout, cin, kh, kw] = conv.weight.val().dims();
+        let x = Tensor::<4>::random([1, cin, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device)
+            .require_grad();
+        let g = Tensor::<4>::random([1, cout, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        let run = |f: &dyn Fn(Tensor<4>) -> Tensor<4>| {
+            let grads = (f(x.clone()) * g.clone()).sum().backward();
+            let gx = x.grad(&grads).unwrap();
+            let gw = conv.weight.grad(&grads).unwrap();
+            let _ = gw.into_data();
+            gx
+        };
+        let burn_conv = |x: Tensor<4>| conv.forward(x);
+        let ours = |x: Tensor<4>| conv_forward(conv, x);
+        let a = run(&burn_conv);
+        let b = run(&ours);
+        let diff = (a - b).abs().max().into_scalar::<f32>();
+        let reps = 5;
+        let start = Instant::now();
+        for _ in 0..reps {
+            let _ = run(&burn_conv).into_data();
+        }
+        let s = start.elapsed().as_secs_f64() / reps as f64;
+        let start = Instant::now();
+        for _ in 0..reps {
+            let _ = run(&ours).into_data();
+        }
+        let s2 = start.elapsed().as_secs_f64() / reps as f64;
+        let flops = 6.0 * (cin * cout * kh * kw * h * w) as f64;
+        println!(
+            "| {name} | fwd+bwd {:.2} ms | {:.1} GFLOP/s | matmul {:.2} ms | {:.1} GFLOP/s | dx diff {diff:.2e} |",
+            1e3 * s,
+            flops / s / 1e9,
+            1e3 * s2,
+            flops / s2 / 1e9
+        );
+    }
+}
+
+/// The GRU's z and r convolutions: two calls against one fused call.
+fn gru_fusion_profile() {
+    for (autodiff, (h, w)) in [(false, (48, 64)), (true, (32, 40))] {
+        let device = if autodiff { Device::flex().autodiff() } else { Device::flex() };
+        let model = RamDepthConfig::paper().init(&device);
+        let g = &model.update.gru_h;
+        let x = Tensor::<4>::random([1, 384, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        let x = if autodiff { x.require_grad() } else { x };
+        let sep = |x: Tensor<4>| Tensor::cat(vec![g.convz.forward(x.clone()), g.convr.forward(x)], 1);
+        let fused = |x: Tensor<4>| fused_conv_forward(&[&g.convz, &g.convr], x);
+        let run = |f: &dyn Fn(Tensor<4>) -> Tensor<4>| {
+            let y = f(x.clone());
+            if autodiff {
+                let grads = y.clone().sum().backward();
+                let _ = g.convz.weight.grad(&grads).unwrap().into_data();
+            }
+            let _ = y.clone().into_data();
+            y
+        };
+        let diff = (run(&sep) - run(&fused)).abs().max().into_scalar::<f32>();
+        let reps = 5;
+        let mut t = [0.0; 2];
+        for _ in 0..reps {
+            for (k, f) in [&sep as &dyn Fn(Tensor<4>) -> Tensor<4>, &fused].into_iter().enumerate() {
+                let start = Instant::now();
+                run(f);
+                t[k] += start.elapsed().as_secs_f64() / reps as f64;
+            }
+        }
+        println!(
+            "| z,r autodiff={autodiff} {h}x{w} | separate {:.2} ms | fused {:.2} ms | diff {diff:.2e} |",
+            1e3 * t[0],
+            1e3 * t[1]
+        );
+    }
+}
+
+fn main() {
+    let which = std::env::args().skip(1).find(|a| !a.starts_with('-')).unwrap_or_else(|| "stage".into());
+    match which.as_str() {
+        "stage" => stage_profile(),
+        "conv" => conv_profile(),
+        "matmul" => matmul_profile(),
+        "conv_backward" => conv_backward_profile(),
+        "gru_fusion" => gru_fusion_profile(),
+        other => eprintln!("unknown profile `{other}`: expected stage, conv, matmul, conv_backward or gru_fusion"),
+    }
+}
