@@ -110,16 +110,12 @@ fn stage_profile() {
     }
 }
 
-/// Each convolution of the update at 1/8 of 384×512, alone.
-fn conv_profile() {
-    let device = Device::flex();
-    let config = RamDepthConfig::paper();
-    let model = config.init(&device);
-    let (h, w) = (48, 64);
+/// The convolutions that run once per iteration (and the upsampler's), by name.
+fn update_convs(model: &ramdepth_model::RamDepth) -> Vec<(&'static str, &burn::nn::conv::Conv2d)> {
     let up = &model.update;
     let o = model.offsets.as_ref().unwrap();
     let u = model.upsample.as_ref().unwrap();
-    let convs = [
+    vec![
         ("corr0 1x1 81→256", &up.corr0),
         ("corr1 3x3 256→192", &up.corr1),
         ("depth0 7x7 1→128", &up.depth0),
@@ -133,7 +129,16 @@ fn conv_profile() {
         ("offset out 1x1 256→162", &o.out),
         ("upsample 3x3 384→384", &u.conv0),
         ("upsample 1x1 384→576", &u.conv1),
-    ];
+    ]
+}
+
+/// Each convolution of the update at 1/8 of 384×512, alone.
+fn conv_profile() {
+    let device = Device::flex();
+    let config = RamDepthConfig::paper();
+    let model = config.init(&device);
+    let (h, w) = (48, 64);
+    let convs = update_convs(&model);
     for (name, conv) in convs {
         let [_, cin, kh, kw] = conv.weight.val().dims();
         let x = Tensor::<4>::random([1, cin, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
@@ -186,21 +191,7 @@ fn conv_backward_profile() {
     let config = RamDepthConfig::paper();
     let model = config.init(&device);
     let (h, w) = (32, 40);
-    let up = &model.update;
-    let o = model.offsets.as_ref().unwrap();
-    let u = model.upsample.as_ref().unwrap();
-    let convs = [
-        ("corr0 1x1 81→256", &up.corr0),
-        ("corr1 3x3 256→192", &up.corr1),
-        ("depth0 7x7 1→128", &up.depth0),
-        ("motion 3x3 256→127", &up.motion),
-        ("gru convz 1x5 384→128", &up.gru_h.convz),
-        ("gru convz 5x1 384→128", &up.gru_v.convz),
-        ("head1 3x3 64→1", &up.head1),
-        ("offset 3x3 257→256", &o.conv.conv),
-        ("upsample 3x3 384→384", &u.conv0),
-        ("upsample 1x1 384→576", &u.conv1),
-    ];
+    let convs = update_convs(&model);
     for (name, conv) in convs {
         let [cout, cin, kh, kw] = conv.weight.val().dims();
         let x = Tensor::<4>::random([1, cin, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device)
