@@ -41,13 +41,15 @@ pub fn run(args: Args) -> Result<(), String> {
         val.len(),
         config.run_dir().display()
     );
+    // With --init the starting point is those weights, not an untrained model.
+    let start = if args.init.is_some() { "at --init" } else { "untrained" };
     let options = StartOptions { resume: args.resume, init: args.init, stop_after: None, quiet: args.quiet };
     let report = train(&config, &model_config, &mut source, &val, &options).map_err(|e| e.to_string())?;
     println!("\n{} steps in {:.0} s ({} skipped as non-finite)", report.steps, report.seconds, report.skipped_steps);
     println!("validation on scenes never trained on:\n");
-    let mut rows = vec![("untrained".into(), report.initial_validation.clone()), ("trained".into(), report.final_validation.clone())];
+    let mut rows = vec![(start.to_string(), report.initial_validation.clone()), ("trained".into(), report.final_validation.clone())];
     if report.final_foreign.is_some() {
-        rows.push(("untrained, foreign sources".into(), report.initial_foreign.clone()));
+        rows.push((format!("{start}, foreign sources"), report.initial_foreign.clone()));
         rows.push(("trained, foreign sources".into(), report.final_foreign.clone()));
     }
     print!("{}", table(&rows));
