@@ -40,7 +40,12 @@ pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let [kh, kw] = conv.kernel_size;
     let unpadded = matches!(conv.padding, PaddingConfig2d::Valid | PaddingConfig2d::Explicit(0, 0, 0, 0));
     if kh != 1 || kw != 1 || !unpadded || conv.groups != 1 {
-        return conv.forward(x);
+        let weight = conv.weight.val();
+        if !needs_wide_weight_gradient(&weight, &x) {
+            return conv.forward(x);
+        }
+        let options = ConvOptions::new_with_padding(conv.stride, explicit_padding(conv), conv.dilation, conv.groups);
+        return conv2d_wide(x, weight, conv.bias.as_ref().map(|b| b.val()), options);
     }
     let [sh, sw] = conv.stride;
     let x = if sh != 1 || sw != 1 {
@@ -87,5 +92,44 @@ pub fn fused_conv_forward(convs: &[&Conv2d], x: Tensor<4>) -> Tensor<4> {
     let weight = Tensor::cat(convs.iter().map(|c| c.weight.val()).collect(), 0);
     let bias = Tensor::cat(convs.iter().map(|c| c.bias.as_ref().expect("biased").val()).collect(), 0);
     let options = ConvOptions::new_with_padding(first.stride, [(top, bottom), (left, right)], first.dilation, 1);
+    if needs_wide_weight_gradient(&weight, &x) {
+        return conv2d_wide(x, weight, Some(bias), options);
+    }
     conv2d(x, weight, Some(bias), options)
+}
+
+/// Output channels below which burn-flex computes a weight gradient by its
+/// direct small-channel convolution: burn takes the weight gradient as a
+/// convolution of the input (batch as channels) with the output gradient as
+/// the kernel, and flex runs that directly when the batch is at most 4 and
+/// the output channels at most 16. With a whole feature map as the "kernel"
+/// and a 3×3 output, that loop is tens of times slower than its im2col GEMM
+/// (43 % of the tiny model's training step).
+const FLEX_DIRECT_WEIGHT_GRAD_MAX_OUT: usize = 16;
+const FLEX_DIRECT_WEIGHT_GRAD_MAX_BATCH: usize = 4;
+
+fn needs_wide_weight_gradient(weight: &Tensor<4>, x: &Tensor<4>) -> bool {
+    weight.is_require_grad()
+        && weight.dims()[0] <= FLEX_DIRECT_WEIGHT_GRAD_MAX_OUT
+        && x.dims()[0] <= FLEX_DIRECT_WEIGHT_GRAD_MAX_BATCH
+}
+
+/// A convolution whose weight gets zero rows up to 17 output channels, the
+/// extra outputs sliced off: the same values and gradients, with the
+/// weight gradient on flex's GEMM path (see above). Only under autodiff.
+fn conv2d_wide(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, options: ConvOptions<2>) -> Tensor<4> {
+    let [cout, cin, kh, kw] = weight.dims();
+    let extra = FLEX_DIRECT_WEIGHT_GRAD_MAX_OUT + 1 - cout;
+    let device = weight.device();
+    let weight = Tensor::cat(vec![weight, Tensor::zeros([extra, cin, kh, kw], &device)], 0);
+    let bias = bias.map(|b| Tensor::cat(vec![b, Tensor::zeros([extra], &device)], 0));
+    conv2d(x, weight, bias, options).slice_dim(1, 0..cout)
+}
+
+fn explicit_padding(conv: &Conv2d) -> [(usize, usize); 2] {
+    match conv.padding {
+        PaddingConfig2d::Explicit(top, left, bottom, right) => [(top, bottom), (left, right)],
+        PaddingConfig2d::Valid => [(0, 0), (0, 0)],
+        ref other => panic!("convolution padding {other:?}: the model uses explicit padding"),
+    }
 }

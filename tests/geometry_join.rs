@@ -1,0 +1,98 @@
+//! The join of data and model: a loader's sample, as the trainer hands it
+//! to the network, must be geometrically consistent *in the model's own
+//! projection*. Projecting the ground-truth depth with
+//! `ramdepth_model::geometry` and reading the source image there must
+//! reproduce the reference image far better than a wrong depth does. The
+//! data crate checks its own geometry; this checks the conventions agree
+//! (pose direction, intrinsics scaling, pose normalisation, resize).
+
+use burn::tensor::{Device, Tensor, TensorData};
+use ramdepth_data::{write_dataset, Format, Pipeline, SynthConfig, Fit};
+use ramdepth_model::geometry::{project, source_geometries, SCALE};
+use ramdepth_train::config::DatasetKind;
+use ramdepth_train::data::{open_spec, prepare_sample, DatasetSpec};
+
+/// Bilinear read of channel-major `img` (`c × h × w`) at (x, y); None outside.
+fn bilinear(img: &[f32], c: usize, h: usize, w: usize, x: f32, y: f32) -> Option<Vec<f32>> {
+    if !(x >= 0.0 && y >= 0.0 && x <= (w - 1) as f32 && y <= (h - 1) as f32) {
+        return None;
+    }
+    let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+    Some(
+        (0..c)
+            .map(|ch| {
+                let at = |yy: usize, xx: usize| img[(ch * h + yy) * w + xx];
+                (1.0 - fy) * ((1.0 - fx) * at(y0, x0) + fx * at(y0, x1)) + fy * ((1.0 - fx) * at(y1, x0) + fx * at(y1, x1))
+            })
+            .collect(),
+    )
+}
+
+/// Mean |reference − warped source| over the 1/8 grid's pixels, with the
+/// reference depth multiplied by `factor`; the depth is read at the grid's
+/// pixel (8u, 8v) of the input resolution, as the model's grid sits there.
+fn photometric_error(views: &ramdepth_model::Views, depth: &[f32], source: usize, factor: f32) -> (f64, usize) {
+    let [_, _, hh, ww] = views.reference.dims();
+    let (h, w) = (hh / SCALE, ww / SCALE);
+    let device = views.reference.device();
+    let d8: Vec<f32> = (0..h * w).map(|p| depth[(p / w) * SCALE * ww + (p % w) * SCALE] * factor).collect();
+    let geometry = &source_geometries(&views.intrinsics, &views.poses, h, w)[source];
+    let uv = project(Tensor::<4>::from_data(TensorData::new(d8.clone(), [1, 1, h, w]), &device), geometry);
+    let uv: Vec<f32> = uv.to_data().to_vec().unwrap();
+    let reference: Vec<f32> = views.reference.to_data().to_vec().unwrap();
+    let src: Vec<f32> = views.sources.clone().slice_dim(1, source..source + 1).to_data().to_vec().unwrap();
+    let (mut sum, mut n) = (0.0, 0);
+    for p in 0..h * w {
+        if !(d8[p].is_finite() && d8[p] > 0.0) {
+            continue;
+        }
+        let (u, v) = ((p % w * SCALE) as f32, (p / w * SCALE) as f32);
+        // 1/8 coordinates → input pixels: K's first two rows were divided by 8.
+        let (x, y) = (uv[2 * p] * SCALE as f32, uv[2 * p + 1] * SCALE as f32);
+        let (Some(a), Some(b)) = (bilinear(&reference, 3, hh, ww, u, v), bilinear(&src, 3, hh, ww, x, y)) else { continue };
+        sum += a.iter().zip(&b).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / 3.0;
+        n += 1;
+    }
+    (sum / n.max(1) as f64, n)
+}
+
+#[test]
+fn ground_truth_depth_warps_the_sources_onto_the_reference_in_the_models_projection() {
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    let synth = SynthConfig { scenes: 2, views: 5, width: 160, height: 120, ..SynthConfig::default() };
+    let cases = [
+        (Format::BlendedMvs, DatasetKind::Blendedmvs, true),
+        (Format::Dtu, DatasetKind::Dtu, true),
+        (Format::TartanAir, DatasetKind::Tartanair, false),
+        (Format::UnrealStereo4k, DatasetKind::Unreal, true),
+    ];
+    for (format, kind, normalise) in cases {
+        let root = dir.path().join(format.name());
+        write_dataset(format, &synth, &root).unwrap();
+        let dataset = open_spec(&DatasetSpec::new(kind, &root, "all", 2)).unwrap();
+        // A resize to another size than the files' checks the intrinsics scaling too.
+        let pipeline = Pipeline { resize: Some((128, 96)), random_crop: None, fit_multiple: Some((8, Fit::Crop)), normalise_poses: normalise };
+        for i in 0..dataset.len().min(3) {
+            let p = prepare_sample(dataset.sample(i).unwrap(), &pipeline, i, &device).unwrap();
+            // The depth the network is trained to predict (normalised units).
+            let depth: Vec<f32> = p.gt.iter().map(|d| d / p.scale).collect();
+            for s in 0..2 {
+                let (right, n) = photometric_error(&p.views, &depth, s, 1.0);
+                // TartanAir's forward motion has little parallax: the wrong
+                // depths are far enough off (0.6×, 1.6×) to show in every layout.
+                let (near, _) = photometric_error(&p.views, &depth, s, 0.6);
+                let (far, _) = photometric_error(&p.views, &depth, s, 1.6);
+                let (near_ish, _) = photometric_error(&p.views, &depth, s, 0.9);
+                let (far_ish, _) = photometric_error(&p.views, &depth, s, 1.1);
+                let what = format!("{} sample {i} source {s}", format.name());
+                eprintln!("{what}: error {right:.3} at the truth ({n} px); {near:.3}, {near_ish:.3}, {far_ish:.3}, {far:.3} at 0.6, 0.9, 1.1, 1.6×");
+                assert!(n > 40, "{what}: only {n} pixels project into the source");
+                assert!(right < near_ish.min(far_ish), "{what}: truth {right:.3} is not below 0.9× {near_ish:.3} / 1.1× {far_ish:.3}");
+                assert!(right < 0.75 * near.min(far), "{what}: truth {right:.3} is not clearly better than 0.6× {near:.3} / 1.6× {far:.3}");
+            }
+        }
+    }
+}
