@@ -44,6 +44,8 @@ fn every_layout_evaluates_with_its_protocol() {
         let overall = report.overall.as_ref().unwrap_or_else(|| panic!("{kind}: no valid pixel at all"));
         assert!(overall.mae.is_finite() && overall.mae > 0.0 && overall.pixels > 0, "{kind}: {overall:?}");
         assert!(!report.scenes.is_empty());
+        let oracle = report.oracle_constant.as_ref().expect("the oracle-constant reference");
+        assert!(oracle.images == overall.images && oracle.rel_mae > 0.0 && oracle.rel_mae < 1.0, "{kind}: {oracle:?}");
         let csv = std::fs::read_to_string(cfg.run_dir().join("metrics.csv")).unwrap();
         assert_eq!(csv.lines().filter(|l| l.starts_with("image,")).count(), 4);
         assert_eq!(csv.lines().filter(|l| l.starts_with("scene,")).count(), report.scenes.len());

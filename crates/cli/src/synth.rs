@@ -23,6 +23,19 @@ pub struct Args {
     /// room (floating objects in textured walls) or ground-boxes.
     #[arg(long, default_value = "room")]
     scene: SceneKind,
+    /// BlendedMVS and COLMAP layouts: half-angle (radians) of the cone the
+    /// views sit in, i.e. the baseline relative to depth.
+    #[arg(long, default_value_t = 0.55)]
+    spread: f64,
+    /// UnrealStereo4K: stereo baseline range per scene, MIN,MAX (scene units).
+    #[arg(long, value_parser = parse_range, default_value = "0.3,0.3")]
+    stereo_baseline: (f64, f64),
+}
+
+fn parse_range(s: &str) -> Result<(f64, f64), String> {
+    let (a, b) = s.split_once(',').ok_or_else(|| format!("`{s}`: expected MIN,MAX"))?;
+    let num = |v: &str| v.trim().parse::<f64>().map_err(|e| format!("`{v}`: {e}"));
+    Ok((num(a)?, num(b)?))
 }
 
 pub fn run(args: Args) -> Result<(), String> {
@@ -33,6 +46,8 @@ pub fn run(args: Args) -> Result<(), String> {
         height: args.height,
         seed: args.seed,
         kind: args.scene,
+        spread: args.spread,
+        stereo_baseline: args.stereo_baseline,
         ..SynthConfig::default()
     };
     let s = ramdepth_data::write_dataset(args.format, &config, &args.out).map_err(|e| e.to_string())?;

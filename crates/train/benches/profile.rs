@@ -3,7 +3,7 @@
 //! matmuls and the fused GRU gates. Run one at a time (they time the
 //! machine):
 //!
-//! `cargo bench --workspace --profile dev --bench profile -- stage|conv|matmul|conv_backward|gru_fusion`
+//! `cargo bench --workspace --profile dev --bench profile -- stage|conv|matmul|conv_backward|gru_fusion|weight_grad`
 //!
 //! `stage` takes its size and iterations from `RAMDEPTH_PROFILE`
 //! (`HxW,iterations`, default `384x512,8`). flex is eager, but each timer
@@ -231,6 +231,60 @@ fn conv_backward_profile() {
     }
 }
 
+/// The weight gradient of each update convolution at 1/8 of 256×320, as
+/// burn computes it (a convolution of the input, batch as channels, with the
+/// output gradient as the kernel: `conv2d_weight_backward`) against one GEMM
+/// of the output gradient with the input's im2col matrix.
+fn weight_grad_profile() {
+    use burn::tensor::module::conv2d;
+    use burn::tensor::ops::ConvOptions;
+    let device = Device::flex();
+    let model = RamDepthConfig::paper().init(&device);
+    let (h, w) = (32, 40);
+    let normal = burn::tensor::Distribution::Normal(0.0, 1.0);
+    for (name, conv) in update_convs(&model) {
+        let [cout, cin, kh, kw] = conv.weight.val().dims();
+        let (ph, pw) = (kh / 2, kw / 2);
+        let x = Tensor::<4>::random([1, cin, h, w], normal, &device);
+        let g = Tensor::<4>::random([1, cout, h, w], normal, &device);
+        let by_conv = || {
+            let options = ConvOptions::new([1, 1], [ph, pw], [1, 1], 1);
+            conv2d(x.clone().swap_dims(0, 1), g.clone().swap_dims(0, 1), None, options).swap_dims(0, 1)
+        };
+        let by_gemm = || {
+            // im2col [cin·kh·kw, h·w] from shifted slices of the padded input.
+            let padded = x.clone().pad([(0, 0), (0, 0), (ph, ph), (pw, pw)], burn::tensor::ops::PadMode::Constant(0.0));
+            let mut cols = Vec::with_capacity(kh * kw);
+            for i in 0..kh {
+                for j in 0..kw {
+                    cols.push(padded.clone().slice([0..1, 0..cin, i..i + h, j..j + w]).reshape([cin, 1, h * w]));
+                }
+            }
+            let cols = Tensor::cat(cols, 1).reshape([cin * kh * kw, h * w]);
+            g.clone().reshape([cout, h * w]).matmul(cols.transpose()).reshape([cout, cin, kh, kw])
+        };
+        let diff = (by_conv() - by_gemm()).abs().max().into_scalar::<f32>();
+        let reps = 5;
+        let mut t = [0.0; 2];
+        for _ in 0..reps {
+            let start = Instant::now();
+            sync(&by_conv());
+            t[0] += start.elapsed().as_secs_f64() / reps as f64;
+            let start = Instant::now();
+            sync(&by_gemm());
+            t[1] += start.elapsed().as_secs_f64() / reps as f64;
+        }
+        let flops = 2.0 * (cin * cout * kh * kw * h * w) as f64;
+        println!(
+            "| {name} | burn {:.2} ms ({:.1} GFLOP/s) | im2col GEMM {:.2} ms ({:.1} GFLOP/s) | max diff {diff:.2e} |",
+            1e3 * t[0],
+            flops / t[0] / 1e9,
+            1e3 * t[1],
+            flops / t[1] / 1e9
+        );
+    }
+}
+
 /// The GRU's z and r convolutions: two calls against one fused call.
 fn gru_fusion_profile() {
     for (autodiff, (h, w)) in [(false, (48, 64)), (true, (32, 40))] {
@@ -276,6 +330,7 @@ fn main() {
         "matmul" => matmul_profile(),
         "conv_backward" => conv_backward_profile(),
         "gru_fusion" => gru_fusion_profile(),
-        other => eprintln!("unknown profile `{other}`: expected stage, conv, matmul, conv_backward or gru_fusion"),
+        "weight_grad" => weight_grad_profile(),
+        other => eprintln!("unknown profile `{other}`: expected stage, conv, matmul, conv_backward, gru_fusion or weight_grad"),
     }
 }

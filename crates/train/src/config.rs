@@ -99,6 +99,10 @@ pub struct DataSection {
     /// model matches views rather than guessing from the reference alone.
     #[serde(default)]
     pub val_foreign: bool,
+    /// UnrealStereo4K: `stereo` trains on the frame's other camera as the
+    /// one source (`sources` must then be 1).
+    #[serde(default)]
+    pub protocol: Protocol,
     /// Divide translations (and the ground truth) by the mean baseline.
     #[serde(default = "yes")]
     pub normalize_poses: bool,
@@ -111,6 +115,18 @@ pub struct DataSection {
     pub workers: usize,
     /// Generate a synthetic dataset at `root` first if it does not exist.
     pub generate: Option<GenerateSection>,
+}
+
+/// Protocol of UnrealStereo4K.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Protocol {
+    /// Sources are other frames (every dataset).
+    #[default]
+    Video,
+    /// One source, the other camera of the frame (in evaluation, metrics in
+    /// disparity pixels).
+    Stereo,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -129,6 +145,9 @@ pub struct GenerateSection {
     /// (BlendedMVS layout): the baseline relative to depth.
     #[serde(default = "default_spread")]
     pub spread: f64,
+    /// UnrealStereo4K layout: `[min, max]` of the stereo baseline per scene
+    /// (scene units before the global scale); default a fixed 0.3.
+    pub stereo_baseline: Option<[f64; 2]>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -231,6 +250,9 @@ impl RunConfig {
         if d.sources == 0 || d.iterations == 0 {
             return Err(err("data.sources and data.iterations must be at least 1".into()));
         }
+        if d.protocol == Protocol::Stereo && (d.kind != DatasetKind::Unreal || d.sources != 1) {
+            return Err(err("data.protocol = \"stereo\" needs kind = \"unreal\" and sources = 1".into()));
+        }
         if config.train.steps == 0 || config.train.batch_size == 0 {
             return Err(err("train.steps and train.batch_size must be at least 1".into()));
         }
@@ -294,6 +316,17 @@ checkpoint_every = 5
         let bad = GOOD.replace("steps = 10", "stepz = 10");
         let e = RunConfig::from_toml(&bad, Path::new("bad.toml")).unwrap_err().to_string();
         assert!(e.contains("bad.toml") && e.contains("stepz") && e.contains("line"), "{e}");
+    }
+
+    #[test]
+    fn stereo_protocol_needs_unreal_and_one_source() {
+        let stereo = GOOD.replace("iterations = 4", "iterations = 4\nprotocol = \"stereo\"");
+        let e = RunConfig::from_toml(&stereo, Path::new("s.toml")).unwrap_err().to_string();
+        assert!(e.contains("s.toml") && e.contains("unreal"), "{e}");
+        let two = stereo.replace("blendedmvs", "unreal");
+        assert!(RunConfig::from_toml(&two, Path::new("s.toml")).unwrap_err().to_string().contains("sources = 1"));
+        let ok = RunConfig::from_toml(&two.replace("sources = 2", "sources = 1"), Path::new("s.toml")).unwrap();
+        assert_eq!(ok.data.protocol, Protocol::Stereo);
     }
 
     #[test]

@@ -59,6 +59,7 @@ pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&Gen
         height: g.height,
         seed: g.seed,
         spread: g.spread,
+        stereo_baseline: g.stereo_baseline.map_or(SynthConfig::default().stereo_baseline, |[a, b]| (a, b)),
         kind: g.scene.parse().map_err(|e: String| TrainError::Config { path: "data.generate.scene".into(), message: e })?,
         ..SynthConfig::default()
     };
@@ -92,7 +93,8 @@ impl DatasetSpec {
 
 /// Opens the dataset of `data` for a split.
 pub fn open_dataset(data: &DataSection, split_name: &str) -> Result<Arc<dyn MultiViewDataset>, TrainError> {
-    open_spec(&DatasetSpec::new(data.kind, data.root.clone(), split_name, data.sources))
+    let stereo = data.protocol == crate::config::Protocol::Stereo;
+    open_spec(&DatasetSpec { stereo, ..DatasetSpec::new(data.kind, data.root.clone(), split_name, data.sources) })
 }
 
 /// Opens a dataset as `spec` describes.

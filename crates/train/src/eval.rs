@@ -11,10 +11,11 @@ use ramdepth_data::{Fit, MultiViewDataset, Pipeline};
 use ramdepth_model::RamDepth;
 use serde::{Deserialize, Serialize};
 
+pub use crate::config::Protocol;
 use crate::config::{default_device, yes, DatasetKind, GenerateSection, ModelSection};
 use crate::data::{self, DatasetSpec};
 use crate::error::TrainError;
-use crate::metrics::{depth_to_disparity, image_metrics, table, DepthMetrics, MetricsMean};
+use crate::metrics::{depth_to_disparity, image_metrics, oracle_constant_metrics, table, DepthMetrics, MetricsMean};
 
 /// The TOML of `ramdepth eval --config` (see `configs/eval/`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -30,17 +31,6 @@ pub struct EvalConfig {
     /// checked against the checkpoint's config otherwise.
     pub model: Option<ModelSection>,
     pub data: EvalData,
-}
-
-/// Protocol of UnrealStereo4K.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Protocol {
-    /// Sources are other frames (every dataset).
-    #[default]
-    Video,
-    /// One source, the other camera of the frame; metrics in disparity pixels.
-    Stereo,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -190,6 +180,9 @@ pub struct ImageResult {
     pub id: String,
     pub scene: String,
     pub metrics: Option<DepthMetrics>,
+    /// The image predicted as its own true median (a reference, see
+    /// [`crate::metrics::oracle_constant_metrics`]).
+    pub oracle_constant: Option<DepthMetrics>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -201,6 +194,9 @@ pub struct EvalReport {
     pub sources: usize,
     /// Mean over images with at least one valid pixel; `None` if there is none.
     pub overall: Option<DepthMetrics>,
+    /// Every image predicted as its own true median depth: a reference for
+    /// `overall` (a model near it has learnt little beyond the scale).
+    pub oracle_constant: Option<DepthMetrics>,
     pub scenes: BTreeMap<String, Option<DepthMetrics>>,
     /// Images left out for having no valid pixel.
     pub images_without_valid_pixels: usize,
@@ -251,13 +247,14 @@ pub fn evaluate(model: &RamDepth, dataset: &dyn MultiViewDataset, settings: &Eva
             gt = depth_to_disparity(&gt, fx, baseline);
         }
         let metrics = image_metrics(&pred, &gt);
+        let oracle_constant = oracle_constant_metrics(&gt);
         if let Some(m) = &metrics {
             running.add(m);
         }
         if let Some(m) = running.mean() {
             bar.set_message(format!("MAE {:.4} RMSE {:.4}", m.mae, m.rmse));
         }
-        results.push(ImageResult { id: p.sample.id.to_string(), scene: p.sample.id.scene.clone(), metrics });
+        results.push(ImageResult { id: p.sample.id.to_string(), scene: p.sample.id.scene.clone(), metrics, oracle_constant });
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -299,6 +296,11 @@ pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet:
         iterations: settings.iterations,
         sources: config.sources(),
         overall,
+        oracle_constant: {
+            let mut mean = MetricsMean::default();
+            images.iter().filter_map(|r| r.oracle_constant.as_ref()).for_each(|m| mean.add(m));
+            mean.mean()
+        },
         scenes,
         images_without_valid_pixels: images.iter().filter(|r| r.metrics.is_none()).count(),
         images,
@@ -338,6 +340,7 @@ pub fn write_report(report: &EvalReport, dir: &Path) -> Result<(), TrainError> {
     for (scene, m) in &report.scenes {
         row("scene", scene, scene, m);
     }
+    row("reference", "oracle_constant", "", &report.oracle_constant);
     row("overall", "overall", "", &report.overall);
     let path = dir.join("metrics.csv");
     std::fs::write(&path, csv).map_err(io(&path))
@@ -347,6 +350,7 @@ pub fn write_report(report: &EvalReport, dir: &Path) -> Result<(), TrainError> {
 pub fn report_table(report: &EvalReport) -> String {
     let mut rows = vec![("overall".to_string(), report.overall.clone())];
     rows.extend(report.scenes.iter().map(|(k, v)| (k.clone(), v.clone())));
+    rows.push(("oracle constant (each image's true median)".into(), report.oracle_constant.clone()));
     table(&rows)
 }
 
@@ -384,10 +388,10 @@ protocol = "stereo"
     fn summary_skips_images_without_valid_pixels() {
         let m = |mae| Some(DepthMetrics { mae, rmse: mae, images: 1, pixels: 1, ..Default::default() });
         let images = vec![
-            ImageResult { id: "a0".into(), scene: "a".into(), metrics: m(1.0) },
-            ImageResult { id: "a1".into(), scene: "a".into(), metrics: None },
-            ImageResult { id: "b0".into(), scene: "b".into(), metrics: m(3.0) },
-            ImageResult { id: "c0".into(), scene: "c".into(), metrics: None },
+            ImageResult { id: "a0".into(), scene: "a".into(), metrics: m(1.0), oracle_constant: None },
+            ImageResult { id: "a1".into(), scene: "a".into(), metrics: None, oracle_constant: None },
+            ImageResult { id: "b0".into(), scene: "b".into(), metrics: m(3.0), oracle_constant: None },
+            ImageResult { id: "c0".into(), scene: "c".into(), metrics: None, oracle_constant: None },
         ];
         let (overall, scenes) = summarise(&images);
         let overall = overall.unwrap();
@@ -401,7 +405,7 @@ protocol = "stereo"
     #[test]
     fn csv_leaves_empty_cells_for_no_pixels() {
         let dir = tempfile::tempdir().unwrap();
-        let images = vec![ImageResult { id: "x".into(), scene: "s".into(), metrics: None }];
+        let images = vec![ImageResult { id: "x".into(), scene: "s".into(), metrics: None, oracle_constant: None }];
         let (overall, scenes) = summarise(&images);
         let report = EvalReport {
             name: "t".into(),
@@ -410,6 +414,7 @@ protocol = "stereo"
             iterations: 1,
             sources: 1,
             overall,
+            oracle_constant: None,
             scenes,
             images_without_valid_pixels: 1,
             images,

@@ -51,6 +51,20 @@ pub fn image_metrics(pred: &[f32], gt: &[f32]) -> Option<DepthMetrics> {
     })
 }
 
+/// A reference no depth network should need to beat by luck: each image
+/// predicted as one constant, its own true median depth (which no real
+/// method knows). A model that scores near it has learnt the scale and little
+/// of the structure; multi-view matching is what gets below it.
+pub fn oracle_constant_metrics(gt: &[f32]) -> Option<DepthMetrics> {
+    let mut valid: Vec<f32> = gt.iter().copied().filter(|g| g.is_finite() && *g > 0.0).collect();
+    if valid.is_empty() {
+        return None;
+    }
+    let mid = valid.len() / 2;
+    let median = *valid.select_nth_unstable_by(mid, f32::total_cmp).1;
+    image_metrics(&vec![median; gt.len()], gt)
+}
+
 /// Running mean over images.
 #[derive(Clone, Debug, Default)]
 pub struct MetricsMean {
@@ -125,6 +139,15 @@ mod tests {
         let m = mean.mean().unwrap();
         assert!((m.mae - 0.5).abs() < 1e-12, "pooled would be 0.25");
         assert_eq!(m.images, 2);
+    }
+
+    #[test]
+    fn oracle_constant_predicts_the_true_median() {
+        // Valid depths 1, 2, 6 (median 2); the 0 and NaN pixels are invalid.
+        let m = oracle_constant_metrics(&[1.0, 0.0, 2.0, f32::NAN, 6.0]).unwrap();
+        assert_eq!(m.pixels, 3);
+        assert!((m.mae - 5.0 / 3.0).abs() < 1e-12 && (m.rel_mae - 5.0 / 9.0).abs() < 1e-12, "{m:?}");
+        assert!(oracle_constant_metrics(&[0.0, f32::NAN]).is_none());
     }
 
     #[test]

@@ -19,7 +19,7 @@ use crate::checkpoint::{self, TrainState};
 use crate::clip::clip_global_norm;
 use crate::config::RunConfig;
 use crate::error::TrainError;
-use crate::metrics::{image_metrics, DepthMetrics, MetricsMean};
+use crate::metrics::{image_metrics, oracle_constant_metrics, DepthMetrics, MetricsMean};
 use crate::plot::plot_curves;
 use crate::sequence_loss;
 
@@ -77,6 +77,8 @@ pub struct TrainReport {
     /// The same with foreign sources (`data.val_foreign`).
     pub initial_foreign: Option<DepthMetrics>,
     pub final_foreign: Option<DepthMetrics>,
+    /// Each validation image predicted as its own true median depth.
+    pub oracle_constant: Option<DepthMetrics>,
     pub run_dir: PathBuf,
 }
 
@@ -267,8 +269,18 @@ pub fn train(
         final_validation,
         initial_foreign,
         final_foreign,
+        oracle_constant: oracle_constant(val),
         run_dir,
     })
+}
+
+/// The oracle-constant reference over the validation samples.
+pub fn oracle_constant(val: &[ValSample]) -> Option<DepthMetrics> {
+    let mut mean = MetricsMean::default();
+    for m in val.iter().filter_map(|s| oracle_constant_metrics(&s.gt)) {
+        mean.add(&m);
+    }
+    mean.mean()
 }
 
 /// `--init`: any weights [`crate::interchange::load_model`] reads (a

@@ -112,6 +112,11 @@ pub struct SynthConfig {
     /// BlendedMVS-like and COLMAP views are placed in: the baseline relative
     /// to depth. 0.55 by default; small values give short baselines.
     pub spread: f64,
+    /// UnrealStereo4K: range of the stereo baseline in scene units before
+    /// the global scale, drawn log-uniformly per scene. A fixed baseline
+    /// (the default, 0.3) lets a network read the pose-normalised depth off
+    /// texture scale alone; a range makes it a matching problem.
+    pub stereo_baseline: (f64, f64),
     /// UnrealStereo4K disparity files: full-resolution `.npy` (K in the
     /// files at the image size) or RAMDepth's quarter-resolution PNG copy
     /// (K in the files at 4× the image size, as the real 4K files).
@@ -131,6 +136,7 @@ impl Default for SynthConfig {
             scale_range: None,
             supersample: 3,
             spread: 0.55,
+            stereo_baseline: (unreal::BASELINE, unreal::BASELINE),
             unreal_disparity: UnrealDisparity::FullResNpy,
         }
     }
@@ -266,6 +272,10 @@ fn check(config: &SynthConfig) -> Result<()> {
     let (a, b) = config.scale_range.unwrap_or((1.0, 1.0));
     if !(a > 0.0 && b >= a && b.is_finite()) {
         return bad("scale range must be 0 < min ≤ max");
+    }
+    let (a, b) = config.stereo_baseline;
+    if !(a > 0.0 && b >= a && b.is_finite()) {
+        return bad("stereo baseline range must be 0 < min ≤ max");
     }
     Ok(())
 }

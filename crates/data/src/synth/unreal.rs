@@ -20,14 +20,15 @@ use crate::formats::unreal::{encode_png_disparity, write_unreal_camera, UnrealCa
 use crate::geometry::scale_intrinsics;
 use crate::sample::ViewId;
 
-/// Stereo baseline in scene units (before the global scale).
+/// Default stereo baseline in scene units (before the global scale).
 pub const BASELINE: f64 = 0.3;
 
 pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl Rng) -> Vec<SynthScene> {
     (0..config.scenes)
         .map(|i| {
             let (left, ahead) = trajectory(config.views, config.width, config.height, rng);
-            let right: Vec<_> = left.iter().map(|c| stereo_partner(c, BASELINE)).collect();
+            let baseline = draw_scale(config.stereo_baseline, rng);
+            let right: Vec<_> = left.iter().map(|c| stereo_partner(c, baseline)).collect();
             let centres: Vec<[f64; 3]> = left.iter().chain(&right).map(|c| c.centre()).collect();
             let scene = build_scene(config.kind, &centres, &ahead, rng);
             let scale = draw_scale(range, rng);
@@ -45,6 +46,8 @@ pub(super) fn write(dataset: &SynthDataset, out: &Path, files: &mut Files) -> Re
     let quarter = dataset.config.unreal_disparity == UnrealDisparity::QuarterPng;
     for scene in &dataset.scenes {
         let dir = out.join(&scene.name);
+        // The scene's (scaled) baseline, from its first stereo pair.
+        let b = crate::formats::unreal::baseline(&scene.views[0].camera.e, &scene.views[1].camera.e);
         for v in &scene.views {
             let (c, f) = (v.id.camera, v.id.index);
             let name = format!("{f:05}");
@@ -53,7 +56,7 @@ pub(super) fn write(dataset: &SynthDataset, out: &Path, files: &mut Files) -> Re
             let cam = UnrealCamera { intrinsic: file_k, extrinsic: v.camera.e };
             files.add(write_unreal_camera(&dir.join(format!("Extrinsics{c}")).join(format!("{name}.txt")), &cam))?;
             // Disparity at the image resolution: fx·B/z, 0 where nothing.
-            let fb = v.camera.k[0][0] * BASELINE * scene.scale;
+            let fb = v.camera.k[0][0] * b;
             let disp: Vec<f32> = v.depth.iter().map(|&z| if z > 0.0 { (fb / f64::from(z)) as f32 } else { 0.0 }).collect();
             let (w, h) = (v.camera.width, v.camera.height);
             if quarter {

@@ -48,6 +48,29 @@ fn video_and_stereo_round_trip_with_npy_disparity() {
 }
 
 #[test]
+fn stereo_baseline_range_varies_per_scene_and_depth_stays_exact() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = SynthConfig { stereo_baseline: (0.2, 0.8), scale_range: Some((1.0, 1.0)), ..small(4, 2, 32, 24) };
+    let data = write(Format::UnrealStereo4k, &config, dir.path());
+    let stereo = UnrealStereo4k::open(UnrealOptions::new(dir.path(), Split::All, UnrealProtocol::Stereo)).unwrap();
+    let mut baselines = Vec::new();
+    for i in 0..stereo.len() {
+        let s = stereo.sample(i).unwrap();
+        let b = -s.poses()[0][0][3];
+        assert!((0.2..=0.8).contains(&b), "{}: baseline {b} outside [0.2, 0.8]", s.id.scene);
+        baselines.push(b);
+        // The disparity files use the scene's own baseline: depth is exact.
+        let scene = data.scenes.iter().find(|sc| sc.name == s.id.scene).unwrap();
+        let truth = &scene.views.iter().find(|v| v.id == s.id.reference).unwrap().depth;
+        for (&d, &t) in s.depth.values.iter().zip(truth).filter(|(_, t)| **t > 0.0) {
+            assert!((d - t).abs() <= 1e-5 * t, "{}: depth {d} vs {t}", s.id.scene);
+        }
+    }
+    let (lo, hi) = baselines.iter().fold((f64::MAX, 0f64), |(a, b), &x| (a.min(x), b.max(x)));
+    assert!(hi / lo > 1.3, "4 scenes drew baselines {baselines:?}: no spread");
+}
+
+#[test]
 fn frame_lists_and_the_successor_option() {
     let dir = tempfile::tempdir().unwrap();
     write(Format::UnrealStereo4k, &small(3, 6, 32, 24), dir.path());
