@@ -40,9 +40,9 @@ fn photometric_error(views: &ramdepth_model::Views, depth: &[f32], source: usize
     let d8: Vec<f32> = (0..h * w).map(|p| depth[(p / w) * SCALE * ww + (p % w) * SCALE] * factor).collect();
     let geometry = &source_geometries(&views.intrinsics, &views.poses, h, w)[source];
     let uv = project(Tensor::<4>::from_data(TensorData::new(d8.clone(), [1, 1, h, w]), &device), geometry);
-    let uv: Vec<f32> = uv.to_data().to_vec().unwrap();
-    let reference: Vec<f32> = views.reference.to_data().to_vec().unwrap();
-    let src: Vec<f32> = views.sources.clone().slice_dim(1, source..source + 1).to_data().to_vec().unwrap();
+    let uv: Vec<f32> = uv.to_data().try_to_vec::<f32>().unwrap();
+    let reference: Vec<f32> = views.reference.to_data().try_to_vec::<f32>().unwrap();
+    let src: Vec<f32> = views.sources.clone().slice_dim(1, source..source + 1).to_data().try_to_vec::<f32>().unwrap();
     let (mut sum, mut n) = (0.0, 0);
     for p in 0..h * w {
         if !(d8[p].is_finite() && d8[p] > 0.0) {

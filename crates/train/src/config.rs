@@ -150,8 +150,9 @@ pub struct GenerateSection {
     pub stereo_baseline: Option<[f64; 2]>,
 }
 
+/// AdamW and the loss; a key left out takes the paper's value.
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct OptimSection {
     pub lr: f64,
     pub weight_decay: f64,
@@ -316,6 +317,14 @@ checkpoint_every = 5
         let bad = GOOD.replace("steps = 10", "stepz = 10");
         let e = RunConfig::from_toml(&bad, Path::new("bad.toml")).unwrap_err().to_string();
         assert!(e.contains("bad.toml") && e.contains("stepz") && e.contains("line"), "{e}");
+    }
+
+    #[test]
+    fn optim_keys_left_out_take_the_papers_values() {
+        let c = RunConfig::from_toml(&format!("{GOOD}[optim]\nlr = 5e-4\n"), Path::new("o.toml")).unwrap();
+        assert_eq!((c.optim.lr, c.optim.weight_decay, c.optim.clip_norm, c.optim.gamma), (5e-4, 1e-5, 1.0, 0.8));
+        let e = RunConfig::from_toml(&format!("{GOOD}[optim]\nlr = 5e-4\nbeta = 0.9\n"), Path::new("o.toml")).unwrap_err().to_string();
+        assert!(e.contains("beta") && e.contains("o.toml"), "{e}");
     }
 
     #[test]

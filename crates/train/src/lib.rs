@@ -10,6 +10,7 @@ pub mod grads;
 pub mod interchange;
 pub mod loss;
 pub mod metrics;
+pub mod plane_stereo;
 pub mod plot;
 pub mod predict;
 pub mod rank;
