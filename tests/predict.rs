@@ -9,7 +9,7 @@ use std::sync::OnceLock;
 
 use burn::tensor::Device;
 use ramdepth_data::formats::pfm::read_pfm;
-use ramdepth_data::{read_ply_header, write_dataset, ColmapScene, Format, Image, SynthConfig};
+use ramdepth_data::{read_ply_header, write_dataset, ColmapScene, Format, FusionOptions, Image, SynthConfig};
 use ramdepth_model::{RamDepth, RamDepthConfig};
 use ramdepth_tests::{train_quietly, training_config};
 use ramdepth_train::data::{open_spec, pipeline, DatasetSpec};
@@ -98,7 +98,12 @@ fn colmap_round_trip_predicts_the_scene_depth_and_a_ply() {
     let untrained = relative_error(&untrained_out, &scene_dir, &names);
 
     let out = dir.path().join("out");
-    let report = predict_scene(&trained(), &scene, &options(), &out, &device).unwrap();
+    // The default fusion filter (1 px, 1 %, 2 views) is for converged
+    // models; a 300-step tiny one (about 50 % depth error) passes it only by
+    // chance. This checks the plumbing (points kept, PLY written and read
+    // back); the filter itself is checked on a hand case in ramdepth-data.
+    let fusion = FusionOptions { max_reproj_px: 2.0, max_rel_depth: 0.05, min_views: 1, ..FusionOptions::default() };
+    let report = predict_scene(&trained(), &scene, &PredictOptions { fusion: Some(fusion), ..options() }, &out, &device).unwrap();
     assert_eq!(report.views.len(), 5);
     for v in &report.views {
         assert_eq!(v.sources.len(), 2, "{}: two sources kept out of the candidates", v.name);
