@@ -296,11 +296,7 @@ pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet:
         iterations: settings.iterations,
         sources: config.sources(),
         overall,
-        oracle_constant: {
-            let mut mean = MetricsMean::default();
-            images.iter().filter_map(|r| r.oracle_constant.as_ref()).for_each(|m| mean.add(m));
-            mean.mean()
-        },
+        oracle_constant: MetricsMean::over(images.iter().filter_map(|r| r.oracle_constant.as_ref())),
         scenes,
         images_without_valid_pixels: images.iter().filter(|r| r.metrics.is_none()).count(),
         images,

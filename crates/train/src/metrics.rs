@@ -83,6 +83,13 @@ impl MetricsMean {
         self.sum.images += m.images;
     }
 
+    /// The mean of `metrics`, or `None` over zero images.
+    pub fn over<'a>(metrics: impl IntoIterator<Item = &'a DepthMetrics>) -> Option<DepthMetrics> {
+        let mut mean = Self::default();
+        metrics.into_iter().for_each(|m| mean.add(m));
+        mean.mean()
+    }
+
     /// The mean, or `None` over zero images.
     pub fn mean(&self) -> Option<DepthMetrics> {
         let k = self.sum.images as f64;

@@ -276,11 +276,8 @@ pub fn train(
 
 /// The oracle-constant reference over the validation samples.
 pub fn oracle_constant(val: &[ValSample]) -> Option<DepthMetrics> {
-    let mut mean = MetricsMean::default();
-    for m in val.iter().filter_map(|s| oracle_constant_metrics(&s.gt)) {
-        mean.add(&m);
-    }
-    mean.mean()
+    let per_image: Vec<DepthMetrics> = val.iter().filter_map(|s| oracle_constant_metrics(&s.gt)).collect();
+    MetricsMean::over(&per_image)
 }
 
 /// `--init`: any weights [`crate::interchange::load_model`] reads (a
