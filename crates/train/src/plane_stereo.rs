@@ -32,28 +32,30 @@ impl PlaneStereo {
         Self { height, width, depth: (2.0, 8.0), focal: 0.5, seed }
     }
 
-    /// Sample `index`: its views and the plane's depth.
-    pub fn sample(&self, index: u64, device: &Device) -> (Views, f32) {
+    /// The depth and texture of plane `index`.
+    fn plane(&self, index: u64) -> (f64, Texture) {
         let mut rng = SplitMix(self.seed ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let (lo, hi) = (self.depth.0.ln(), self.depth.1.ln());
         let z = (lo + rng.unit() * (hi - lo)).exp();
-        let texture = Texture::new(&mut rng);
-        let f = self.focal * self.width as f64;
-        (self.views(&texture, &texture, f / z, device), z as f32)
+        (z, Texture::new(&mut rng))
+    }
+
+    fn disparity(&self, z: f64) -> f64 {
+        self.focal * self.width as f64 / z
+    }
+
+    /// Sample `index`: its views and the plane's depth.
+    pub fn sample(&self, index: u64, device: &Device) -> (Views, f32) {
+        let (z, texture) = self.plane(index);
+        (self.views(&texture, &texture, self.disparity(z), device), z as f32)
     }
 
     /// Sample `index` with the source image of sample `donor` (another
     /// plane and texture), the camera kept.
     pub fn foreign(&self, index: u64, donor: u64, device: &Device) -> Views {
-        let mut rng = SplitMix(self.seed ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        let _ = rng.unit();
-        let texture = Texture::new(&mut rng);
-        let mut other = SplitMix(self.seed ^ donor.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        let (lo, hi) = (self.depth.0.ln(), self.depth.1.ln());
-        let z_other = (lo + other.unit() * (hi - lo)).exp();
-        let other_texture = Texture::new(&mut other);
-        let f = self.focal * self.width as f64;
-        self.views(&texture, &other_texture, f / z_other, device)
+        let (_, texture) = self.plane(index);
+        let (z_other, other_texture) = self.plane(donor);
+        self.views(&texture, &other_texture, self.disparity(z_other), device)
     }
 
     fn views(&self, reference: &Texture, source: &Texture, disparity: f64, device: &Device) -> Views {
