@@ -191,3 +191,19 @@ fn ablations_build_and_run() {
     assert_eq!(p.depth().dims(), [1, 1, 32, 48]);
     assert!(host(&p.depth()).iter().all(|v| v.is_finite()));
 }
+
+#[test]
+fn initial_step_sets_the_depth_head_bias_of_a_fresh_model() {
+    let d = device();
+    let model = RamDepthConfig::tiny().with_initial_step(Some(5.0)).init(&d);
+    let bias = host(&model.update.head1.bias.as_ref().unwrap().val());
+    assert_eq!(bias, vec![5.0]);
+    // The first depth step is then positive everywhere the random weights
+    // do not outweigh it: lookups land in front of the cameras.
+    let depth = host(&model.infer(&random_views(2, 32, 48, 1.0, &d), 1).depth());
+    let mean = depth.iter().sum::<f32>() / depth.len() as f32;
+    assert!(mean > 2.5 && depth.iter().filter(|v| **v > 0.0).count() > depth.len() * 9 / 10, "mean first depth {mean}");
+    // Left out, burn's random initialisation stays.
+    let fresh = RamDepthConfig::tiny().init(&d);
+    assert!(host(&fresh.update.head1.bias.as_ref().unwrap().val())[0].abs() < 1.0);
+}

@@ -1,6 +1,6 @@
 use std::path::PathBuf;
 
-use ramdepth_data::{Format, SceneKind, SynthConfig};
+use ramdepth_data::{Format, Rig, SceneKind, SynthConfig};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -27,6 +27,11 @@ pub struct Args {
     /// views sit in, i.e. the baseline relative to depth.
     #[arg(long, default_value_t = 0.55)]
     spread: f64,
+    /// BlendedMVS and COLMAP layouts: orbit (views in the cone) or
+    /// ground-ring (a camera on a mast, views on a small ring; needs
+    /// --scene ground-boxes).
+    #[arg(long, default_value = "orbit")]
+    rig: Rig,
     /// UnrealStereo4K: stereo baseline range per scene, MIN,MAX (scene units).
     #[arg(long, value_parser = parse_range, default_value = "0.3,0.3")]
     stereo_baseline: (f64, f64),
@@ -47,6 +52,7 @@ pub fn run(args: Args) -> Result<(), String> {
         seed: args.seed,
         kind: args.scene,
         spread: args.spread,
+        rig: args.rig,
         stereo_baseline: args.stereo_baseline,
         ..SynthConfig::default()
     };

@@ -38,6 +38,6 @@ pub use formats::ply::{read_ply_header, write_ply, PlyHeader};
 pub use fusion::{fuse, FusionOptions, PointCloud};
 pub use loader::{samples_in_order, EpochIter, LoaderConfig, SampleLoader};
 pub use sample::{DatasetKind, DepthMap, Image, MultiViewSample, SampleId, ViewId};
-pub use synth::{generate, write_dataset, Format, SceneKind, SynthConfig, SynthSummary};
+pub use synth::{generate, write_dataset, Format, Rig, SceneKind, SynthConfig, SynthSummary};
 pub use transforms::{fit_to_multiple, normalise_poses, random_crop, resize, Fit, Pipeline};
 pub use view_selection::{select_sources, SourceCandidate, ViewSelectionOptions};

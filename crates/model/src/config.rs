@@ -43,6 +43,13 @@ pub struct RamDepthConfig {
     /// BatchNorm running-statistics momentum (PyTorch convention).
     #[config(default = 0.1)]
     pub bn_momentum: f64,
+    /// Bias of the depth head (`update.head1`) at initialisation, the
+    /// untrained model's depth step in pose-normalised units; `None` keeps
+    /// burn's random bias, with which a fresh model's first steps can be
+    /// negative and its lookups land behind the cameras and read zero until
+    /// training fixes the sign (BENCHMARKS.md, "Matching"). Weights loaded
+    /// from a file replace it.
+    pub initial_step: Option<f64>,
 }
 
 impl RamDepthConfig {

@@ -1,5 +1,6 @@
 //! Small building blocks shared by the model's parts.
 
+use burn::module::Param;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::PaddingConfig2d;
 use burn::tensor::module::conv2d;
@@ -24,6 +25,14 @@ pub fn conv(
 /// Square-kernel shorthand for [`conv`].
 pub fn conv_k(channels_in: usize, channels_out: usize, k: usize, stride: usize, device: &Device) -> Conv2d {
     conv(channels_in, channels_out, [k, k], stride, device)
+}
+
+/// `conv` with every bias set to `value` (unchanged for `None`).
+pub fn constant_bias(mut conv: Conv2d, value: Option<f64>) -> Conv2d {
+    if let Some(v) = value {
+        conv.bias = conv.bias.map(|b| Param::from_tensor(b.val().zeros_like().add_scalar(v)));
+    }
+    conv
 }
 
 /// `conv.forward(x)`, with 1×1 convolutions (any stride, no padding) as a

@@ -7,7 +7,7 @@ use burn::tensor::activation::{relu, sigmoid, tanh};
 use burn::tensor::{Device, Tensor};
 
 use crate::config::RamDepthConfig;
-use crate::layers::{conv, conv_forward, conv_k, fused_conv_forward};
+use crate::layers::{constant_bias, conv, conv_forward, conv_k, fused_conv_forward};
 
 /// One ConvGRU with a 1-D kernel (1×5 or 5×1).
 #[derive(Module, Debug)]
@@ -63,7 +63,7 @@ impl UpdateBlock {
             gru_h: ConvGru::new(cfg.hidden_dim, gru_input, [1, 5], device),
             gru_v: ConvGru::new(cfg.hidden_dim, gru_input, [5, 1], device),
             head0: conv_k(cfg.hidden_dim, cfg.head_dim, 3, 1, device),
-            head1: conv_k(cfg.head_dim, 1, 3, 1, device),
+            head1: constant_bias(conv_k(cfg.head_dim, 1, 3, 1, device), cfg.initial_step),
         }
     }
 

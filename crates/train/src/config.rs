@@ -44,6 +44,8 @@ pub struct ModelSection {
     pub deformable: Option<bool>,
     pub convex_upsampling: Option<bool>,
     pub radius: Option<usize>,
+    /// The depth head's bias at initialisation (see `RamDepthConfig::initial_step`).
+    pub initial_step: Option<f64>,
 }
 
 impl ModelSection {
@@ -58,6 +60,12 @@ impl ModelSection {
         }
         if let Some(v) = self.radius {
             c.radius = v;
+        }
+        if let Some(v) = self.initial_step {
+            if !v.is_finite() {
+                return Err(format!("model.initial_step is {v}, expected a finite number"));
+            }
+            c.initial_step = Some(v);
         }
         Ok(c)
     }
@@ -145,9 +153,26 @@ pub struct GenerateSection {
     /// (BlendedMVS layout): the baseline relative to depth.
     #[serde(default = "default_spread")]
     pub spread: f64,
+    /// BlendedMVS layout: how the views are placed, `orbit` (default: in
+    /// the cone above) or `ground-ring` (a camera on a mast above the ground
+    /// of a ground-boxes scene, views on a small ring).
+    #[serde(default = "default_rig")]
+    pub rig: String,
     /// UnrealStereo4K layout: `[min, max]` of the stereo baseline per scene
     /// (scene units before the global scale); default a fixed 0.3.
     pub stereo_baseline: Option<[f64; 2]>,
+}
+
+impl GenerateSection {
+    /// The scene kind and rig, or an error naming the key.
+    pub fn kind_and_rig(&self) -> Result<(ramdepth_data::SceneKind, ramdepth_data::Rig), String> {
+        let kind = self.scene.parse().map_err(|e: String| format!("data.generate.scene: {e}"))?;
+        let rig = self.rig.parse().map_err(|e: String| format!("data.generate.rig: {e}"))?;
+        if rig == ramdepth_data::Rig::GroundRing && kind != ramdepth_data::SceneKind::GroundBoxes {
+            return Err("data.generate.rig = \"ground-ring\" needs scene = \"ground-boxes\"".into());
+        }
+        Ok((kind, rig))
+    }
 }
 
 /// AdamW and the loss; a key left out takes the paper's value.
@@ -209,6 +234,9 @@ fn default_val_split() -> String {
 fn default_spread() -> f64 {
     0.55
 }
+fn default_rig() -> String {
+    "orbit".into()
+}
 fn default_scene_kind() -> String {
     "room".into()
 }
@@ -253,6 +281,9 @@ impl RunConfig {
         }
         if d.protocol == Protocol::Stereo && (d.kind != DatasetKind::Unreal || d.sources != 1) {
             return Err(err("data.protocol = \"stereo\" needs kind = \"unreal\" and sources = 1".into()));
+        }
+        if let Some(g) = &d.generate {
+            g.kind_and_rig().map_err(err)?;
         }
         if config.train.steps == 0 || config.train.batch_size == 0 {
             return Err(err("train.steps and train.batch_size must be at least 1".into()));
@@ -336,6 +367,20 @@ checkpoint_every = 5
         assert!(RunConfig::from_toml(&two, Path::new("s.toml")).unwrap_err().to_string().contains("sources = 1"));
         let ok = RunConfig::from_toml(&two.replace("sources = 2", "sources = 1"), Path::new("s.toml")).unwrap();
         assert_eq!(ok.data.protocol, Protocol::Stereo);
+    }
+
+    #[test]
+    fn generate_scene_and_rig_typos_name_the_key() {
+        let with = |extra: &str| format!("{GOOD}\n[data.generate]\nscenes = 2\nviews = 3\nheight = 64\nwidth = 96\n{extra}");
+        let ok = RunConfig::from_toml(&with("scene = \"ground-boxes\"\nrig = \"ground-ring\""), Path::new("g.toml")).unwrap();
+        assert_eq!(ok.data.generate.unwrap().kind_and_rig().unwrap(), (ramdepth_data::SceneKind::GroundBoxes, ramdepth_data::Rig::GroundRing));
+        let e = RunConfig::from_toml(&with("rig = \"ground-rign\""), Path::new("g.toml")).unwrap_err().to_string();
+        assert!(e.contains("g.toml") && e.contains("data.generate.rig") && e.contains("ground-rign"), "{e}");
+        let e = RunConfig::from_toml(&with("scene = \"grund-boxes\""), Path::new("g.toml")).unwrap_err().to_string();
+        assert!(e.contains("data.generate.scene"), "{e}");
+        // The ring stands on the ground of a ground-boxes scene.
+        let e = RunConfig::from_toml(&with("rig = \"ground-ring\""), Path::new("g.toml")).unwrap_err().to_string();
+        assert!(e.contains("ground-boxes"), "{e}");
     }
 
     #[test]

@@ -52,6 +52,7 @@ pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&Gen
         DatasetKind::Tartanair => Format::TartanAir,
         DatasetKind::Unreal => Format::UnrealStereo4k,
     };
+    let (kind, rig) = g.kind_and_rig().map_err(|message| TrainError::Config { path: root.display().to_string(), message })?;
     let config = SynthConfig {
         scenes: g.scenes,
         views: g.views,
@@ -60,7 +61,8 @@ pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&Gen
         seed: g.seed,
         spread: g.spread,
         stereo_baseline: g.stereo_baseline.map_or(SynthConfig::default().stereo_baseline, |[a, b]| (a, b)),
-        kind: g.scene.parse().map_err(|e: String| TrainError::Config { path: "data.generate.scene".into(), message: e })?,
+        kind,
+        rig,
         ..SynthConfig::default()
     };
     ramdepth_data::write_dataset(format, &config, root).map_err(data_err)?;

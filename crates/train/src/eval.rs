@@ -106,6 +106,9 @@ impl EvalConfig {
         if d.sources == 0 || d.iterations == Some(0) {
             return Err(err("data.sources and data.iterations must be at least 1".into()));
         }
+        if let Some(g) = &d.generate {
+            g.kind_and_rig().map_err(err)?;
+        }
         if d.protocol == Protocol::Stereo && d.kind != DatasetKind::Unreal {
             return Err(err("data.protocol = \"stereo\" exists for UnrealStereo4K only".into()));
         }

@@ -7,8 +7,8 @@ use std::path::Path;
 
 use rand::Rng;
 
-use super::camera::orbit_cluster;
-use super::render::pair_entries;
+use super::camera::{cluster, Rig};
+use super::render::{pair_entries, pair_entries_by_distance};
 use super::scene::{build_scene, SceneKind};
 use super::{draw_scale, render_view, split_of, Files, SynthConfig, SynthDataset, SynthScene};
 use crate::datasets::blendedmvs::{TRAINING_LIST, VALIDATION_LIST};
@@ -27,14 +27,19 @@ pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl R
     (0..config.scenes)
         .map(|i| {
             let name = format!("{:024x}", rng.random::<u128>() & ((1u128 << 96) - 1));
-            let (cams, target) = orbit_cluster(config.views, config.width, config.height, config.kind == SceneKind::GroundBoxes, config.spread, rng);
-            let centres: Vec<[f64; 3]> = cams.iter().map(|c| c.centre()).collect();
-            let scene = build_scene(config.kind, &centres, &[target], rng);
+            let rig = cluster(config.rig, config.views, config.width, config.height, config.kind == SceneKind::GroundBoxes, config.spread, rng);
+            let (cams, centres) = (&rig.cameras, rig.cameras.iter().map(|c| c.centre()).collect::<Vec<_>>());
+            let scene = build_scene(config.kind, &centres, &rig.focus, rig.ground, rng);
             let scale = draw_scale(range, rng);
             let views: Vec<_> = cams.iter().enumerate().map(|(v, c)| render_view(&scene, c, scale, config.supersample, ViewId::new(v))).collect();
             let scaled: Vec<_> = views.iter().map(|v| v.camera.clone()).collect();
             let depths: Vec<Vec<f32>> = views.iter().map(|v| v.depth.clone()).collect();
-            let pairs = pair_entries(&scaled, &depths, 10);
+            // A rig's sources are its nearest views (one ring side away), as a
+            // rig's user would pick them; otherwise BlendedMVS's overlap score.
+            let pairs = match config.rig {
+                Rig::Orbit => pair_entries(&scaled, &depths, 10),
+                Rig::GroundRing => pair_entries_by_distance(&scaled, 10),
+            };
             SynthScene { name, split: split_of(i, config.scenes), scale, views, pairs, low_res_depth: Vec::new() }
         })
         .collect()

@@ -139,6 +139,94 @@ pub fn orbit_cluster(views: usize, width: usize, height: usize, above_ground: bo
     (cameras, target)
 }
 
+/// How the views of a BlendedMVS-like (or COLMAP) scene are placed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Rig {
+    /// At random in a cone around a common target, at random distances:
+    /// depth relative to the baseline differs from pair to pair, so only
+    /// matching tells the pose-normalised scale.
+    #[default]
+    Orbit,
+    /// A camera at one height above the ground with one pitch and field of
+    /// view per scene, its views on a small horizontal ring (a hexagon for
+    /// 6) with a common heading: a camera on a mast. The nearest views are
+    /// all one ring side away, so depth relative to the baseline is the same
+    /// function of the image in every scene (read off the horizon and the
+    /// ground), and matching refines it.
+    GroundRing,
+}
+
+impl Rig {
+    /// Name in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Rig::Orbit => "orbit",
+            Rig::GroundRing => "ground-ring",
+        }
+    }
+}
+
+impl std::str::FromStr for Rig {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "orbit" => Ok(Rig::Orbit),
+            "ground-ring" | "ground_ring" => Ok(Rig::GroundRing),
+            other => Err(format!("unknown rig `{other}`: expected orbit or ground-ring")),
+        }
+    }
+}
+
+/// The cameras of one scene, the points they look at and, for a ground
+/// rig, the height of the ground the scene must stand on.
+pub struct Cluster {
+    /// The views' cameras.
+    pub cameras: Vec<Camera>,
+    /// Where they look (objects gather there).
+    pub focus: Vec<V3>,
+    /// Height of the ground plane, if the rig fixes it.
+    pub ground: Option<f64>,
+}
+
+/// Camera height above the ground of [`Rig::GroundRing`] (scene units).
+pub const RING_HEIGHT: f64 = 1.0;
+/// Distance between neighbouring views of [`Rig::GroundRing`] (the side
+/// of the ring's polygon).
+pub const RING_SIDE: f64 = 0.25;
+
+/// Views of one scene on `rig`.
+pub fn cluster(rig: Rig, views: usize, width: usize, height: usize, above_ground: bool, spread: f64, rng: &mut impl Rng) -> Cluster {
+    match rig {
+        Rig::Orbit => {
+            let (cameras, target) = orbit_cluster(views, width, height, above_ground, spread, rng);
+            Cluster { cameras, focus: vec![target], ground: None }
+        }
+        Rig::GroundRing => ground_ring(views, width, height, rng),
+    }
+}
+
+/// [`Rig::GroundRing`]: the ground is the plane z = 0.
+fn ground_ring(views: usize, width: usize, height: usize, rng: &mut impl Rng) -> Cluster {
+    let yaw = rng.random_range(0.0..std::f64::consts::TAU);
+    let pitch: f64 = rng.random_range(0.22..0.30);
+    let k = pinhole(width, height, 60.0, (0.0, 0.0));
+    // A regular polygon with side RING_SIDE (two views: a pair RING_SIDE apart).
+    let radius = if views < 3 { RING_SIDE / 2.0 } else { RING_SIDE / (2.0 * (std::f64::consts::PI / views as f64).sin()) };
+    let phase = rng.random_range(0.0..std::f64::consts::TAU);
+    let cameras = (0..views)
+        .map(|i| {
+            let a = phase + std::f64::consts::TAU * i as f64 / views as f64;
+            let centre = [radius * a.cos(), radius * a.sin(), RING_HEIGHT];
+            // Small per-view jitter of heading and pitch, as a hand on the mast.
+            let (y, p): (f64, f64) = (yaw + rng.random_range(-0.02..0.02), pitch + rng.random_range(-0.01..0.01));
+            let dir = [y.cos() * p.cos(), y.sin() * p.cos(), -p.sin()];
+            Camera { k, e: look_at(centre, std::array::from_fn(|j| centre[j] + dir[j]), 0.0), width, height }
+        })
+        .collect();
+    let ahead = |d: f64| [d * yaw.cos(), d * yaw.sin(), 0.0];
+    Cluster { cameras, focus: vec![ahead(2.5), ahead(5.0)], ground: Some(0.0) }
+}
+
 /// DTU-like fixed rig: views on arcs of a sphere of radius 4 around the
 /// origin, rows of rising elevation, all looking at the origin.
 pub fn dtu_rig(views: usize, width: usize, height: usize) -> Vec<Camera> {
@@ -247,6 +335,33 @@ mod tests {
         for c in dtu_rig(10, 160, 128) {
             let (u, v) = project(&c.k, transform_point(&c.e, [0.0, 0.0, 0.0])).unwrap();
             assert!((u - 80.0).abs() < 1e-9 && (v - 64.0).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn ground_ring_views_share_height_heading_and_neighbour_distance() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        let Cluster { cameras, focus, ground } = cluster(Rig::GroundRing, 6, 160, 120, true, 0.55, &mut rng);
+        assert_eq!(ground, Some(0.0));
+        let centres: Vec<V3> = cameras.iter().map(Camera::centre).collect();
+        let distance = |a: V3, b: V3| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt();
+        for (i, c) in centres.iter().enumerate() {
+            assert!((c[2] - RING_HEIGHT).abs() < 1e-12, "view {i} at height {}", c[2]);
+            let mut d: Vec<f64> = centres.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, o)| distance(*c, *o)).collect();
+            d.sort_by(f64::total_cmp);
+            // The two nearest views sit one ring side away: every
+            // reference has the same pose-normalisation scale.
+            assert!((d[0] - RING_SIDE).abs() < 1e-12 && (d[1] - RING_SIDE).abs() < 1e-12, "view {i}: {d:?}");
+            assert!(d[2] > 1.5 * RING_SIDE);
+        }
+        for cam in &cameras {
+            // The ground ahead is below the image centre, the focus points in view.
+            let optical_axis = cam.e[2];
+            assert!(optical_axis[2] < -0.2 && optical_axis[2] > -0.31, "pitch {}", optical_axis[2]);
+            for f in &focus {
+                let (u, v) = project(&cam.k, transform_point(&cam.e, *f)).unwrap();
+                assert!((0.0..160.0).contains(&u) && (0.0..120.0).contains(&v), "focus at ({u}, {v})");
+            }
         }
     }
 }

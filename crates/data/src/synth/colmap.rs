@@ -17,7 +17,7 @@ use std::path::Path;
 
 use rand::Rng;
 
-use super::camera::orbit_cluster;
+use super::camera::cluster;
 use super::scene::{build_scene, SceneKind};
 use super::{draw_scale, render_view, split_of, Files, SynthConfig, SynthDataset, SynthScene};
 use crate::error::Result;
@@ -33,9 +33,9 @@ const POINT_GRID: usize = 16;
 pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl Rng) -> Vec<SynthScene> {
     (0..config.scenes)
         .map(|i| {
-            let (cams, target) = orbit_cluster(config.views, config.width, config.height, config.kind == SceneKind::GroundBoxes, config.spread, rng);
-            let centres: Vec<[f64; 3]> = cams.iter().map(|c| c.centre()).collect();
-            let scene = build_scene(config.kind, &centres, &[target], rng);
+            let rig = cluster(config.rig, config.views, config.width, config.height, config.kind == SceneKind::GroundBoxes, config.spread, rng);
+            let (cams, centres) = (&rig.cameras, rig.cameras.iter().map(|c| c.centre()).collect::<Vec<_>>());
+            let scene = build_scene(config.kind, &centres, &rig.focus, rig.ground, rng);
             let scale = draw_scale(range, rng);
             let views = cams.iter().enumerate().map(|(v, c)| render_view(&scene, c, scale, config.supersample, ViewId::new(v))).collect();
             SynthScene { name: format!("scene{i:03}"), split: split_of(i, config.scenes), scale, views, pairs: Vec::new(), low_res_depth: Vec::new() }

@@ -63,7 +63,7 @@ pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl R
             _ => train.next(),
         }
         .ok_or_else(|| DataError::Invalid("synthetic DTU: more scenes than DTU has scans".into()))?;
-        let scene = build_scene(config.kind, &centres, &[[0.0, 0.0, 0.0]], rng);
+        let scene = build_scene(config.kind, &centres, &[[0.0, 0.0, 0.0]], None, rng);
         let views: Vec<_> = rig.iter().enumerate().map(|(v, c)| render_view(&scene, c, scale, config.supersample, ViewId::new(v))).collect();
         let low_res_depth = rig
             .iter()

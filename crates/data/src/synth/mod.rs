@@ -24,7 +24,7 @@ use std::time::Instant;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-pub use camera::Camera;
+pub use camera::{Camera, Rig};
 pub use scene::SceneKind;
 
 use crate::datasets::{Split, UnrealDisparity};
@@ -112,6 +112,9 @@ pub struct SynthConfig {
     /// BlendedMVS-like and COLMAP views are placed in: the baseline relative
     /// to depth. 0.55 by default; small values give short baselines.
     pub spread: f64,
+    /// How BlendedMVS-like and COLMAP views are placed (`ground-ring` needs
+    /// the ground-boxes scene kind).
+    pub rig: Rig,
     /// UnrealStereo4K: range of the stereo baseline in scene units before
     /// the global scale, drawn log-uniformly per scene. A fixed baseline
     /// (the default, 0.3) lets a network read the pose-normalised depth off
@@ -136,6 +139,7 @@ impl Default for SynthConfig {
             scale_range: None,
             supersample: 3,
             spread: 0.55,
+            rig: Rig::Orbit,
             stereo_baseline: (unreal::BASELINE, unreal::BASELINE),
             unreal_disparity: UnrealDisparity::FullResNpy,
         }
@@ -276,6 +280,9 @@ fn check(config: &SynthConfig) -> Result<()> {
     let (a, b) = config.stereo_baseline;
     if !(a > 0.0 && b >= a && b.is_finite()) {
         return bad("stereo baseline range must be 0 < min ≤ max");
+    }
+    if config.rig == Rig::GroundRing && config.kind != SceneKind::GroundBoxes {
+        return bad("the ground-ring rig needs the ground-boxes scene kind");
     }
     Ok(())
 }

@@ -89,6 +89,16 @@ pub fn pair_entries(cameras: &[Camera], depths: &[Vec<f32>], max_sources: usize)
     entries_from_scores(&scores, max_sources)
 }
 
+/// Pair entries ranking each view's others by camera distance, nearest
+/// first (score 1 / distance).
+pub fn pair_entries_by_distance(cameras: &[Camera], max_sources: usize) -> Vec<PairEntry> {
+    let centres: Vec<_> = cameras.iter().map(Camera::centre).collect();
+    let distance = |a: [f64; 3], b: [f64; 3]| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt();
+    let scores: Vec<Vec<f64>> =
+        centres.iter().enumerate().map(|(i, a)| centres.iter().enumerate().map(|(j, b)| if i == j { 0.0 } else { 1.0 / distance(*a, *b) }).collect()).collect();
+    entries_from_scores(&scores, max_sources)
+}
+
 /// Ranks a score matrix into pair entries.
 pub fn entries_from_scores(scores: &[Vec<f64>], max_sources: usize) -> Vec<PairEntry> {
     (0..scores.len())

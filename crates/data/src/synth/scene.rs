@@ -219,7 +219,9 @@ const TEXTURE_FREQUENCY: f64 = 6.0;
 
 /// Builds a random scene around `cameras` (centres to keep clear and
 /// enclose) with objects gathered near `focus` points (where the cameras look).
-pub fn build_scene(kind: SceneKind, cameras: &[V3], focus: &[V3], rng: &mut impl Rng) -> Scene {
+/// `ground` fixes the height of a ground-boxes scene's ground (a rig's);
+/// otherwise it is drawn below everything.
+pub fn build_scene(kind: SceneKind, cameras: &[V3], focus: &[V3], ground: Option<f64>, rng: &mut impl Rng) -> Scene {
     fn texture(rng: &mut impl Rng) -> Texture {
         Texture::random(rng, TEXTURE_FREQUENCY)
     }
@@ -242,10 +244,15 @@ pub fn build_scene(kind: SceneKind, cameras: &[V3], focus: &[V3], rng: &mut impl
             None
         }
         SceneKind::GroundBoxes => {
-            let z = lo[2].min(focus.iter().map(|p| p[2]).fold(f64::INFINITY, f64::min)) - rng.random_range(0.4..1.2);
-            let z = z.min(cameras.iter().map(|c| c[2]).fold(f64::INFINITY, f64::min) - 0.5);
+            let drawn = || {
+                let z = lo[2].min(focus.iter().map(|p| p[2]).fold(f64::INFINITY, f64::min)) - rng.random_range(0.4..1.2);
+                z.min(cameras.iter().map(|c| c[2]).fold(f64::INFINITY, f64::min) - 0.5)
+            };
+            let z = ground.unwrap_or_else(drawn);
             let centre = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, z - 0.05];
-            let extent = (hi[0] - lo[0]).max(hi[1] - lo[1]) / 2.0 + 7.0;
+            // A rig looks towards the horizon: its ground reaches further.
+            let margin = if ground.is_some() { 15.0 } else { 7.0 };
+            let extent = (hi[0] - lo[0]).max(hi[1] - lo[1]) / 2.0 + margin;
             let slab = OrientedBox { centre, rot: yaw_rotation(0.0), half: [extent, extent, 0.05] };
             objects.push(Object { shape: Shape::Solid(slab), texture: texture(rng) });
             Some(z)
@@ -323,7 +330,7 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(8);
         let cams = [[0.0, -3.0, 0.5], [1.0, -3.0, 0.8], [-1.0, -2.5, 0.2]];
         for kind in [SceneKind::Room, SceneKind::GroundBoxes] {
-            let s = build_scene(kind, &cams, &[[0.0, 0.0, 0.0]], &mut rng);
+            let s = build_scene(kind, &cams, &[[0.0, 0.0, 0.0]], None, &mut rng);
             assert!(s.objects.len() >= 8, "{kind:?}: {} objects", s.objects.len());
             for o in &s.objects[1..] {
                 let Shape::Solid(b) = &o.shape else { panic!("objects are solid") };

@@ -34,7 +34,7 @@ pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl R
         .map(|i| {
             let (cams, ahead) = trajectory(config.views, config.width, config.height, rng);
             let centres: Vec<[f64; 3]> = cams.iter().map(|c| c.centre()).collect();
-            let scene = build_scene(config.kind, &centres, &ahead, rng);
+            let scene = build_scene(config.kind, &centres, &ahead, None, rng);
             let scale = draw_scale(range, rng);
             let views = cams.iter().enumerate().map(|(f, c)| render_view(&scene, c, scale, config.supersample, ViewId::new(f))).collect();
             SynthScene { name: trajectory_name(config.kind, i), split: split_of(i, config.scenes), scale, views, pairs: Vec::new(), low_res_depth: Vec::new() }

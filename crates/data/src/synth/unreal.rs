@@ -30,7 +30,7 @@ pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl R
             let baseline = draw_scale(config.stereo_baseline, rng);
             let right: Vec<_> = left.iter().map(|c| stereo_partner(c, baseline)).collect();
             let centres: Vec<[f64; 3]> = left.iter().chain(&right).map(|c| c.centre()).collect();
-            let scene = build_scene(config.kind, &centres, &ahead, rng);
+            let scene = build_scene(config.kind, &centres, &ahead, None, rng);
             let scale = draw_scale(range, rng);
             let mut views = Vec::with_capacity(2 * config.views);
             for (f, (l, r)) in left.iter().zip(&right).enumerate() {

@@ -109,3 +109,31 @@ fn masked_images_option_reads_the_masked_files() {
 }
 
 use ramdepth_data::{SceneKind, SynthConfig};
+
+#[test]
+fn ground_ring_sources_are_one_ring_side_away_in_every_sample() {
+    use ramdepth_data::synth::camera::RING_SIDE;
+    use ramdepth_data::{Rig, SceneKind};
+    let dir = tempfile::tempdir().unwrap();
+    let config = ramdepth_data::SynthConfig { kind: SceneKind::GroundBoxes, rig: Rig::GroundRing, ..small(3, 6, 64, 48) };
+    let data = write(Format::BlendedMvs, &config, dir.path());
+    let mut options = BlendedMvsOptions::new(dir.path(), Split::All);
+    options.num_sources = 2;
+    let ds = BlendedMvs::open(options).unwrap();
+    assert_eq!(ds.len(), 18);
+    for i in 0..ds.len() {
+        let s = ds.sample(i).unwrap();
+        let scale = data.scenes.iter().find(|sc| sc.name == s.id.scene).unwrap().scale;
+        for k in 1..3 {
+            // ‖t‖ of T_src_from_ref is the distance between the centres.
+            let t = ramdepth_data::geometry::relative_pose(&s.extrinsics[0], &s.extrinsics[k]);
+            let baseline = (0..3).map(|r| t[r][3] * t[r][3]).sum::<f64>().sqrt();
+            assert!((baseline / scale - RING_SIDE).abs() < 1e-6 * RING_SIDE, "{} source {k}: baseline {baseline} at scale {scale}", s.id);
+        }
+    }
+    check_dataset(&ds, 1, 1, "blendedmvs ground ring");
+    // A ring stands on ground-boxes only.
+    let room = ramdepth_data::SynthConfig { rig: Rig::GroundRing, ..small(1, 3, 32, 24) };
+    let e = ramdepth_data::generate(Format::BlendedMvs, &room).unwrap_err().to_string();
+    assert!(e.contains("ground-ring") && e.contains("ground-boxes"), "{e}");
+}
