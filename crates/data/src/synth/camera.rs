@@ -156,16 +156,6 @@ pub enum Rig {
     GroundRing,
 }
 
-impl Rig {
-    /// Name in configs and on the command line.
-    pub fn name(self) -> &'static str {
-        match self {
-            Rig::Orbit => "orbit",
-            Rig::GroundRing => "ground-ring",
-        }
-    }
-}
-
 impl std::str::FromStr for Rig {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
