@@ -7,7 +7,7 @@
 //! (pose direction, intrinsics scaling, pose normalisation, resize).
 
 use burn::tensor::{Device, Tensor, TensorData};
-use ramdepth_data::{write_dataset, Format, Pipeline, SynthConfig, Fit};
+use ramdepth_data::{flip_horizontal, write_dataset, Fit, Format, Pipeline, SynthConfig};
 use ramdepth_model::geometry::{project, source_geometries, SCALE};
 use ramdepth_train::config::DatasetKind;
 use ramdepth_train::data::{open_spec, prepare_sample, DatasetSpec};
@@ -74,9 +74,12 @@ fn ground_truth_depth_warps_the_sources_onto_the_reference_in_the_models_project
         write_dataset(format, &synth, &root).unwrap();
         let dataset = open_spec(&DatasetSpec::new(kind, &root, "all", 2)).unwrap();
         // A resize to another size than the files' checks the intrinsics scaling too.
-        let pipeline = Pipeline { resize: Some((128, 96)), random_crop: None, fit_multiple: Some((8, Fit::Crop)), normalise_poses: normalise };
-        for i in 0..dataset.len().min(3) {
-            let p = prepare_sample(dataset.sample(i).unwrap(), &pipeline, i, &device).unwrap();
+        let pipeline = Pipeline { resize: Some((128, 96)), fit_multiple: Some((8, Fit::Crop)), normalise_poses: normalise, ..Pipeline::default() };
+        // The mirror augmentation must keep every sample consistent too.
+        for (i, flipped) in (0..dataset.len().min(3)).flat_map(|i| [(i, false), (i, true)]) {
+            let sample = dataset.sample(i).unwrap();
+            let sample = if flipped { flip_horizontal(&sample) } else { sample };
+            let p = prepare_sample(sample, &pipeline, i, &device).unwrap();
             // The depth the network is trained to predict (normalised units).
             let depth: Vec<f32> = p.gt.iter().map(|d| d / p.scale).collect();
             for s in 0..2 {
@@ -87,7 +90,7 @@ fn ground_truth_depth_warps_the_sources_onto_the_reference_in_the_models_project
                 let (far, _) = photometric_error(&p.views, &depth, s, 1.6);
                 let (near_ish, _) = photometric_error(&p.views, &depth, s, 0.9);
                 let (far_ish, _) = photometric_error(&p.views, &depth, s, 1.1);
-                let what = format!("{} sample {i} source {s}", format.name());
+                let what = format!("{} sample {i}{} source {s}", format.name(), if flipped { " mirrored" } else { "" });
                 eprintln!("{what}: error {right:.3} at the truth ({n} px); {near:.3}, {near_ish:.3}, {far_ish:.3}, {far:.3} at 0.6, 0.9, 1.1, 1.6×");
                 assert!(n > 40, "{what}: only {n} pixels project into the source");
                 assert!(right < near_ish.min(far_ish), "{what}: truth {right:.3} is not below 0.9× {near_ish:.3} / 1.1× {far_ish:.3}");

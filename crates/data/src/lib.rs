@@ -12,6 +12,7 @@
 
 #![warn(missing_docs)]
 
+pub mod augment;
 pub mod batch;
 pub mod colmap_scene;
 pub mod datasets;
@@ -25,6 +26,7 @@ pub mod synth;
 pub mod transforms;
 pub mod view_selection;
 
+pub use augment::{flip_horizontal, ColorJitter};
 pub use batch::{normalise_imagenet, HostBatch, MultiViewBatch, MultiViewBatcher, IMAGENET_MEAN, IMAGENET_STD};
 pub use colmap_scene::{ColmapScene, ColmapView};
 pub use datasets::{

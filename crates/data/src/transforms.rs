@@ -7,6 +7,7 @@
 
 use rand::Rng;
 
+use crate::augment::{flip_horizontal, ColorJitter};
 use crate::error::{DataError, Result};
 use crate::geometry::{crop_intrinsics, scale_intrinsics};
 use crate::sample::{DepthMap, Image, MultiViewSample};
@@ -212,13 +213,17 @@ pub fn normalise_poses(sample: &mut MultiViewSample) -> f64 {
 }
 
 /// A chain of transforms applied in a fixed order: resize, random crop,
-/// fit to a multiple, pose normalisation.
+/// mirror, colour jitter, fit to a multiple, pose normalisation.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Pipeline {
     /// Resize to (width, height) first.
     pub resize: Option<(usize, usize)>,
     /// Then a random crop of (width, height).
     pub random_crop: Option<(usize, usize)>,
+    /// Then mirror left–right with probability ½ (training augmentation).
+    pub flip: bool,
+    /// Then jitter the colours (training augmentation).
+    pub color_jitter: Option<ColorJitter>,
     /// Then pad or crop to a multiple (8 for RAMDepth).
     pub fit_multiple: Option<(usize, Fit)>,
     /// Finally, normalise the poses' scale.
@@ -226,13 +231,19 @@ pub struct Pipeline {
 }
 
 impl Pipeline {
-    /// Applies the chain; `rng` drives the random crop.
+    /// Applies the chain; `rng` drives the crop, the mirror and the jitter.
     pub fn apply(&self, mut sample: MultiViewSample, rng: &mut impl Rng) -> Result<MultiViewSample> {
         if let Some((w, h)) = self.resize {
             sample = resize(&sample, w, h);
         }
         if let Some((w, h)) = self.random_crop {
             sample = random_crop(&sample, w, h, rng)?;
+        }
+        if self.flip && rng.random_bool(0.5) {
+            sample = flip_horizontal(&sample);
+        }
+        if let Some(jitter) = &self.color_jitter {
+            jitter.apply(&mut sample, rng);
         }
         if let Some((m, fit)) = self.fit_multiple {
             sample = fit_to_multiple(&sample, m, fit)?;
@@ -378,7 +389,14 @@ mod tests {
 
     #[test]
     fn pipeline_is_deterministic_for_a_seed() {
-        let p = Pipeline { resize: Some((16, 8)), random_crop: Some((9, 7)), fit_multiple: Some((8, Fit::Pad)), normalise_poses: true };
+        let p = Pipeline {
+            resize: Some((16, 8)),
+            random_crop: Some((9, 7)),
+            flip: true,
+            color_jitter: Some(ColorJitter::new(0.3)),
+            fit_multiple: Some((8, Fit::Pad)),
+            normalise_poses: true,
+        };
         let a = p.apply(sample(32, 16), &mut rand::rngs::StdRng::seed_from_u64(9)).unwrap();
         let b = p.apply(sample(32, 16), &mut rand::rngs::StdRng::seed_from_u64(9)).unwrap();
         assert_eq!(a, b);

@@ -118,6 +118,13 @@ pub struct DataSection {
     /// this factor (1.0 = no crop).
     #[serde(default = "one")]
     pub crop_scale: f64,
+    /// Mirror training samples left–right (cameras with them) half the time.
+    #[serde(default)]
+    pub flip: bool,
+    /// Colour jitter of training images: brightness, contrast and
+    /// saturation factors in [1 − x, 1 + x] (0 = off; 0.2–0.4 typical).
+    #[serde(default)]
+    pub color_jitter: f64,
     /// Loader threads.
     #[serde(default = "default_workers")]
     pub workers: usize,
@@ -291,6 +298,9 @@ impl RunConfig {
         if d.crop_scale < 1.0 {
             return Err(err(format!("data.crop_scale is {}, expected ≥ 1", d.crop_scale)));
         }
+        if !(0.0..1.0).contains(&d.color_jitter) {
+            return Err(err(format!("data.color_jitter is {}, expected 0 ≤ x < 1", d.color_jitter)));
+        }
         if !ramdepth_model::device::DEVICE_NAMES.contains(&config.device.as_str()) {
             return Err(err(format!("device: unknown device `{}` (expected one of {:?})", config.device, ramdepth_model::device::DEVICE_NAMES)));
         }
@@ -381,6 +391,17 @@ checkpoint_every = 5
         // The ring stands on the ground of a ground-boxes scene.
         let e = RunConfig::from_toml(&with("rig = \"ground-ring\""), Path::new("g.toml")).unwrap_err().to_string();
         assert!(e.contains("ground-boxes"), "{e}");
+    }
+
+    #[test]
+    fn augmentation_keys_reach_the_training_pipeline_only() {
+        let c = RunConfig::from_toml(&GOOD.replace("iterations = 4", "iterations = 4\nflip = true\ncolor_jitter = 0.3"), Path::new("a.toml")).unwrap();
+        let train = crate::data::pipeline(&c.data, true);
+        assert!(train.flip && train.color_jitter == Some(ramdepth_data::ColorJitter::new(0.3)));
+        let val = crate::data::pipeline(&c.data, false);
+        assert!(!val.flip && val.color_jitter.is_none());
+        let e = RunConfig::from_toml(&GOOD.replace("iterations = 4", "iterations = 4\ncolor_jitter = 1.5"), Path::new("a.toml")).unwrap_err().to_string();
+        assert!(e.contains("a.toml") && e.contains("data.color_jitter"), "{e}");
     }
 
     #[test]

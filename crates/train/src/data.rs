@@ -10,7 +10,7 @@ use burn::tensor::Device;
 use ramdepth_data::loader::sample_rng;
 use ramdepth_data::{
     BlendedMvs, BlendedMvsOptions, Dtu, DtuDepthSource, DtuOptions, EpochIter, Fit, Format, HostBatch, LoaderConfig, MultiViewBatcher,
-    MultiViewDataset, MultiViewSample, Pipeline, SampleLoader, Split, SynthConfig, TartanAir, TartanAirOptions, UnrealOptions,
+    ColorJitter, MultiViewDataset, MultiViewSample, Pipeline, SampleLoader, Split, SynthConfig, TartanAir, TartanAirOptions, UnrealOptions,
     UnrealProtocol, UnrealStereo4k,
 };
 use ramdepth_model::Views;
@@ -118,14 +118,17 @@ pub fn open_spec(spec: &DatasetSpec) -> Result<Arc<dyn MultiViewDataset>, TrainE
     })
 }
 
-/// Resize (to the training size times `crop_scale`), random crop, fit to a
-/// multiple of 8, pose normalisation.
+/// Resize (to the training size times `crop_scale`), random crop, mirror
+/// and colour jitter (training only), fit to a multiple of 8, pose
+/// normalisation.
 pub fn pipeline(data: &DataSection, train: bool) -> Pipeline {
     let scale = if train { data.crop_scale } else { 1.0 };
     let big = |v: usize| ((v as f64 * scale).round() as usize).max(v);
     Pipeline {
         resize: Some((big(data.width), big(data.height))),
         random_crop: (train && scale > 1.0).then_some((data.width, data.height)),
+        flip: train && data.flip,
+        color_jitter: (train && data.color_jitter > 0.0).then(|| ColorJitter::new(data.color_jitter as f32)),
         fit_multiple: Some((8, Fit::Crop)),
         normalise_poses: data.normalize_poses,
     }

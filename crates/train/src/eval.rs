@@ -161,9 +161,9 @@ impl EvalConfig {
     pub fn pipeline(&self) -> Pipeline {
         Pipeline {
             resize: self.data.width.zip(self.data.height),
-            random_crop: None,
             fit_multiple: Some((8, Fit::Crop)),
             normalise_poses: self.data.normalize_poses,
+            ..Pipeline::default()
         }
     }
 

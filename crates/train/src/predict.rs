@@ -127,7 +127,7 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
     };
     let depth_dir = out.join("depth");
     std::fs::create_dir_all(&depth_dir).map_err(|e| io(&depth_dir, &e))?;
-    let pipeline = Pipeline { resize: options.size, random_crop: None, fit_multiple: Some((8, Fit::Crop)), normalise_poses: options.normalize_poses };
+    let pipeline = Pipeline { resize: options.size, fit_multiple: Some((8, Fit::Crop)), normalise_poses: options.normalize_poses, ..Pipeline::default() };
     let model = model.valid();
     let bar = if options.quiet { ProgressBar::hidden() } else { ProgressBar::new(references.len() as u64) };
     bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("template"));

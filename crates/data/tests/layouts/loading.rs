@@ -22,7 +22,14 @@ fn dataset() -> (tempfile::TempDir, BlendedMvs) {
 }
 
 fn training_pipeline() -> Pipeline {
-    Pipeline { resize: None, random_crop: Some((24, 16)), fit_multiple: Some((8, Fit::Crop)), normalise_poses: true }
+    Pipeline {
+        resize: None,
+        random_crop: Some((24, 16)),
+        flip: true,
+        color_jitter: Some(ramdepth_data::ColorJitter::new(0.3)),
+        fit_multiple: Some((8, Fit::Crop)),
+        normalise_poses: true,
+    }
 }
 
 #[test]
