@@ -26,6 +26,9 @@ pub struct TrainState {
 }
 
 const MODEL: &str = "model.bpk";
+/// The moving average of the weights, in step checkpoints of a run with
+/// `train.ema_decay` (the `best` checkpoint's model is the average itself).
+const AVERAGE: &str = "ema.bpk";
 const OPTIMIZER: &str = "optimizer.bpk";
 const STATE: &str = "state.json";
 const MODEL_CONFIG: &str = "model_config.json";
@@ -41,6 +44,7 @@ pub fn save_checkpoint(
     dir: &Path,
     name: &str,
     model: &RamDepth,
+    average: Option<&RamDepth>,
     model_config: &RamDepthConfig,
     optimizer: &ModuleOptimizer,
     state: &TrainState,
@@ -52,10 +56,11 @@ pub fn save_checkpoint(
         fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
     }
     fs::create_dir_all(&tmp).map_err(io(&tmp))?;
-    let mut store = BurnpackStore::from_file(tmp.join(MODEL)).overwrite(true);
-    model
-        .save_into(&mut store)
-        .map_err(|e| TrainError::Io { path: tmp.join(MODEL).display().to_string(), message: e.to_string() })?;
+    for (file, m) in [(MODEL, Some(model)), (AVERAGE, average)] {
+        let Some(m) = m else { continue };
+        let mut store = BurnpackStore::from_file(tmp.join(file)).overwrite(true);
+        m.save_into(&mut store).map_err(|e| TrainError::Io { path: tmp.join(file).display().to_string(), message: e.to_string() })?;
+    }
     optimizer
         .save(tmp.join(OPTIMIZER))
         .map_err(|e| TrainError::Io { path: tmp.join(OPTIMIZER).display().to_string(), message: e.to_string() })?;
@@ -128,12 +133,24 @@ pub fn load_checkpoint_model(ckpt: &Path, config: &RamDepthConfig, device: &Devi
         return Err(TrainError::Io { path: ckpt.display().to_string(), message: "no such checkpoint".into() });
     }
     check_config(ckpt, config)?;
+    load_model_file(&ckpt.join(MODEL), config, device)
+}
+
+/// The moving average of the weights a step checkpoint holds, if its run
+/// kept one.
+pub fn load_checkpoint_average(ckpt: &Path, config: &RamDepthConfig, device: &Device) -> Result<Option<RamDepth>, TrainError> {
+    let path = ckpt.join(AVERAGE);
+    if !path.is_file() {
+        return Ok(None);
+    }
+    check_config(ckpt, config)?;
+    load_model_file(&path, config, device).map(Some)
+}
+
+fn load_model_file(path: &Path, config: &RamDepthConfig, device: &Device) -> Result<RamDepth, TrainError> {
     let mut model = config.init(device);
-    let path = ckpt.join(MODEL);
-    let mut store = BurnpackStore::from_file(&path);
-    model
-        .load_from(&mut store)
-        .map_err(|e| TrainError::Io { path: path.display().to_string(), message: e.to_string() })?;
+    let mut store = BurnpackStore::from_file(path);
+    model.load_from(&mut store).map_err(|e| TrainError::Io { path: path.display().to_string(), message: e.to_string() })?;
     Ok(model)
 }
 

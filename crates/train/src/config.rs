@@ -221,6 +221,10 @@ pub struct TrainSection {
     /// Consecutive non-finite steps that stop the run.
     #[serde(default = "default_max_nonfinite")]
     pub max_nonfinite: usize,
+    /// Validate (and keep as `best`) a moving average of the weights,
+    /// a ← d·a + (1 − d)·w after every step (0.99–0.999 typical; off when
+    /// left out).
+    pub ema_decay: Option<f64>,
 }
 
 pub(crate) fn default_device() -> String {
@@ -297,6 +301,11 @@ impl RunConfig {
         }
         if d.crop_scale < 1.0 {
             return Err(err(format!("data.crop_scale is {}, expected ≥ 1", d.crop_scale)));
+        }
+        if let Some(e) = config.train.ema_decay {
+            if !(e > 0.0 && e < 1.0) {
+                return Err(err(format!("train.ema_decay is {e}, expected 0 < d < 1")));
+            }
         }
         if !(0.0..1.0).contains(&d.color_jitter) {
             return Err(err(format!("data.color_jitter is {}, expected 0 ≤ x < 1", d.color_jitter)));
@@ -402,6 +411,15 @@ checkpoint_every = 5
         assert!(!val.flip && val.color_jitter.is_none());
         let e = RunConfig::from_toml(&GOOD.replace("iterations = 4", "iterations = 4\ncolor_jitter = 1.5"), Path::new("a.toml")).unwrap_err().to_string();
         assert!(e.contains("a.toml") && e.contains("data.color_jitter"), "{e}");
+    }
+
+    #[test]
+    fn ema_decay_must_lie_between_0_and_1() {
+        let with = |d: &str| RunConfig::from_toml(&GOOD.replace("steps = 10", &format!("steps = 10\nema_decay = {d}")), Path::new("e.toml"));
+        assert_eq!(with("0.99").unwrap().train.ema_decay, Some(0.99));
+        let e = with("1.0").unwrap_err().to_string();
+        assert!(e.contains("e.toml") && e.contains("train.ema_decay"), "{e}");
+        assert!(RunConfig::from_toml(GOOD, Path::new("e.toml")).unwrap().train.ema_decay.is_none());
     }
 
     #[test]

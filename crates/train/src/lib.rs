@@ -4,6 +4,7 @@ pub mod checkpoint;
 pub mod clip;
 pub mod config;
 pub mod data;
+pub mod ema;
 pub mod error;
 pub mod eval;
 pub mod grads;

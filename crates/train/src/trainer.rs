@@ -17,6 +17,7 @@ use serde::Serialize;
 
 use crate::checkpoint::{self, TrainState};
 use crate::clip::clip_global_norm;
+use crate::ema::WeightAverage;
 use crate::config::RunConfig;
 use crate::error::TrainError;
 use crate::metrics::{image_metrics, oracle_constant_metrics, DepthMetrics, MetricsMean};
@@ -157,9 +158,11 @@ pub fn train(
     let mut optim = optimizer(config);
     let mut state = TrainState { step: 0, seed: config.seed, best_mae: None, skipped_steps: 0 };
     let latest = checkpoint::step_checkpoints(&ckpt_dir).pop();
+    let mut resumed_average = None;
     match (&latest, options.resume, &options.init) {
         (Some(ckpt), true, _) => {
             model = checkpoint::load_checkpoint_model(ckpt, model_config, &device)?;
+            resumed_average = checkpoint::load_checkpoint_average(ckpt, model_config, &device)?;
             (optim, state) = checkpoint::load_checkpoint_state(ckpt, optim)?;
         }
         (None, true, _) => return Err(TrainError::Other(format!("--resume: no checkpoint in {}", ckpt_dir.display()))),
@@ -173,12 +176,19 @@ pub fn train(
         (None, false, Some(init)) => model = load_init(init, model_config, &device)?,
         (None, false, None) => {}
     }
+    // A run resumed from a checkpoint without an average starts one there.
+    let mut average = config.train.ema_decay.map(|d| WeightAverage::new(resumed_average.as_ref().unwrap_or(&model), d));
+    // What validation sees and `best` keeps: the average when there is one.
+    let validated = |model: &RamDepth, average: &Option<WeightAverage>| match average {
+        Some(a) => a.averaged(model),
+        None => model.valid(),
+    };
 
     let log_path = run_dir.join("metrics.jsonl");
     let mut log = OpenOptions::new().create(true).append(true).open(&log_path).map_err(|e| TrainError::Io { path: log_path.display().to_string(), message: e.to_string() })?;
     let val_iterations = config.data.val_iterations.unwrap_or(10 * config.data.sources);
-    let initial_validation = if state.step == 0 { validate(&model, val, val_iterations) } else { None };
-    let initial_foreign = if state.step == 0 { validate_foreign(&model, val, val_iterations) } else { None };
+    let initial_validation = if state.step == 0 { validate(&model.valid(), val, val_iterations) } else { None };
+    let initial_foreign = if state.step == 0 { validate_foreign(&model.valid(), val, val_iterations) } else { None };
     if let Some(m) = &initial_validation {
         writeln!(log, "{}", serde_json::json!({"step": 0, "val": m, "val_foreign": initial_foreign})).ok();
     }
@@ -208,6 +218,9 @@ pub fn train(
         let finite = loss_value.is_finite() && norm.is_finite();
         if finite {
             model = optim.step(lr, model, grads);
+            if let Some(a) = &mut average {
+                a.update(&model);
+            }
             nonfinite_run = 0;
             first_loss.get_or_insert(loss_value);
             last_loss = Some(loss_value);
@@ -235,20 +248,22 @@ pub fn train(
         let out_of_time = deadline.is_some_and(|d| elapsed >= d);
         let last_step = state.step == end || out_of_time;
         if state.step % config.train.val_every == 0 || last_step {
-            if let Some(m) = validate(&model, val, val_iterations) {
-                let foreign = validate_foreign(&model, val, val_iterations);
+            let checked = validated(&model, &average);
+            if let Some(m) = validate(&checked, val, val_iterations) {
+                let foreign = validate_foreign(&checked, val, val_iterations);
                 writeln!(log, "{}", serde_json::json!({"step": state.step, "seconds": elapsed, "val": m, "val_foreign": foreign})).ok();
                 let control = foreign.map_or(String::new(), |f| format!(" (foreign sources: MAE {:.4}, rel. {:.4})", f.mae, f.rel_mae));
                 bar.println(format!("step {}: validation MAE {:.4} RMSE {:.4} rel. {:.4}{control}", state.step, m.mae, m.rmse, m.rel_mae));
                 if state.best_mae.is_none_or(|(b, _)| m.mae < b) {
                     state.best_mae = Some((m.mae, state.step));
-                    checkpoint::save_checkpoint(&run_dir, "best", &model, model_config, &optim, &state, &run_toml)?;
+                    checkpoint::save_checkpoint(&run_dir, "best", &checked, None, model_config, &optim, &state, &run_toml)?;
                 }
             }
             plot_curves(&log_path, &run_dir.join("loss.svg"))?;
         }
         if state.step % config.train.checkpoint_every == 0 || last_step {
-            checkpoint::save_checkpoint(&ckpt_dir, &checkpoint::step_name(state.step), &model, model_config, &optim, &state, &run_toml)?;
+            let averaged = average.as_ref().map(|a| a.averaged(&model));
+            checkpoint::save_checkpoint(&ckpt_dir, &checkpoint::step_name(state.step), &model, averaged.as_ref(), model_config, &optim, &state, &run_toml)?;
             checkpoint::prune(&ckpt_dir, config.train.keep_last)?;
         }
         if out_of_time {
@@ -257,8 +272,9 @@ pub fn train(
         }
     }
     bar.finish_and_clear();
-    let final_validation = validate(&model, val, val_iterations);
-    let final_foreign = validate_foreign(&model, val, val_iterations);
+    let checked = validated(&model, &average);
+    let final_validation = validate(&checked, val, val_iterations);
+    let final_foreign = validate_foreign(&checked, val, val_iterations);
     Ok(TrainReport {
         steps: state.step,
         seconds: start.elapsed().as_secs_f64(),
