@@ -168,6 +168,11 @@ pub struct GenerateSection {
     /// UnrealStereo4K layout: `[min, max]` of the stereo baseline per scene
     /// (scene units before the global scale); default a fixed 0.3.
     pub stereo_baseline: Option<[f64; 2]>,
+    /// `[min, max]` of each scene's global scale, drawn log-uniformly
+    /// (default: the layout's own, 0.1–100 for BlendedMVS). `[1, 1]` keeps
+    /// every scene in one unit, so that depth can be read off appearance
+    /// without pose normalisation.
+    pub scale: Option<[f64; 2]>,
 }
 
 impl GenerateSection {
@@ -295,6 +300,11 @@ impl RunConfig {
         }
         if let Some(g) = &d.generate {
             g.kind_and_rig().map_err(err)?;
+            if let Some([a, b]) = g.scale {
+                if !(a > 0.0 && a <= b && b.is_finite()) {
+                    return Err(err(format!("data.generate.scale is [{a}, {b}], expected 0 < min ≤ max")));
+                }
+            }
         }
         if config.train.steps == 0 || config.train.batch_size == 0 {
             return Err(err("train.steps and train.batch_size must be at least 1".into()));
@@ -397,6 +407,9 @@ checkpoint_every = 5
         assert!(e.contains("g.toml") && e.contains("data.generate.rig") && e.contains("ground-rign"), "{e}");
         let e = RunConfig::from_toml(&with("scene = \"grund-boxes\""), Path::new("g.toml")).unwrap_err().to_string();
         assert!(e.contains("data.generate.scene"), "{e}");
+        let e = RunConfig::from_toml(&with("scale = [2.0, 1.0]"), Path::new("g.toml")).unwrap_err().to_string();
+        assert!(e.contains("g.toml") && e.contains("data.generate.scale"), "{e}");
+        assert_eq!(RunConfig::from_toml(&with("scale = [1.0, 1.0]"), Path::new("g.toml")).unwrap().data.generate.unwrap().scale, Some([1.0, 1.0]));
         // The ring stands on the ground of a ground-boxes scene.
         let e = RunConfig::from_toml(&with("rig = \"ground-ring\""), Path::new("g.toml")).unwrap_err().to_string();
         assert!(e.contains("ground-boxes"), "{e}");

@@ -61,6 +61,7 @@ pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&Gen
         seed: g.seed,
         spread: g.spread,
         stereo_baseline: g.stereo_baseline.map_or(SynthConfig::default().stereo_baseline, |[a, b]| (a, b)),
+        scale_range: g.scale.map(|[a, b]| (a, b)),
         kind,
         rig,
         ..SynthConfig::default()
