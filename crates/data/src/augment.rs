@@ -108,19 +108,23 @@ impl Jitter {
         let n = img.width * img.height;
         let (r, rest) = img.data.split_at_mut(n);
         let (g, b) = rest.split_at_mut(n);
-        let gray = |r: f32, g: f32, b: f32| 0.299 * r + 0.587 * g + 0.114 * b;
-        let mean = (0..n).map(|i| gray(r[i], g[i], b[i])).sum::<f32>() / n.max(1) as f32;
+        let gray = |p: [f32; 3]| 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2];
+        // Brightness and white balance, then saturation around each
+        // pixel's gray (which keeps the gray), then contrast around the
+        // adjusted image's mean gray.
+        let mut total = 0.0f64;
         for i in 0..n {
             let mut px = [r[i], g[i], b[i]];
             for (c, v) in px.iter_mut().enumerate() {
                 *v *= self.brightness * self.gains[c];
             }
-            let y = gray(px[0], px[1], px[2]);
-            for v in &mut px {
-                *v = y + (*v - y) * self.saturation;
-                *v = (mean + (*v - mean) * self.contrast).clamp(0.0, 1.0);
-            }
-            (r[i], g[i], b[i]) = (px[0], px[1], px[2]);
+            let y = gray(px);
+            total += f64::from(y);
+            (r[i], g[i], b[i]) = (y + (px[0] - y) * self.saturation, y + (px[1] - y) * self.saturation, y + (px[2] - y) * self.saturation);
+        }
+        let mean = (total / n.max(1) as f64) as f32;
+        for v in img.data.iter_mut() {
+            *v = (mean + (*v - mean) * self.contrast).clamp(0.0, 1.0);
         }
     }
 }
@@ -198,6 +202,32 @@ mod tests {
         // Twice is the identity.
         assert_eq!(flip_horizontal(&f), s);
         assert!(f.check().is_ok());
+    }
+
+    #[test]
+    fn jitter_factors_act_as_named() {
+        let img = sample().reference;
+        let with = |brightness, contrast, saturation, gains| {
+            let mut out = img.clone();
+            Jitter { brightness, contrast, saturation, gains }.apply(&mut out);
+            out
+        };
+        // Brightness scales every value (clamped to 1).
+        let bright = with(1.2, 1.0, 1.0, [1.0; 3]);
+        assert!(bright.data.iter().zip(&img.data).all(|(b, v)| (b - (v * 1.2).min(1.0)).abs() < 1e-6));
+        // Saturation 0 leaves each pixel's gray in all three channels.
+        let gray = with(1.0, 1.0, 0.0, [1.0; 3]);
+        let (x, y) = (7, 4);
+        let expected = 0.299 * img.at(0, x, y) + 0.587 * img.at(1, x, y) + 0.114 * img.at(2, x, y);
+        assert!((0..3).all(|c| (gray.at(c, x, y) - expected).abs() < 1e-6));
+        // Contrast 0 turns the image into its mean gray.
+        let flat = with(1.0, 0.0, 1.0, [1.0; 3]);
+        let n = (img.width * img.height) as f32;
+        let mean: f32 = (0..img.height).flat_map(|y| (0..img.width).map(move |x| (x, y))).map(|(x, y)| 0.299 * img.at(0, x, y) + 0.587 * img.at(1, x, y) + 0.114 * img.at(2, x, y)).sum::<f32>() / n;
+        assert!(flat.data.iter().all(|v| (v - mean).abs() < 1e-5));
+        // A white-balance gain touches its own channel only.
+        let red = with(1.0, 1.0, 1.0, [0.5, 1.0, 1.0]);
+        assert!((red.at(0, x, y) - 0.5 * img.at(0, x, y)).abs() < 1e-6 && (red.at(1, x, y) - img.at(1, x, y)).abs() < 1e-6);
     }
 
     #[test]

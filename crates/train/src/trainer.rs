@@ -187,8 +187,8 @@ pub fn train(
     let log_path = run_dir.join("metrics.jsonl");
     let mut log = OpenOptions::new().create(true).append(true).open(&log_path).map_err(|e| TrainError::Io { path: log_path.display().to_string(), message: e.to_string() })?;
     let val_iterations = config.data.val_iterations.unwrap_or(10 * config.data.sources);
-    let initial_validation = if state.step == 0 { validate(&model.valid(), val, val_iterations) } else { None };
-    let initial_foreign = if state.step == 0 { validate_foreign(&model.valid(), val, val_iterations) } else { None };
+    let initial_validation = if state.step == 0 { validate(&model, val, val_iterations) } else { None };
+    let initial_foreign = if state.step == 0 { validate_foreign(&model, val, val_iterations) } else { None };
     if let Some(m) = &initial_validation {
         writeln!(log, "{}", serde_json::json!({"step": 0, "val": m, "val_foreign": initial_foreign})).ok();
     }
