@@ -5,15 +5,16 @@
 //! along one sample's gradient, so the weights at any given step carry that
 //! noise: on the sample scenes, validation moved between 0.37 and 0.64 rel.
 //! MAE within 100 steps (BENCHMARKS.md). The average over the last
-//! ~1/(1 − decay) steps is a steadier model. BatchNorm running statistics
-//! are not averaged: the averaged model uses the trained model's.
+//! ~1/(1 − decay) steps is a steadier model. burn visits BatchNorm's
+//! running statistics as float parameters, so they are averaged too (as
+//! timm's `ModelEmaV2` averages every buffer).
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::Tensor;
 use ramdepth_model::RamDepth;
 
-/// The averaged weights, flattened, in the model's visiting order, on the
-/// model's inner (non-autodiff) device.
+/// The averaged weights and running statistics, flattened, in the model's
+/// visiting order, on the model's inner (non-autodiff) device.
 #[derive(Clone, Debug)]
 pub struct WeightAverage {
     decay: f64,
@@ -35,8 +36,7 @@ impl WeightAverage {
         }
     }
 
-    /// `model` (on its inner device) with the averaged weights, its own
-    /// BatchNorm statistics.
+    /// `model` (on its inner device) with the averaged values.
     pub fn averaged(&self, model: &RamDepth) -> RamDepth {
         model.valid().map(&mut Replace { values: self.values.iter() })
     }
