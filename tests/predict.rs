@@ -146,7 +146,57 @@ fn blurred(img: &Image, radius: usize) -> Image {
     out
 }
 
+/// Each source's keyframe score and rank position, by source index.
+fn scores(model: &RamDepth, sample: ramdepth_data::MultiViewSample, pipeline: &ramdepth_data::Pipeline, device: &Device) -> Vec<(f32, usize)> {
+    let (_, _, ranked) = rank_sample(model, sample, pipeline, 4 * 3, device).unwrap();
+    let mut out = vec![(0.0, 0); ranked.len()];
+    for (position, r) in ranked.iter().enumerate() {
+        out[r.source] = (r.score, position);
+    }
+    out
+}
+
+/// The ranking reads each source's own content: blurring one source moves
+/// its score far more than the others' (which change only through the
+/// shared depth state). Which way it moves is not asserted: for a model
+/// trained 300 steps on one scene that depends on the training run (see
+/// the ignored test below).
 #[test]
+fn a_blurred_source_moves_its_own_score() {
+    let shared = shared();
+    let cfg = config(Path::new("unused"), &shared.data);
+    let dataset = open_spec(&DatasetSpec::new(cfg.data.kind, &shared.data, "val", 3)).unwrap();
+    let (model, device) = (trained(), Device::flex());
+    let pipeline = pipeline(&cfg.data, false);
+    let mut trials = 0;
+    for i in 0..dataset.len().min(6) {
+        let sample = dataset.sample(i).unwrap();
+        let clean = scores(&model, sample.clone(), &pipeline, &device);
+        for j in 0..sample.num_sources() {
+            let mut corrupted = sample.clone();
+            corrupted.sources[j] = blurred(&sample.sources[j], 8);
+            let moved = scores(&model, corrupted, &pipeline, &device);
+            let change = |k: usize| (moved[k].0 - clean[k].0).abs();
+            let others = (0..clean.len()).filter(|&k| k != j).map(change).fold(0.0, f32::max);
+            assert!(
+                change(j) > 3.0 * others && change(j) > 1e-3 * clean[j].0.abs(),
+                "reference {i}, blurred source {j}: its score moved by {:.2e}, another's by {others:.2e}",
+                change(j)
+            );
+            trials += 1;
+        }
+    }
+    assert!(trials >= 12);
+}
+
+/// The paper's claim, that a heavily blurred source drops to the bottom of
+/// the ranking, holds for some 300-step models and not for others
+/// (BENCHMARKS.md, "Sixth session": for training seeds 7, 1 and 2 ranked
+/// last in 18, at least 13 and 8 of 18 trials with gemm's AVX2 kernels, in
+/// 3, 7 and 8 of 18 with its AVX-512 ones, and after 600 steps in 3 and 9
+/// of 18 for seeds 7 and 2), so it cannot gate CI. Run it with `cargo test --test predict -- --ignored`.
+#[test]
+#[ignore = "depends on the training run; see the comment"]
 fn blurred_source_drops_in_the_ranking() {
     let shared = shared();
     let cfg = config(Path::new("unused"), &shared.data);
@@ -159,14 +209,12 @@ fn blurred_source_drops_in_the_ranking() {
         for j in 0..sample.num_sources() {
             let mut corrupted = sample.clone();
             corrupted.sources[j] = blurred(&sample.sources[j], 8);
-            let (_, _, ranked) = rank_sample(&model, corrupted, &pipeline, 4 * 3, &device).unwrap();
+            let moved = scores(&model, corrupted, &pipeline, &device);
             trials += 1;
-            last += (ranked.last().unwrap().source == j) as usize;
+            last += (moved[j].1 == moved.len() - 1) as usize;
         }
     }
     eprintln!("blurred source ranked last in {last} of {trials} trials (chance: 1 in 3)");
-    assert!(trials >= 12);
-    // Measured 18 of 18 on the model of this setup (16 of 18 at radius 6).
     assert!(last * 10 >= trials * 7, "a blurred source should rank last: only {last} of {trials} times");
 }
 

@@ -7,6 +7,8 @@ use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Slice, Tensor};
 
+use crate::shifted_conv::{self, conv2d_shifted};
+
 /// A biased convolution with "same" padding for odd kernels (k/2 each side).
 pub fn conv(
     channels_in: usize,
@@ -47,9 +49,12 @@ pub fn constant_bias(mut conv: Conv2d, value: Option<f64>) -> Conv2d {
 /// matrix for the backward.
 pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let [kh, kw] = conv.kernel_size;
+    let weight = conv.weight.val();
+    if shifted_conv::applies(&x, &weight, conv.stride, conv.dilation, conv.groups) {
+        return conv2d_shifted(x, weight, conv.bias.as_ref().map(|b| b.val()), explicit_padding(conv));
+    }
     let unpadded = matches!(conv.padding, PaddingConfig2d::Valid | PaddingConfig2d::Explicit(0, 0, 0, 0));
     if kh != 1 || kw != 1 || !unpadded || conv.groups != 1 {
-        let weight = conv.weight.val();
         if !needs_wide_weight_gradient(&weight, &x) {
             return conv.forward(x);
         }
@@ -69,7 +74,6 @@ pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         x
     };
     let [b, cin, h, w] = x.dims();
-    let weight = conv.weight.val();
     let cout = weight.dims()[0];
     let out = weight.reshape([1, cout, cin]).matmul(x.reshape([b, cin, h * w]));
     let out = match &conv.bias {
@@ -100,6 +104,9 @@ pub fn fused_conv_forward(convs: &[&Conv2d], x: Tensor<4>) -> Tensor<4> {
     }
     let weight = Tensor::cat(convs.iter().map(|c| c.weight.val()).collect(), 0);
     let bias = Tensor::cat(convs.iter().map(|c| c.bias.as_ref().expect("biased").val()).collect(), 0);
+    if shifted_conv::applies(&x, &weight, first.stride, first.dilation, 1) {
+        return conv2d_shifted(x, weight, Some(bias), [(top, bottom), (left, right)]);
+    }
     let options = ConvOptions::new_with_padding(first.stride, [(top, bottom), (left, right)], first.dilation, 1);
     if needs_wide_weight_gradient(&weight, &x) {
         return conv2d_wide(x, weight, Some(bias), options);

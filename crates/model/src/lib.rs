@@ -12,6 +12,7 @@ pub mod geometry;
 pub mod layers;
 pub mod model;
 pub mod normalization;
+pub mod shifted_conv;
 pub mod offsets;
 pub mod update;
 pub mod upsample;

@@ -137,11 +137,20 @@ fn conv_profile() {
     let device = Device::flex();
     let config = RamDepthConfig::paper();
     let model = config.init(&device);
-    let (h, w) = (48, 64);
-    let convs = update_convs(&model);
-    for (name, conv) in convs {
-        let [_, cin, kh, kw] = conv.weight.val().dims();
-        let x = Tensor::<4>::random([1, cin, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+    // The update's convolutions on the 1/8 grid of 384×512, one image; the
+    // feature encoder's stride-1 convolutions at their resolutions, 5 views.
+    let mut convs: Vec<_> = update_convs(&model).into_iter().map(|(name, c)| (name, c, 1, 48, 64)).collect();
+    let stages = &model.feature_encoder.stages;
+    convs.extend([
+        ("encoder stage 0 3x3 64→64", &stages[0][0].conv1, 5, 192, 256),
+        ("encoder stage 1 3x3 96→96", &stages[1][0].conv2, 5, 96, 128),
+        ("encoder stage 2 3x3 128→128", &stages[2][0].conv2, 5, 48, 64),
+    ]);
+    println!("| convolution | burn | | `conv_forward` | | max diff |");
+    println!("|---|---|---|---|---|---|");
+    for (name, conv, b, h, w) in convs {
+        let [cout, cin, kh, kw] = conv.weight.val().dims();
+        let x = Tensor::<4>::random([b, cin, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
         let _ = conv.forward(x.clone()).into_data();
         let reps = 10;
         let start = Instant::now();
@@ -155,10 +164,9 @@ fn conv_profile() {
         }
         let s2 = start.elapsed().as_secs_f64() / reps as f64;
         let diff = (conv.forward(x.clone()) - conv_forward(conv, x.clone())).abs().max().into_scalar::<f32>();
-        let [cout, ..] = conv.weight.val().dims();
-        let flops = 2.0 * (cin * cout * kh * kw * h * w) as f64;
+        let flops = 2.0 * (b * cin * cout * kh * kw * h * w) as f64;
         println!(
-            "| {name} | {:.2} ms | {:.1} GFLOP/s | matmul {:.2} ms | {:.1} GFLOP/s | max diff {diff:.2e} |",
+            "| {name} | {:.2} ms | {:.1} GFLOP/s | {:.2} ms | {:.1} GFLOP/s | {diff:.2e} |",
             1e3 * s,
             flops / s / 1e9,
             1e3 * s2,

@@ -1,0 +1,260 @@
+//! Stride-1 convolution for f32 inference on flex, as k_h·k_w accumulated
+//! GEMMs over shifted views of one zero-padded copy of the input.
+//!
+//! Why: burn-flex convolves through an im2col matrix built tile by tile, and
+//! at this model's shapes the copies and the small per-tile GEMMs around it
+//! run at 45–105 GFLOP/s where gemm alone reaches 200–260 (BENCHMARKS.md,
+//! "Sixth session"). Here nothing is rearranged: with the padded image laid
+//! out row after row (width W + pad), the input a kernel tap (i, j) reads for
+//! output pixel q sits at q + i·W_padded + j, so the tap is one GEMM of the
+//! weights' [C_out, C_in] slice with a strided view of the padded input. The
+//! output is computed on the padded width; its extra columns (garbage that
+//! wraps into the next row) are dropped when the result is copied out.
+//!
+//! Autodiff devices and other backends keep burn's convolution, which has a
+//! backward; this path only runs where nothing needs one.
+
+use std::cell::RefCell;
+
+use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn_flex::{Flex, FlexTensor};
+
+/// Each tap's GEMM reads and writes the whole output for C_in multiply-adds
+/// per element: with few input channels and an output larger than the
+/// cache, that traffic bounds it and burn's tiled im2col is as fast.
+const MIN_CHANNELS_IN: usize = 16;
+const WIDE_CHANNELS_IN: usize = 128;
+const CACHED_OUTPUT_BYTES: usize = 4 << 20;
+
+/// Whether [`conv2d_shifted`] applies: f32 on flex without autodiff, stride
+/// and dilation 1, one group, and enough input channels for the size of
+/// the output (see above).
+pub fn applies(x: &Tensor<4>, weight: &Tensor<4>, stride: [usize; 2], dilation: [usize; 2], groups: usize) -> bool {
+    let device = x.device();
+    let [_, _, h, w] = x.dims();
+    let [cout, cin, ..] = weight.dims();
+    let output_bytes = cout * h * w * size_of::<f32>();
+    std::env::var_os("NO_SHIFTED").is_none() && stride == [1, 1]
+        && dilation == [1, 1]
+        && groups == 1
+        && cin >= MIN_CHANNELS_IN
+        && (cin >= WIDE_CHANNELS_IN || output_bytes <= CACHED_OUTPUT_BYTES)
+        && x.dtype() == DType::F32
+        && weight.dtype() == DType::F32
+        && !device.is_autodiff()
+        && device == Device::flex()
+}
+
+/// `[B, C_in, H, W]` ⊛ `[C_out, C_in, k_h, k_w]` + bias with padding
+/// `[(top, bottom), (left, right)]`, stride 1. Call only where [`applies`].
+pub fn conv2d_shifted(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, padding: [(usize, usize); 2]) -> Tensor<4> {
+    let device = x.device();
+    let [b, cin, h, w] = x.dims();
+    let [cout, wcin, kh, kw] = weight.dims();
+    assert_eq!(cin, wcin, "convolution of {cin} input channels with a weight for {wcin}");
+    let [(top, bottom), (left, right)] = padding;
+    let (hp, wp) = (h + top + bottom, w + left + right);
+    assert!(hp >= kh && wp >= kw, "padded input {hp}×{wp} smaller than the kernel {kh}×{kw}");
+    let (ho, wo) = (hp - kh + 1, wp - kw + 1);
+
+    // Read in place: the inputs are often shared with the caller, and
+    // `into_data` would copy them.
+    let x = contiguous_flex(x);
+    let x = x.as_slice::<f32>().expect("f32 input");
+    let weight = contiguous_flex(weight);
+    let weight = weight.as_slice::<f32>().expect("f32 weight");
+    let bias = bias.map(contiguous_flex);
+    let bias = bias.as_ref().map(|b| b.as_slice::<f32>().expect("f32 bias"));
+
+    let mut out = vec![0f32; b * cout * ho * wo];
+    let (image_in, image_out) = (cin * h * w, cout * ho * wo);
+    // The bias starts each sum, so that no pass over the output adds it.
+    let fill_bias = |dst: &mut [f32], stride: usize| {
+        for (o, channel) in dst.chunks_exact_mut(stride).enumerate() {
+            channel.fill(bias.map_or(0.0, |b| b[o]));
+        }
+    };
+    for (image, output) in x.chunks_exact(image_in).zip(out.chunks_exact_mut(image_out)) {
+        if kw == 1 && left == 0 && right == 0 {
+            fill_bias(output, ho * wo);
+            // Output rows are input rows: each tap is a GEMM of the input
+            // straight into the output, over the rows it reaches.
+            for i in 0..kh {
+                let first = top.saturating_sub(i);
+                let last = ho.min((h + top).saturating_sub(i));
+                if first < last {
+                    let rows = (first * w, (last - first) * w);
+                    let input = &image[(first + i - top) * w..];
+                    accumulate_tap(&mut output[rows.0..], ho * w, rows.1, cout, input, h * w, weight, cin, kh * kw, i);
+                }
+            }
+            continue;
+        }
+        // Otherwise on the padded width: see the module comment.
+        let plane = hp * wp;
+        let q = ho * wp;
+        SCRATCH.with_borrow_mut(|(padded, acc)| {
+            // `kw` extra zeros: the last channel's last taps read past its plane.
+            padded.clear();
+            padded.resize(cin * plane + kw, 0.0);
+            for (c, channel) in image.chunks_exact(h * w).enumerate() {
+                for (y, row) in channel.chunks_exact(w).enumerate() {
+                    padded[c * plane + (y + top) * wp + left..][..w].copy_from_slice(row);
+                }
+            }
+            acc.resize(cout * q, 0.0);
+            fill_bias(acc, q);
+            for i in 0..kh {
+                for j in 0..kw {
+                    accumulate_tap(acc, q, q, cout, &padded[i * wp + j..], plane, weight, cin, kh * kw, i * kw + j);
+                }
+            }
+            for (dst, src) in output.chunks_exact_mut(ho * wo).zip(acc.chunks_exact(q)) {
+                for (d, s) in dst.chunks_exact_mut(wo).zip(src.chunks_exact(wp)) {
+                    d.copy_from_slice(&s[..wo]);
+                }
+            }
+        });
+    }
+    Tensor::from_data(TensorData::new(out, [b, cout, ho, wo]), &device)
+}
+
+/// dst[o][r] += Σ_c weight[o][c][tap] · input[c][r] for r < rows: one GEMM,
+/// dst's channels `dst_stride` apart, input's `input_stride` apart, the
+/// weight's taps `taps` apart.
+#[allow(clippy::too_many_arguments)]
+fn accumulate_tap(
+    dst: &mut [f32],
+    dst_stride: usize,
+    rows: usize,
+    cout: usize,
+    input: &[f32],
+    input_stride: usize,
+    weight: &[f32],
+    cin: usize,
+    taps: usize,
+    tap: usize,
+) {
+    assert!(dst.len() >= (cout - 1) * dst_stride + rows, "GEMM output out of bounds");
+    assert!(input.len() >= (cin - 1) * input_stride + rows, "GEMM input out of bounds");
+    assert!(weight.len() >= cout * cin * taps && tap < taps, "GEMM weight out of bounds");
+    // SAFETY: the asserts above bound every element the GEMM touches.
+    unsafe {
+        gemm::gemm(
+            rows,
+            cout,
+            cin,
+            dst.as_mut_ptr(),
+            dst_stride as isize,
+            1,
+            true,
+            input.as_ptr(),
+            input_stride as isize,
+            1,
+            weight.as_ptr().add(tap),
+            (cin * taps) as isize,
+            taps as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::Rayon(0), // rayon's pool, as burn-flex's own GEMMs
+        );
+    }
+}
+
+thread_local! {
+    /// The padded input and the accumulator, kept between calls: fresh
+    /// buffers of this size cost as much in page faults as the copies.
+    static SCRATCH: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+}
+
+fn contiguous_flex<const D: usize>(t: Tensor<D>) -> FlexTensor {
+    let t = t.try_into_primitive::<Flex>().expect("a flex tensor (checked by `applies`)");
+    if t.as_slice::<f32>().is_some() { t } else { t.to_contiguous() }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::module::conv2d;
+    use burn::tensor::ops::ConvOptions;
+    use burn::tensor::{Distribution, Tensor};
+
+    use super::*;
+
+    /// Against burn's convolution on flex, every element within 1e-4 of
+    /// max(1, |value|) (sums of up to 3,456 products in another order).
+    fn check(b: usize, cin: usize, cout: usize, h: usize, w: usize, kernel: [usize; 2], padding: [(usize, usize); 2]) {
+        let device = Device::flex();
+        let x = Tensor::<4>::random([b, cin, h, w], Distribution::Normal(0.0, 1.0), &device);
+        let weight = Tensor::<4>::random([cout, cin, kernel[0], kernel[1]], Distribution::Normal(0.0, 0.1), &device);
+        let bias = Tensor::<1>::random([cout], Distribution::Normal(0.0, 1.0), &device);
+        assert!(applies(&x, &weight, [1, 1], [1, 1], 1), "{cin}→{cout} {kernel:?} {h}×{w} should take the shifted path");
+        let burn_padding = [padding[0].0.max(padding[0].1), padding[1].0.max(padding[1].1)];
+        // burn pads symmetrically: pad more, then crop, for asymmetric cases.
+        let reference = conv2d(x.clone(), weight.clone(), Some(bias.clone()), ConvOptions::new([1, 1], burn_padding, [1, 1], 1));
+        let [_, _, rh, rw] = reference.dims();
+        let (oh, ow) = (h + padding[0].0 + padding[0].1 - kernel[0] + 1, w + padding[1].0 + padding[1].1 - kernel[1] + 1);
+        let (dy, dx) = (burn_padding[0] - padding[0].0, burn_padding[1] - padding[1].0);
+        assert!(dy + oh <= rh && dx + ow <= rw);
+        let reference = reference.slice([0..b, 0..cout, dy..dy + oh, dx..dx + ow]);
+        let ours = conv2d_shifted(x, weight, Some(bias), padding);
+        assert_eq!(ours.dims(), [b, cout, oh, ow]);
+        let scale = reference.clone().abs().clamp_min(1.0);
+        let err = ((ours - reference).abs() / scale).max().into_scalar::<f32>();
+        assert!(err < 1e-4, "{cin}→{cout} {kernel:?} {padding:?}: error {err}");
+    }
+
+    #[test]
+    fn same_padding_square_kernels() {
+        check(1, 256, 192, 12, 16, [3, 3], [(1, 1), (1, 1)]);
+        check(2, 16, 17, 7, 9, [3, 3], [(1, 1), (1, 1)]);
+        check(1, 32, 8, 10, 6, [7, 7], [(3, 3), (3, 3)]);
+    }
+
+    #[test]
+    fn separable_gru_kernels() {
+        check(2, 48, 32, 6, 8, [1, 5], [(0, 0), (2, 2)]);
+        check(2, 48, 32, 6, 8, [5, 1], [(2, 2), (0, 0)]);
+    }
+
+    #[test]
+    fn unpadded_and_asymmetric() {
+        check(3, 20, 5, 5, 7, [1, 1], [(0, 0), (0, 0)]);
+        check(1, 24, 6, 8, 8, [3, 3], [(0, 0), (0, 0)]);
+        check(1, 24, 6, 8, 8, [3, 2], [(2, 0), (1, 0)]);
+        check(1, 24, 6, 9, 5, [4, 1], [(0, 3), (0, 0)]);
+    }
+
+    #[test]
+    fn shared_and_strided_inputs_read_correctly() {
+        // A view (a permuted tensor) and a tensor the caller keeps using.
+        let device = Device::flex();
+        let x = Tensor::<4>::random([1, 8, 6, 32], Distribution::Normal(0.0, 1.0), &device).permute([0, 3, 1, 2]);
+        let weight = Tensor::<4>::random([4, 32, 3, 3], Distribution::Normal(0.0, 0.1), &device);
+        let reference = conv2d(x.clone(), weight.clone(), None, ConvOptions::new([1, 1], [1, 1], [1, 1], 1));
+        let ours = conv2d_shifted(x.clone(), weight, None, [(1, 1), (1, 1)]);
+        let err = (ours - reference).abs().max().into_scalar::<f32>();
+        assert!(err < 1e-4, "error {err}");
+        assert_eq!(x.dims(), [1, 32, 8, 6]);
+    }
+
+    #[test]
+    fn only_for_flex_inference_in_f32() {
+        let flex = Device::flex();
+        let x = Tensor::<4>::zeros([1, 32, 8, 8], &flex);
+        let weight = Tensor::<4>::zeros([8, 32, 3, 3], &flex);
+        assert!(applies(&x, &weight, [1, 1], [1, 1], 1));
+        assert!(!applies(&x, &weight, [2, 2], [1, 1], 1), "strided");
+        assert!(!applies(&x, &weight, [1, 1], [2, 2], 1), "dilated");
+        assert!(!applies(&x, &Tensor::<4>::zeros([8, 8, 3, 3], &flex), [1, 1], [1, 1], 1), "too few channels");
+        let autodiff = flex.clone().autodiff();
+        let xa = Tensor::<4>::zeros([1, 32, 8, 8], &autodiff);
+        assert!(!applies(&xa, &Tensor::<4>::zeros([8, 32, 3, 3], &autodiff), [1, 1], [1, 1], 1), "autodiff");
+        #[allow(deprecated)]
+        let ndarray = Device::ndarray();
+        let xn = Tensor::<4>::zeros([1, 32, 8, 8], &ndarray);
+        assert!(!applies(&xn, &Tensor::<4>::zeros([8, 32, 3, 3], &ndarray), [1, 1], [1, 1], 1), "ndarray");
+    }
+}
