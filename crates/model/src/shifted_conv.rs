@@ -15,30 +15,24 @@
 //! backward; this path only runs where nothing needs one.
 
 use std::cell::RefCell;
+use std::ops::Range;
 
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use burn_flex::{Flex, FlexTensor};
+use rayon::prelude::*;
 
-/// Each tap's GEMM reads and writes the whole output for C_in multiply-adds
-/// per element: with few input channels and an output larger than the
-/// cache, that traffic bounds it and burn's tiled im2col is as fast.
+/// Input channels below which burn's convolution is faster: each tap's
+/// GEMM does only C_in multiply-adds per output element it reads and writes.
 const MIN_CHANNELS_IN: usize = 16;
-const WIDE_CHANNELS_IN: usize = 128;
-const CACHED_OUTPUT_BYTES: usize = 4 << 20;
 
 /// Whether [`conv2d_shifted`] applies: f32 on flex without autodiff, stride
-/// and dilation 1, one group, and enough input channels for the size of
-/// the output (see above).
+/// and dilation 1, one group, enough input channels.
 pub fn applies(x: &Tensor<4>, weight: &Tensor<4>, stride: [usize; 2], dilation: [usize; 2], groups: usize) -> bool {
     let device = x.device();
-    let [_, _, h, w] = x.dims();
-    let [cout, cin, ..] = weight.dims();
-    let output_bytes = cout * h * w * size_of::<f32>();
-    std::env::var_os("NO_SHIFTED").is_none() && stride == [1, 1]
+    stride == [1, 1]
         && dilation == [1, 1]
         && groups == 1
-        && cin >= MIN_CHANNELS_IN
-        && (cin >= WIDE_CHANNELS_IN || output_bytes <= CACHED_OUTPUT_BYTES)
+        && weight.dims()[1] >= MIN_CHANNELS_IN
         && x.dtype() == DType::F32
         && weight.dtype() == DType::F32
         && !device.is_autodiff()
@@ -79,15 +73,14 @@ pub fn conv2d_shifted(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, 
             fill_bias(output, ho * wo);
             // Output rows are input rows: each tap is a GEMM of the input
             // straight into the output, over the rows it reaches.
-            for i in 0..kh {
-                let first = top.saturating_sub(i);
-                let last = ho.min((h + top).saturating_sub(i));
-                if first < last {
-                    let rows = (first * w, (last - first) * w);
-                    let input = &image[(first + i - top) * w..];
-                    accumulate_tap(&mut output[rows.0..], ho * w, rows.1, cout, input, h * w, weight, cin, kh * kw, i);
-                }
-            }
+            let taps: Vec<Tap> = (0..kh)
+                .map(|i| Tap {
+                    input_offset: (i as isize - top as isize) * w as isize,
+                    weight_tap: i,
+                    pixels: top.saturating_sub(i) * w..ho.min((h + top).saturating_sub(i)) * w,
+                })
+                .collect();
+            convolve(output, ho * wo, cout, image, h * w, weight, cin, kh * kw, &taps);
             continue;
         }
         // Otherwise on the padded width: see the module comment.
@@ -95,72 +88,116 @@ pub fn conv2d_shifted(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, 
         let q = ho * wp;
         SCRATCH.with_borrow_mut(|(padded, acc)| {
             // `kw` extra zeros: the last channel's last taps read past its plane.
-            padded.clear();
             padded.resize(cin * plane + kw, 0.0);
-            for (c, channel) in image.chunks_exact(h * w).enumerate() {
+            padded[cin * plane..].fill(0.0);
+            // Per channel in parallel: one thread's copies leave the second core idle.
+            padded.par_chunks_exact_mut(plane).zip(image.par_chunks_exact(h * w)).for_each(|(plane, channel)| {
+                plane.fill(0.0);
                 for (y, row) in channel.chunks_exact(w).enumerate() {
-                    padded[c * plane + (y + top) * wp + left..][..w].copy_from_slice(row);
+                    plane[(y + top) * wp + left..][..w].copy_from_slice(row);
                 }
-            }
+            });
             acc.resize(cout * q, 0.0);
             fill_bias(acc, q);
-            for i in 0..kh {
-                for j in 0..kw {
-                    accumulate_tap(acc, q, q, cout, &padded[i * wp + j..], plane, weight, cin, kh * kw, i * kw + j);
-                }
-            }
-            for (dst, src) in output.chunks_exact_mut(ho * wo).zip(acc.chunks_exact(q)) {
+            let taps: Vec<Tap> = (0..kh * kw)
+                .map(|t| Tap { input_offset: ((t / kw) * wp + t % kw) as isize, weight_tap: t, pixels: 0..q })
+                .collect();
+            convolve(acc, q, cout, padded, plane, weight, cin, kh * kw, &taps);
+            output.par_chunks_exact_mut(ho * wo).zip(acc.par_chunks_exact(q)).for_each(|(dst, src)| {
                 for (d, s) in dst.chunks_exact_mut(wo).zip(src.chunks_exact(wp)) {
                     d.copy_from_slice(&s[..wo]);
                 }
-            }
+            });
         });
     }
     Tensor::from_data(TensorData::new(out, [b, cout, ho, wo]), &device)
 }
 
-/// dst[o][r] += Σ_c weight[o][c][tap] · input[c][r] for r < rows: one GEMM,
-/// dst's channels `dst_stride` apart, input's `input_stride` apart, the
-/// weight's taps `taps` apart.
+/// One kernel tap: output pixel r reads input pixel r + `input_offset`, for
+/// r in `pixels` (elsewhere the tap falls on zero padding).
+struct Tap {
+    input_offset: isize,
+    weight_tap: usize,
+    pixels: Range<usize>,
+}
+
+/// Output pixels per GEMM: a chunk's output (64–384 channels) stays in
+/// the cache across all taps. Larger chunks spill it, smaller ones pack the
+/// weights more often.
+const CHUNK_PIXELS: usize = 2048;
+
+/// dst[o][r] += Σ_taps Σ_c weight[o][c][tap] · input[c][r + offset]: chunks of
+/// output pixels in parallel on rayon's pool, each one GEMM per tap on one
+/// thread. Channels lie `dst_stride` / `input_stride` apart, the weight is
+/// `[C_out, C_in, taps]`.
 #[allow(clippy::too_many_arguments)]
-fn accumulate_tap(
+fn convolve(
     dst: &mut [f32],
     dst_stride: usize,
-    rows: usize,
     cout: usize,
     input: &[f32],
     input_stride: usize,
     weight: &[f32],
     cin: usize,
     taps: usize,
-    tap: usize,
+    tap_list: &[Tap],
 ) {
-    assert!(dst.len() >= (cout - 1) * dst_stride + rows, "GEMM output out of bounds");
-    assert!(input.len() >= (cin - 1) * input_stride + rows, "GEMM input out of bounds");
-    assert!(weight.len() >= cout * cin * taps && tap < taps, "GEMM weight out of bounds");
-    // SAFETY: the asserts above bound every element the GEMM touches.
-    unsafe {
-        gemm::gemm(
-            rows,
-            cout,
-            cin,
-            dst.as_mut_ptr(),
-            dst_stride as isize,
-            1,
-            true,
-            input.as_ptr(),
-            input_stride as isize,
-            1,
-            weight.as_ptr().add(tap),
-            (cin * taps) as isize,
-            taps as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::Rayon(0), // rayon's pool, as burn-flex's own GEMMs
+    let pixels = dst_stride;
+    assert!(dst.len() >= cout * dst_stride, "GEMM output out of bounds");
+    assert!(weight.len() >= cout * cin * taps, "GEMM weight out of bounds");
+    for t in tap_list {
+        let (start, end) = (t.pixels.start as isize + t.input_offset, t.pixels.end as isize + t.input_offset);
+        assert!(t.weight_tap < taps && t.pixels.end <= pixels, "tap out of bounds");
+        assert!(
+            t.pixels.is_empty() || (start >= 0 && (cin - 1) * input_stride + end as usize <= input.len()),
+            "GEMM input out of bounds"
         );
+    }
+    let chunk = CHUNK_PIXELS.min(pixels.div_ceil(rayon::current_num_threads())).max(1);
+    let dst = SharedMut(dst.as_mut_ptr());
+    (0..pixels.div_ceil(chunk)).into_par_iter().for_each(|c| {
+        let chunk = c * chunk..((c + 1) * chunk).min(pixels);
+        for t in tap_list {
+            let (a, b) = (chunk.start.max(t.pixels.start), chunk.end.min(t.pixels.end));
+            if a >= b {
+                continue;
+            }
+            // SAFETY: the asserts above bound every element read; the
+            // chunks write disjoint pixel ranges of each output channel.
+            unsafe {
+                gemm::gemm(
+                    b - a,
+                    cout,
+                    cin,
+                    dst.at(a),
+                    dst_stride as isize,
+                    1,
+                    true,
+                    input.as_ptr().offset(a as isize + t.input_offset),
+                    input_stride as isize,
+                    1,
+                    weight.as_ptr().add(t.weight_tap),
+                    (cin * taps) as isize,
+                    taps as isize,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+        }
+    });
+}
+
+/// The output pointer shared by the chunks, which write disjoint elements.
+struct SharedMut(*mut f32);
+unsafe impl Sync for SharedMut {}
+impl SharedMut {
+    /// A method, so that closures capture the wrapper and not the raw pointer.
+    fn at(&self, offset: usize) -> *mut f32 {
+        unsafe { self.0.add(offset) }
     }
 }
 
