@@ -156,6 +156,36 @@ fn scores(model: &RamDepth, sample: ramdepth_data::MultiViewSample, pipeline: &r
     out
 }
 
+/// One trial per (reference, source) of the validation split: the scores
+/// of the clean sample and of the sample with that source blurred.
+struct Trial {
+    reference: usize,
+    blurred: usize,
+    clean: Vec<(f32, usize)>,
+    moved: Vec<(f32, usize)>,
+}
+
+fn blurred_trials() -> Vec<Trial> {
+    let shared = shared();
+    let cfg = config(Path::new("unused"), &shared.data);
+    let dataset = open_spec(&DatasetSpec::new(cfg.data.kind, &shared.data, "val", 3)).unwrap();
+    let (model, device) = (trained(), Device::flex());
+    let pipeline = pipeline(&cfg.data, false);
+    let mut trials = Vec::new();
+    for reference in 0..dataset.len().min(6) {
+        let sample = dataset.sample(reference).unwrap();
+        let clean = scores(&model, sample.clone(), &pipeline, &device);
+        for blurred_source in 0..sample.num_sources() {
+            let mut corrupted = sample.clone();
+            corrupted.sources[blurred_source] = blurred(&sample.sources[blurred_source], 8);
+            let moved = scores(&model, corrupted, &pipeline, &device);
+            trials.push(Trial { reference, blurred: blurred_source, clean: clean.clone(), moved });
+        }
+    }
+    assert!(trials.len() >= 12);
+    trials
+}
+
 /// The ranking reads each source's own content: blurring one source moves
 /// its score far more than the others' (which change only through the
 /// shared depth state). Which way it moves is not asserted: for a model
@@ -163,30 +193,17 @@ fn scores(model: &RamDepth, sample: ramdepth_data::MultiViewSample, pipeline: &r
 /// the ignored test below).
 #[test]
 fn a_blurred_source_moves_its_own_score() {
-    let shared = shared();
-    let cfg = config(Path::new("unused"), &shared.data);
-    let dataset = open_spec(&DatasetSpec::new(cfg.data.kind, &shared.data, "val", 3)).unwrap();
-    let (model, device) = (trained(), Device::flex());
-    let pipeline = pipeline(&cfg.data, false);
-    let mut trials = 0;
-    for i in 0..dataset.len().min(6) {
-        let sample = dataset.sample(i).unwrap();
-        let clean = scores(&model, sample.clone(), &pipeline, &device);
-        for j in 0..sample.num_sources() {
-            let mut corrupted = sample.clone();
-            corrupted.sources[j] = blurred(&sample.sources[j], 8);
-            let moved = scores(&model, corrupted, &pipeline, &device);
-            let change = |k: usize| (moved[k].0 - clean[k].0).abs();
-            let others = (0..clean.len()).filter(|&k| k != j).map(change).fold(0.0, f32::max);
-            assert!(
-                change(j) > 3.0 * others && change(j) > 1e-3 * clean[j].0.abs(),
-                "reference {i}, blurred source {j}: its score moved by {:.2e}, another's by {others:.2e}",
-                change(j)
-            );
-            trials += 1;
-        }
+    for t in blurred_trials() {
+        let change = |k: usize| (t.moved[k].0 - t.clean[k].0).abs();
+        let others = (0..t.clean.len()).filter(|&k| k != t.blurred).map(change).fold(0.0, f32::max);
+        assert!(
+            change(t.blurred) > 3.0 * others && change(t.blurred) > 1e-3 * t.clean[t.blurred].0.abs(),
+            "reference {}, blurred source {}: its score moved by {:.2e}, another's by {others:.2e}",
+            t.reference,
+            t.blurred,
+            change(t.blurred)
+        );
     }
-    assert!(trials >= 12);
 }
 
 /// The paper's claim, that a heavily blurred source drops to the bottom of
@@ -194,28 +211,15 @@ fn a_blurred_source_moves_its_own_score() {
 /// (BENCHMARKS.md, "Sixth session": for training seeds 7, 1 and 2 ranked
 /// last in 18, at least 13 and 8 of 18 trials with gemm's AVX2 kernels, in
 /// 3, 7 and 8 of 18 with its AVX-512 ones, and after 600 steps in 3 and 9
-/// of 18 for seeds 7 and 2), so it cannot gate CI. Run it with `cargo test --test predict -- --ignored`.
+/// of 18 for seeds 7 and 2), so it cannot gate CI. Run it with
+/// `cargo test --test predict -- --ignored`.
 #[test]
 #[ignore = "depends on the training run; see the comment"]
 fn blurred_source_drops_in_the_ranking() {
-    let shared = shared();
-    let cfg = config(Path::new("unused"), &shared.data);
-    let dataset = open_spec(&DatasetSpec::new(cfg.data.kind, &shared.data, "val", 3)).unwrap();
-    let (model, device) = (trained(), Device::flex());
-    let pipeline = pipeline(&cfg.data, false);
-    let (mut trials, mut last) = (0, 0);
-    for i in 0..dataset.len().min(6) {
-        let sample = dataset.sample(i).unwrap();
-        for j in 0..sample.num_sources() {
-            let mut corrupted = sample.clone();
-            corrupted.sources[j] = blurred(&sample.sources[j], 8);
-            let moved = scores(&model, corrupted, &pipeline, &device);
-            trials += 1;
-            last += (moved[j].1 == moved.len() - 1) as usize;
-        }
-    }
-    eprintln!("blurred source ranked last in {last} of {trials} trials (chance: 1 in 3)");
-    assert!(last * 10 >= trials * 7, "a blurred source should rank last: only {last} of {trials} times");
+    let trials = blurred_trials();
+    let last = trials.iter().filter(|t| t.moved[t.blurred].1 == t.moved.len() - 1).count();
+    eprintln!("blurred source ranked last in {last} of {} trials (chance: 1 in 3)", trials.len());
+    assert!(last * 10 >= trials.len() * 7, "a blurred source should rank last: only {last} of {} times", trials.len());
 }
 
 #[test]
