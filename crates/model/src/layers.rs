@@ -142,7 +142,7 @@ fn conv2d_wide(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, options
     conv2d(x, weight, bias, options).slice_dim(1, 0..cout)
 }
 
-fn explicit_padding(conv: &Conv2d) -> [(usize, usize); 2] {
+pub(crate) fn explicit_padding(conv: &Conv2d) -> [(usize, usize); 2] {
     match conv.padding {
         PaddingConfig2d::Explicit(top, left, bottom, right) => [(top, bottom), (left, right)],
         PaddingConfig2d::Valid => [(0, 0), (0, 0)],

@@ -44,43 +44,94 @@ pub fn applies(x: &Tensor<4>, weight: &Tensor<4>, stride: [usize; 2], dilation: 
 pub fn conv2d_shifted(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, padding: [(usize, usize); 2]) -> Tensor<4> {
     let device = x.device();
     let [b, cin, h, w] = x.dims();
-    let [cout, wcin, kh, kw] = weight.dims();
-    assert_eq!(cin, wcin, "convolution of {cin} input channels with a weight for {wcin}");
-    let [(top, bottom), (left, right)] = padding;
+    // Read in place: the inputs are often shared with the caller, and
+    // `into_data` would copy them.
+    let x = read_flex(x);
+    let weight = read_flex(weight);
+    let bias = bias.map(read_flex);
+    let (out, shape) = conv_parts(
+        &[Part::whole(f32s(&x), cin, h * w)],
+        [b, h, w],
+        f32s(&weight),
+        &weight.layout().shape().dims::<4>(),
+        bias.as_ref().map(f32s),
+        padding,
+    );
+    Tensor::from_data(TensorData::new(out, shape), &device)
+}
+
+/// A flex tensor's contiguous storage, read in place where it already is.
+pub(crate) fn read_flex<const D: usize>(t: Tensor<D>) -> FlexTensor {
+    let t = t.try_into_primitive::<Flex>().expect("a flex tensor (checked by `applies`)");
+    if t.as_slice::<f32>().is_some() { t } else { t.to_contiguous() }
+}
+
+pub(crate) fn f32s(t: &FlexTensor) -> &[f32] {
+    t.as_slice::<f32>().expect("f32 storage")
+}
+
+/// `channels` planes per image, images `image_stride` apart in `data`.
+pub(crate) struct Part<'a> {
+    pub data: &'a [f32],
+    pub channels: usize,
+    pub image_stride: usize,
+}
+
+impl<'a> Part<'a> {
+    /// A whole `[B, channels, plane]` tensor.
+    pub fn whole(data: &'a [f32], channels: usize, plane: usize) -> Self {
+        Self { data, channels, image_stride: channels * plane }
+    }
+}
+
+/// The convolution of the channel-wise concatenation of `parts` without
+/// building it: the parts are copied side by side into the padded buffer,
+/// or, where no copy is needed, each runs its own GEMMs against its slice
+/// of the weight. Returns the `[B, C_out, H_out, W_out]` output.
+pub(crate) fn conv_parts(
+    parts: &[Part],
+    [b, h, w]: [usize; 3],
+    weight: &[f32],
+    &[cout, cin, kh, kw]: &[usize; 4],
+    bias: Option<&[f32]>,
+    [(top, bottom), (left, right)]: [(usize, usize); 2],
+) -> (Vec<f32>, [usize; 4]) {
+    let total: usize = parts.iter().map(|p| p.channels).sum();
+    assert_eq!(total, cin, "convolution of {total} input channels with a weight for {cin}");
+    for p in parts {
+        assert!(p.data.len() >= (b - 1) * p.image_stride + p.channels * h * w, "an input part is too short");
+    }
     let (hp, wp) = (h + top + bottom, w + left + right);
     assert!(hp >= kh && wp >= kw, "padded input {hp}×{wp} smaller than the kernel {kh}×{kw}");
     let (ho, wo) = (hp - kh + 1, wp - kw + 1);
-
-    // Read in place: the inputs are often shared with the caller, and
-    // `into_data` would copy them.
-    let x = contiguous_flex(x);
-    let x = x.as_slice::<f32>().expect("f32 input");
-    let weight = contiguous_flex(weight);
-    let weight = weight.as_slice::<f32>().expect("f32 weight");
-    let bias = bias.map(contiguous_flex);
-    let bias = bias.as_ref().map(|b| b.as_slice::<f32>().expect("f32 bias"));
+    let taps = kh * kw;
 
     let mut out = vec![0f32; b * cout * ho * wo];
-    let (image_in, image_out) = (cin * h * w, cout * ho * wo);
+    let image_out = cout * ho * wo;
     // The bias starts each sum, so that no pass over the output adds it.
     let fill_bias = |dst: &mut [f32], stride: usize| {
         for (o, channel) in dst.chunks_exact_mut(stride).enumerate() {
             channel.fill(bias.map_or(0.0, |b| b[o]));
         }
     };
-    for (image, output) in x.chunks_exact(image_in).zip(out.chunks_exact_mut(image_out)) {
+    for (n, output) in out.chunks_exact_mut(image_out).enumerate() {
+        let images = parts.iter().map(|p| (&p.data[n * p.image_stride..][..p.channels * h * w], p.channels));
         if kw == 1 && left == 0 && right == 0 {
             fill_bias(output, ho * wo);
             // Output rows are input rows: each tap is a GEMM of the input
             // straight into the output, over the rows it reaches.
-            let taps: Vec<Tap> = (0..kh)
+            let tap_list: Vec<Tap> = (0..kh)
                 .map(|i| Tap {
                     input_offset: (i as isize - top as isize) * w as isize,
                     weight_tap: i,
                     pixels: top.saturating_sub(i) * w..ho.min((h + top).saturating_sub(i)) * w,
                 })
                 .collect();
-            convolve(output, ho * wo, cout, image, h * w, weight, cin, kh * kw, &taps);
+            let mut c0 = 0;
+            for (image, c) in images {
+                convolve(output, ho * wo, cout, image, h * w, &weight[c0 * taps..], c, cin, taps, &tap_list);
+                c0 += c;
+            }
             continue;
         }
         // Otherwise on the padded width: see the module comment.
@@ -90,19 +141,24 @@ pub fn conv2d_shifted(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, 
             // `kw` extra zeros: the last channel's last taps read past its plane.
             padded.resize(cin * plane + kw, 0.0);
             padded[cin * plane..].fill(0.0);
-            // Per channel in parallel: one thread's copies leave the second core idle.
-            padded.par_chunks_exact_mut(plane).zip(image.par_chunks_exact(h * w)).for_each(|(plane, channel)| {
-                plane.fill(0.0);
-                for (y, row) in channel.chunks_exact(w).enumerate() {
-                    plane[(y + top) * wp + left..][..w].copy_from_slice(row);
-                }
-            });
+            let mut rest = &mut padded[..cin * plane];
+            for (image, c) in images {
+                let (these, others) = rest.split_at_mut(c * plane);
+                rest = others;
+                // Per channel in parallel: one thread's copies leave the second core idle.
+                these.par_chunks_exact_mut(plane).zip(image.par_chunks_exact(h * w)).for_each(|(plane, channel)| {
+                    plane.fill(0.0);
+                    for (y, row) in channel.chunks_exact(w).enumerate() {
+                        plane[(y + top) * wp + left..][..w].copy_from_slice(row);
+                    }
+                });
+            }
             acc.resize(cout * q, 0.0);
             fill_bias(acc, q);
-            let taps: Vec<Tap> = (0..kh * kw)
+            let tap_list: Vec<Tap> = (0..taps)
                 .map(|t| Tap { input_offset: ((t / kw) * wp + t % kw) as isize, weight_tap: t, pixels: 0..q })
                 .collect();
-            convolve(acc, q, cout, padded, plane, weight, cin, kh * kw, &taps);
+            convolve(acc, q, cout, padded, plane, weight, cin, cin, taps, &tap_list);
             output.par_chunks_exact_mut(ho * wo).zip(acc.par_chunks_exact(q)).for_each(|(dst, src)| {
                 for (d, s) in dst.chunks_exact_mut(wo).zip(src.chunks_exact(wp)) {
                     d.copy_from_slice(&s[..wo]);
@@ -110,7 +166,7 @@ pub fn conv2d_shifted(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, 
             });
         });
     }
-    Tensor::from_data(TensorData::new(out, [b, cout, ho, wo]), &device)
+    (out, [b, cout, ho, wo])
 }
 
 /// One kernel tap: output pixel r reads input pixel r + `input_offset`, for
@@ -128,8 +184,8 @@ const CHUNK_PIXELS: usize = 2048;
 
 /// dst[o][r] += Σ_taps Σ_c weight[o][c][tap] · input[c][r + offset]: chunks of
 /// output pixels in parallel on rayon's pool, each one GEMM per tap on one
-/// thread. Channels lie `dst_stride` / `input_stride` apart, the weight is
-/// `[C_out, C_in, taps]`.
+/// thread. Channels lie `dst_stride` / `input_stride` apart; `weight` starts
+/// at this input's first channel of a `[C_out, weight_cin, taps]` weight.
 #[allow(clippy::too_many_arguments)]
 fn convolve(
     dst: &mut [f32],
@@ -139,12 +195,13 @@ fn convolve(
     input_stride: usize,
     weight: &[f32],
     cin: usize,
+    weight_cin: usize,
     taps: usize,
     tap_list: &[Tap],
 ) {
     let pixels = dst_stride;
     assert!(dst.len() >= cout * dst_stride, "GEMM output out of bounds");
-    assert!(weight.len() >= cout * cin * taps, "GEMM weight out of bounds");
+    assert!(cin <= weight_cin && weight.len() >= (cout - 1) * weight_cin * taps + cin * taps, "GEMM weight out of bounds");
     for t in tap_list {
         let (start, end) = (t.pixels.start as isize + t.input_offset, t.pixels.end as isize + t.input_offset);
         assert!(t.weight_tap < taps && t.pixels.end <= pixels, "tap out of bounds");
@@ -177,7 +234,7 @@ fn convolve(
                     input_stride as isize,
                     1,
                     weight.as_ptr().add(t.weight_tap),
-                    (cin * taps) as isize,
+                    (weight_cin * taps) as isize,
                     taps as isize,
                     1.0,
                     1.0,
@@ -207,10 +264,6 @@ thread_local! {
     static SCRATCH: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
 }
 
-fn contiguous_flex<const D: usize>(t: Tensor<D>) -> FlexTensor {
-    let t = t.try_into_primitive::<Flex>().expect("a flex tensor (checked by `applies`)");
-    if t.as_slice::<f32>().is_some() { t } else { t.to_contiguous() }
-}
 
 #[cfg(test)]
 mod tests {

@@ -4,10 +4,16 @@
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::tensor::activation::{relu, sigmoid, tanh};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
+use rayon::prelude::*;
 
 use crate::config::RamDepthConfig;
-use crate::layers::{constant_bias, conv, conv_forward, conv_k, fused_conv_forward};
+use crate::layers::{constant_bias, conv, conv_forward, conv_k, explicit_padding, fused_conv_forward};
+use crate::shifted_conv::{self, conv_parts, f32s, read_flex, Part};
+
+fn sigmoid_f32(v: f32) -> f32 {
+    1.0 / (1.0 + (-v).exp())
+}
 
 /// One ConvGRU with a 1-D kernel (1×5 or 5×1).
 #[derive(Module, Debug)]
@@ -24,6 +30,16 @@ impl ConvGru {
     }
 
     pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
+        let w = self.convq.weight.val();
+        if shifted_conv::applies(&x, &w, self.convq.stride, self.convq.dilation, self.convq.groups)
+            && shifted_conv::applies(&h, &w, self.convq.stride, self.convq.dilation, self.convq.groups)
+        {
+            return self.forward_fused(h, x);
+        }
+        self.forward_generic(h, x)
+    }
+
+    fn forward_generic(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
         let hidden = h.dims()[1];
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
         // convz and convr read the same input: one convolution computes both.
@@ -33,6 +49,56 @@ impl ConvGru {
         let q = tanh(conv_forward(&self.convq, Tensor::cat(vec![r * h.clone(), x], 1)));
         // h = (1 − z)·h + z·q
         h.clone() + z * (q - h)
+    }
+
+    /// The same step for inference on flex, without its concatenations
+    /// (the convolutions read h, x and r·h where they lie) and with each
+    /// gate in one pass: about a third of the step was those copies and
+    /// element-wise passes (BENCHMARKS.md, "Sixth session").
+    fn forward_fused(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
+        let device = h.device();
+        let [b, hidden, height, width] = h.dims();
+        let inputs = x.dims()[1];
+        let plane = height * width;
+        let [_, cin, kh, kw] = self.convq.weight.dims();
+        let padding = explicit_padding(&self.convq);
+        let zr_weight = read_flex(Tensor::cat(vec![self.convz.weight.val(), self.convr.weight.val()], 0));
+        let bias = |c: &Conv2d| c.bias.as_ref().expect("biased GRU convolutions").val();
+        let zr_bias = read_flex(Tensor::cat(vec![bias(&self.convz), bias(&self.convr)], 0));
+        let (q_weight, q_bias) = (read_flex(self.convq.weight.val()), read_flex(bias(&self.convq)));
+        let (h, x) = (read_flex(h), read_flex(x));
+        let (h, x) = (f32s(&h), f32s(&x));
+        let x_part = || Part::whole(x, inputs, plane);
+
+        let (mut zr, _) = conv_parts(
+            &[Part::whole(h, hidden, plane), x_part()],
+            [b, height, width],
+            f32s(&zr_weight),
+            &[2 * hidden, cin, kh, kw],
+            Some(f32s(&zr_bias)),
+            padding,
+        );
+        // Per image: z = σ(·) in the first half, r·h = σ(·)·h in the second.
+        zr.par_chunks_exact_mut(hidden * plane).enumerate().for_each(|(k, gate)| {
+            if k % 2 == 0 {
+                gate.iter_mut().for_each(|v| *v = sigmoid_f32(*v));
+            } else {
+                let h = &h[(k / 2) * hidden * plane..][..hidden * plane];
+                gate.iter_mut().zip(h).for_each(|(v, h)| *v = sigmoid_f32(*v) * h);
+            }
+        });
+        let rh = Part { data: &zr[hidden * plane..], channels: hidden, image_stride: 2 * hidden * plane };
+        let (mut q, shape) =
+            conv_parts(&[rh, x_part()], [b, height, width], f32s(&q_weight), &[hidden, cin, kh, kw], Some(f32s(&q_bias)), padding);
+        // h + z·(tanh(q) − h), per image.
+        q.par_chunks_exact_mut(hidden * plane).enumerate().for_each(|(n, q)| {
+            let z = &zr[n * 2 * hidden * plane..][..hidden * plane];
+            let h = &h[n * hidden * plane..][..hidden * plane];
+            for ((q, z), h) in q.iter_mut().zip(z).zip(h) {
+                *q = h + z * (q.tanh() - h);
+            }
+        });
+        Tensor::from_data(TensorData::new(q, shape), &device)
     }
 }
 
@@ -82,5 +148,29 @@ impl UpdateBlock {
         let h = self.gru_v.forward(self.gru_h.forward(hidden, x.clone()), x);
         let delta = conv_forward(&self.head1, relu(conv_forward(&self.head0, h.clone())));
         (h, delta)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Distribution;
+
+    use super::*;
+
+    /// The fused inference step against the generic one, both on flex, for
+    /// both kernel shapes and a batch of two: within 1e-5 (|h| < 1).
+    #[test]
+    fn fused_gru_step_matches_the_generic_one() {
+        let device = Device::flex();
+        for kernel in [[1, 5], [5, 1]] {
+            let gru = ConvGru::new(24, 40, kernel, &device);
+            let h = tanh(Tensor::<4>::random([2, 24, 7, 9], Distribution::Normal(0.0, 1.0), &device));
+            let x = Tensor::<4>::random([2, 40, 7, 9], Distribution::Normal(0.0, 1.0), &device);
+            let fused = gru.forward(h.clone(), x.clone());
+            let generic = gru.forward_generic(h, x);
+            assert_eq!(fused.dims(), [2, 24, 7, 9]);
+            let err = (fused - generic).abs().max().into_scalar::<f32>();
+            assert!(err < 1e-5, "{kernel:?}: fused and generic GRU steps differ by {err}");
+        }
     }
 }

@@ -327,6 +327,23 @@ fn gru_fusion_profile() {
             1e3 * t[0],
             1e3 * t[1]
         );
+        if !autodiff {
+            // The whole step against its two convolutions alone: the rest is
+            // the concatenations and the gates.
+            let hidden = Tensor::<4>::random([1, 128, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+            let input = x.clone().slice_dim(1, 0..256);
+            let (mut step, mut convs) = (0.0, 0.0);
+            for _ in 0..reps {
+                let start = Instant::now();
+                sync(&g.forward(hidden.clone(), input.clone()));
+                step += start.elapsed().as_secs_f64() / reps as f64;
+                let start = Instant::now();
+                sync(&fused(x.clone()));
+                sync(&conv_forward(&g.convq, x.clone()));
+                convs += start.elapsed().as_secs_f64() / reps as f64;
+            }
+            println!("| GRU step {h}x{w} | whole {:.2} ms | its convolutions {:.2} ms |", 1e3 * step, 1e3 * convs);
+        }
     }
 }
 
