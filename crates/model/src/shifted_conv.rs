@@ -137,7 +137,7 @@ pub(crate) fn conv_parts(
         // Otherwise on the padded width: see the module comment.
         let plane = hp * wp;
         let q = ho * wp;
-        SCRATCH.with_borrow_mut(|(padded, acc)| {
+        with_scratch(|(padded, acc)| {
             // `kw` extra zeros: the last channel's last taps read past its plane.
             padded.resize(cin * plane + kw, 0.0);
             padded[cin * plane..].fill(0.0);
@@ -262,6 +262,16 @@ thread_local! {
     /// The padded input and the accumulator, kept between calls: fresh
     /// buffers of this size cost as much in page faults as the copies.
     static SCRATCH: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// This thread's scratch buffers, or fresh ones where they are in use (a
+/// convolution called from a rayon job that this thread picked up while
+/// waiting inside another).
+fn with_scratch<R>(f: impl FnOnce(&mut (Vec<f32>, Vec<f32>)) -> R) -> R {
+    SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut scratch) => f(&mut scratch),
+        Err(_) => f(&mut (Vec::new(), Vec::new())),
+    })
 }
 
 
