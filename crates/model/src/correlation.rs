@@ -1,7 +1,10 @@
 //! All-pairs correlation volume and its bilinear lookup around the projected
 //! pixel (SPEC, "Correlation volume" and iteration step 3).
 
-use burn::tensor::{Device, FloatDType, Int, Tensor, TensorData};
+use burn::tensor::{DType, Device, FloatDType, Int, Tensor, TensorData};
+use rayon::prelude::*;
+
+use crate::shifted_conv::{f32s, read_flex};
 
 /// C[p, q] = ⟨F₀(p), Fᵢ(q)⟩ / √F for all pixel pairs of the 1/8 grid.
 #[derive(Clone, Debug)]
@@ -38,6 +41,13 @@ impl CorrelationVolume {
     /// The in-grid tests are made once per corner column and row, and the
     /// bilinear weights once per axis, rather than once per corner.
     pub fn lookup(&self, coords: Tensor<4>, offsets: Option<Tensor<4>>, radius: usize) -> Tensor<4> {
+        if flex_inference(&[Some(&coords), offsets.as_ref()], &self.volume) {
+            return self.lookup_flex(coords, offsets, radius);
+        }
+        self.lookup_gather(coords, offsets, radius)
+    }
+
+    fn lookup_gather(&self, coords: Tensor<4>, offsets: Option<Tensor<4>>, radius: usize) -> Tensor<4> {
         let (b, h, w) = (self.batch, self.height, self.width);
         let side = 2 * radius + 1;
         let z = side * side;
@@ -89,6 +99,62 @@ impl CorrelationVolume {
     }
 }
 
+impl CorrelationVolume {
+    /// [`Self::lookup`] for f32 inference on flex, as one loop over the
+    /// samples: the same arithmetic (corner weights, in-grid tests, the sum
+    /// of the four corners in the same order) without the 20-odd
+    /// intermediate tensors of the gather version, which has the backward.
+    fn lookup_flex(&self, coords: Tensor<4>, offsets: Option<Tensor<4>>, radius: usize) -> Tensor<4> {
+        let device = coords.device();
+        let (b, h, w) = (self.batch, self.height, self.width);
+        let (side, hw) = (2 * radius + 1, h * w);
+        let z = side * side;
+        let (coords, volume) = (read_flex(coords), read_flex(self.volume.clone()));
+        let offsets = offsets.map(read_flex);
+        let (coords, volume, offsets) = (f32s(&coords), f32s(&volume), offsets.as_ref().map(f32s));
+        assert_eq!(coords.len(), b * hw * 2, "coordinates of another grid");
+        assert!(offsets.is_none_or(|o| o.len() == b * 2 * z * hw), "offsets of another grid or window");
+        let mut out = vec![0f32; b * z * hw];
+        let (last_x, last_y) = ((w - 1) as f32, (h - 1) as f32);
+        // One task per image and sample index: each writes one output plane.
+        out.par_chunks_exact_mut(hw).enumerate().for_each(|(k, plane)| {
+            let (n, zi) = (k / z, k % z);
+            let (dx, dy) = ((zi % side) as f32 - radius as f32, (zi / side) as f32 - radius as f32);
+            for (p, value) in plane.iter_mut().enumerate() {
+                let mut x = coords[(n * hw + p) * 2] + dx;
+                let mut y = coords[(n * hw + p) * 2 + 1] + dy;
+                if let Some(o) = offsets {
+                    x += o[(n * 2 * z + 2 * zi) * hw + p];
+                    y += o[(n * 2 * z + 2 * zi + 1) * hw + p];
+                }
+                let (x0, y0) = (x.floor(), y.floor());
+                let (fx, fy) = (x - x0, y - y0);
+                let (x1, y1) = (x0 + 1.0, y0 + 1.0);
+                let row = &volume[(n * hw + p) * hw..][..hw];
+                let read = |cx: f32, cy: f32, weight: f32| {
+                    if cx >= 0.0 && cx <= last_x && cy >= 0.0 && cy <= last_y {
+                        row[cy as usize * w + cx as usize] * weight
+                    } else {
+                        0.0
+                    }
+                };
+                let (wx0, wy0) = (1.0 - fx, 1.0 - fy);
+                *value = read(x0, y0, wx0 * wy0) + read(x1, y0, fx * wy0) + read(x0, y1, wx0 * fy) + read(x1, y1, fx * fy);
+            }
+        });
+        Tensor::from_data(TensorData::new(out, [b, z, h, w]), &device)
+    }
+}
+
+/// Whether every tensor given is f32 on flex without autodiff.
+fn flex_inference(tensors: &[Option<&Tensor<4>>], volume: &Tensor<2>) -> bool {
+    let device = volume.device();
+    !device.is_autodiff()
+        && device == Device::flex()
+        && volume.dtype() == DType::F32
+        && tensors.iter().flatten().all(|t| t.dtype() == DType::F32 && t.device() == device)
+}
+
 /// The fixed (2r+1)² window: x and y displacement of sample z = side·iy + ix.
 fn window(radius: usize, device: &Device) -> (Tensor<1>, Tensor<1>) {
     let side = 2 * radius + 1;
@@ -99,4 +165,38 @@ fn window(radius: usize, device: &Device) -> (Tensor<1>, Tensor<1>) {
         Tensor::<1>::from_data(TensorData::new(dx, [side * side]), device).cast(FloatDType::F32),
         Tensor::<1>::from_data(TensorData::new(dy, [side * side]), device).cast(FloatDType::F32),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Distribution;
+
+    use super::*;
+
+    /// The inference loop against the gather version on flex: samples inside,
+    /// across and outside the grid edges, and projections behind the camera
+    /// (−1e4), with and without offsets; every element within 1e-5.
+    #[test]
+    fn inference_lookup_matches_the_gather_version() {
+        let device = Device::flex();
+        let (b, f, h, w, radius) = (2, 8, 5, 7, 2);
+        let volume = CorrelationVolume::new(
+            Tensor::<4>::random([b, f, h, w], Distribution::Normal(0.0, 1.0), &device),
+            Tensor::<4>::random([b, f, h, w], Distribution::Normal(0.0, 1.0), &device),
+        );
+        let xy = Tensor::<4>::random([b, h, w, 2], Distribution::Uniform(-3.0, 9.0), &device);
+        // Every third pixel behind the camera.
+        let behind: Vec<bool> = (0..b * h * w * 2).map(|i| (i / 2) % 3 == 0).collect();
+        let mask = Tensor::<4, burn::tensor::Bool>::from_data(TensorData::new(behind, [b, h, w, 2]), &device);
+        let coords = xy.mask_fill(mask, -1e4);
+        let z = (2 * radius + 1) * (2 * radius + 1);
+        let offsets = Tensor::<4>::random([b, 2 * z, h, w], Distribution::Normal(0.0, 1.5), &device);
+        for offsets in [None, Some(offsets)] {
+            let fast = volume.lookup(coords.clone(), offsets.clone(), radius);
+            let gather = volume.lookup_gather(coords.clone(), offsets, radius);
+            assert_eq!(fast.dims(), [b, z, h, w]);
+            let err = (fast - gather).abs().max().into_scalar::<f32>();
+            assert!(err < 1e-5, "lookups differ by {err}");
+        }
+    }
 }
