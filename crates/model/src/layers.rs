@@ -8,6 +8,7 @@ use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Slice, Tensor};
 
 use crate::shifted_conv::{self, conv2d_shifted};
+use crate::shifted_conv_grad::{self, conv2d_shifted_autodiff};
 
 /// A biased convolution with "same" padding for odd kernels (k/2 each side).
 pub fn conv(
@@ -37,21 +38,29 @@ pub fn constant_bias(mut conv: Conv2d, value: Option<f64>) -> Conv2d {
     conv
 }
 
-/// `conv.forward(x)`, with 1×1 convolutions (any stride, no padding) as a
-/// matrix product `[C_out, C_in] · [C_in, H·W]`.
+/// `conv.forward(x)`: on flex, stride-1 convolutions through
+/// [`shifted_conv`] (inference) or [`shifted_conv_grad`] (training), and
+/// elsewhere 1×1 convolutions (any stride, no padding) as a matrix product
+/// `[C_out, C_in] · [C_in, H·W]`.
 ///
 /// Same result as burn's convolution up to the order of the sums. burn-flex
 /// runs a strided 1×1 through its generic im2col path, and under autodiff
 /// every convolution's backward through `conv_transpose` and a convolution
 /// with the output gradient as its kernel; the matmul's backward is two
-/// matmuls, and it keeps only the input it would keep anyway. Larger kernels
-/// stay with burn: as a matmul they would keep the k²-times larger im2col
-/// matrix for the backward.
+/// matmuls, and it keeps only the input it would keep anyway. Other larger
+/// kernels stay with burn: as a matmul they would keep the k²-times larger
+/// im2col matrix for the backward.
 pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let [kh, kw] = conv.kernel_size;
     let weight = conv.weight.val();
     if shifted_conv::applies(&x, &weight, conv.stride, conv.dilation, conv.groups) {
         return conv2d_shifted(x, weight, conv.bias.as_ref().map(|b| b.val()), explicit_padding(conv));
+    }
+    if let Some(bias) = &conv.bias {
+        let padding = explicit_padding(conv);
+        if shifted_conv_grad::applies(&x, &weight, conv.stride, conv.dilation, conv.groups, padding) {
+            return conv2d_shifted_autodiff(x, weight, bias.val(), padding);
+        }
     }
     let unpadded = matches!(conv.padding, PaddingConfig2d::Valid | PaddingConfig2d::Explicit(0, 0, 0, 0));
     if kh != 1 || kw != 1 || !unpadded || conv.groups != 1 {
@@ -104,8 +113,12 @@ pub fn fused_conv_forward(convs: &[&Conv2d], x: Tensor<4>) -> Tensor<4> {
     }
     let weight = Tensor::cat(convs.iter().map(|c| c.weight.val()).collect(), 0);
     let bias = Tensor::cat(convs.iter().map(|c| c.bias.as_ref().expect("biased").val()).collect(), 0);
+    let padding = [(top, bottom), (left, right)];
     if shifted_conv::applies(&x, &weight, first.stride, first.dilation, 1) {
-        return conv2d_shifted(x, weight, Some(bias), [(top, bottom), (left, right)]);
+        return conv2d_shifted(x, weight, Some(bias), padding);
+    }
+    if shifted_conv_grad::applies(&x, &weight, first.stride, first.dilation, 1, padding) {
+        return conv2d_shifted_autodiff(x, weight, bias, padding);
     }
     let options = ConvOptions::new_with_padding(first.stride, [(top, bottom), (left, right)], first.dilation, 1);
     if needs_wide_weight_gradient(&weight, &x) {

@@ -13,6 +13,7 @@ pub mod layers;
 pub mod model;
 pub mod normalization;
 pub mod shifted_conv;
+pub mod shifted_conv_grad;
 pub mod offsets;
 pub mod update;
 pub mod upsample;

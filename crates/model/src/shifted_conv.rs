@@ -11,8 +11,8 @@
 //! output is computed on the padded width; its extra columns (garbage that
 //! wraps into the next row) are dropped when the result is copied out.
 //!
-//! Autodiff devices and other backends keep burn's convolution, which has a
-//! backward; this path only runs where nothing needs one.
+//! Its autodiff version, with its own backward, is
+//! [`crate::shifted_conv_grad`]; other backends keep burn's convolution.
 
 use std::cell::RefCell;
 use std::ops::Range;
@@ -23,7 +23,7 @@ use rayon::prelude::*;
 
 /// Input channels below which burn's convolution is faster: each tap's
 /// GEMM does only C_in multiply-adds per output element it reads and writes.
-const MIN_CHANNELS_IN: usize = 16;
+pub(crate) const MIN_CHANNELS_IN: usize = 16;
 
 /// Whether [`conv2d_shifted`] applies: f32 on flex without autodiff, stride
 /// and dilation 1, one group, enough input channels.
@@ -145,13 +145,7 @@ pub(crate) fn conv_parts(
             for (image, c) in images {
                 let (these, others) = rest.split_at_mut(c * plane);
                 rest = others;
-                // Per channel in parallel: one thread's copies leave the second core idle.
-                these.par_chunks_exact_mut(plane).zip(image.par_chunks_exact(h * w)).for_each(|(plane, channel)| {
-                    plane.fill(0.0);
-                    for (y, row) in channel.chunks_exact(w).enumerate() {
-                        plane[(y + top) * wp + left..][..w].copy_from_slice(row);
-                    }
-                });
+                pad_planes(these, image, [h, w], [hp, wp], [top, left]);
             }
             acc.resize(cout * q, 0.0);
             fill_bias(acc, q);
@@ -167,6 +161,18 @@ pub(crate) fn conv_parts(
         });
     }
     (out, [b, cout, ho, wo])
+}
+
+/// Copies `[C, h, w]` planes into the middle of zeroed `[C, hp, wp]` ones,
+/// `top` rows and `left` columns in.
+pub(crate) fn pad_planes(dst: &mut [f32], src: &[f32], [h, w]: [usize; 2], [hp, wp]: [usize; 2], [top, left]: [usize; 2]) {
+    // Per channel in parallel: one thread's copies leave the second core idle.
+    dst.par_chunks_exact_mut(hp * wp).zip(src.par_chunks_exact(h * w)).for_each(|(plane, channel)| {
+        plane.fill(0.0);
+        for (y, row) in channel.chunks_exact(w).enumerate() {
+            plane[(y + top) * wp + left..][..w].copy_from_slice(row);
+        }
+    });
 }
 
 /// One kernel tap: output pixel r reads input pixel r + `input_offset`, for

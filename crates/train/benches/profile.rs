@@ -192,19 +192,26 @@ fn matmul_profile() {
     }
 }
 
-/// Forward + backward of single convolutions at 1/8 of 256×320 under
-/// autodiff: burn's conv against [`conv_forward`].
+/// Forward + backward of single convolutions under autodiff, the update's
+/// at 1/8 of 256×320 and the feature encoder's stride-1 ones at their
+/// resolutions (5 views): burn's conv against [`conv_forward`].
 fn conv_backward_profile() {
     let device = Device::flex().autodiff();
     let config = RamDepthConfig::paper();
     let model = config.init(&device);
-    let (h, w) = (32, 40);
-    let convs = update_convs(&model);
-    for (name, conv) in convs {
+    let mut convs: Vec<_> = update_convs(&model).into_iter().map(|(name, c)| (name, c, 1, 32, 40)).collect();
+    let stages = &model.feature_encoder.stages;
+    convs.extend([
+        ("encoder stage 0 3x3 64→64", &stages[0][0].conv1, 5, 128, 160),
+        ("encoder stage 1 3x3 96→96", &stages[1][0].conv2, 5, 64, 80),
+        ("encoder stage 2 3x3 128→128", &stages[2][0].conv2, 5, 32, 40),
+    ]);
+    for (name, conv, b, h, w) in convs {
         let [cout, cin, kh, kw] = conv.weight.val().dims();
-        let x = Tensor::<4>::random([1, cin, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device)
+        let x = Tensor::<4>::random([b, cin, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device)
             .require_grad();
-        let g = Tensor::<4>::random([1, cout, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        let [_, _, ho, wo] = conv.forward(x.clone()).dims();
+        let g = Tensor::<4>::random([b, cout, ho, wo], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
         let run = |f: &dyn Fn(Tensor<4>) -> Tensor<4>| {
             let grads = (f(x.clone()) * g.clone()).sum().backward();
             let gx = x.grad(&grads).unwrap();
@@ -214,9 +221,7 @@ fn conv_backward_profile() {
         };
         let burn_conv = |x: Tensor<4>| conv.forward(x);
         let ours = |x: Tensor<4>| conv_forward(conv, x);
-        let a = run(&burn_conv);
-        let b = run(&ours);
-        let diff = (a - b).abs().max().into_scalar::<f32>();
+        let diff = (run(&burn_conv) - run(&ours)).abs().max().into_scalar::<f32>();
         let reps = 5;
         let start = Instant::now();
         for _ in 0..reps {
@@ -228,9 +233,9 @@ fn conv_backward_profile() {
             let _ = run(&ours).into_data();
         }
         let s2 = start.elapsed().as_secs_f64() / reps as f64;
-        let flops = 6.0 * (cin * cout * kh * kw * h * w) as f64;
+        let flops = 6.0 * (b * cin * cout * kh * kw * ho * wo) as f64;
         println!(
-            "| {name} | fwd+bwd {:.2} ms | {:.1} GFLOP/s | matmul {:.2} ms | {:.1} GFLOP/s | dx diff {diff:.2e} |",
+            "| {name} | burn fwd+bwd {:.2} ms | {:.1} GFLOP/s | `conv_forward` {:.2} ms | {:.1} GFLOP/s | dx diff {diff:.2e} |",
             1e3 * s,
             flops / s / 1e9,
             1e3 * s2,
