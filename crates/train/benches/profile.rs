@@ -201,23 +201,27 @@ fn conv_backward_profile() {
     let model = config.init(&device);
     let mut convs: Vec<_> = update_convs(&model).into_iter().map(|(name, c)| (name, c, 1, 32, 40)).collect();
     let stages = &model.feature_encoder.stages;
+    let encoder = &model.feature_encoder;
     convs.extend([
+        ("encoder stem 7x7/2 3→64", &encoder.stem.conv, 5, 256, 320),
         ("encoder stage 0 3x3 64→64", &stages[0][0].conv1, 5, 128, 160),
+        ("encoder stage 1 3x3/2 64→96", &stages[1][0].conv1, 5, 128, 160),
+        ("encoder stage 1 1x1/2 64→96", &stages[1][0].downsample.as_ref().unwrap().conv, 5, 128, 160),
         ("encoder stage 1 3x3 96→96", &stages[1][0].conv2, 5, 64, 80),
+        ("encoder stage 2 3x3/2 96→128", &stages[2][0].conv1, 5, 64, 80),
         ("encoder stage 2 3x3 128→128", &stages[2][0].conv2, 5, 32, 40),
     ]);
     for (name, conv, b, h, w) in convs {
         let [cout, cin, kh, kw] = conv.weight.val().dims();
-        let x = Tensor::<4>::random([b, cin, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device)
-            .require_grad();
+        // The stem reads the images, which need no gradient.
+        let x = Tensor::<4>::random([b, cin, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
+        let x = if cin > 3 { x.require_grad() } else { x };
         let [_, _, ho, wo] = conv.forward(x.clone()).dims();
         let g = Tensor::<4>::random([b, cout, ho, wo], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
         let run = |f: &dyn Fn(Tensor<4>) -> Tensor<4>| {
             let grads = (f(x.clone()) * g.clone()).sum().backward();
-            let gx = x.grad(&grads).unwrap();
             let gw = conv.weight.grad(&grads).unwrap();
-            let _ = gw.into_data();
-            gx
+            x.grad(&grads).unwrap_or_else(|| gw.reshape([1, 1, 1, cout * cin * kh * kw]))
         };
         let burn_conv = |x: Tensor<4>| conv.forward(x);
         let ours = |x: Tensor<4>| conv_forward(conv, x);
@@ -233,7 +237,8 @@ fn conv_backward_profile() {
             let _ = run(&ours).into_data();
         }
         let s2 = start.elapsed().as_secs_f64() / reps as f64;
-        let flops = 6.0 * (b * cin * cout * kh * kw * ho * wo) as f64;
+        let passes = if cin > 3 { 6.0 } else { 4.0 };
+        let flops = passes * (b * cin * cout * kh * kw * ho * wo) as f64;
         println!(
             "| {name} | burn fwd+bwd {:.2} ms | {:.1} GFLOP/s | `conv_forward` {:.2} ms | {:.1} GFLOP/s | dx diff {diff:.2e} |",
             1e3 * s,
