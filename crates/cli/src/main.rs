@@ -44,6 +44,9 @@ enum Command {
 
 fn main() {
     let cli = Cli::parse();
+    // Before anything runs: the main thread then works in the CPU pool
+    // instead of waiting on it.
+    ramdepth_model::device::join_cpu_pool();
     let result = match cli.command {
         Command::Demo(args) => demo::run(args),
         Command::Bench(args) => bench::run(args),

@@ -48,3 +48,18 @@ pub fn device_with_precision(name: &str, precision: &str) -> Result<Device, Stri
         .map_err(|e| format!("cannot switch the {name} device to {precision} ({e}): set the precision before anything runs on it"))?;
     Ok(device)
 }
+
+/// Makes the calling thread one of the threads of rayon's global pool (the
+/// pool burn-flex and the model's own kernels run on), with the usual
+/// thread count (`RAYON_NUM_THREADS` or one per CPU). Call it once, first
+/// thing in `main`, before anything runs on a CPU device; later calls, or
+/// calls after the pool has started, do nothing and return `false`.
+///
+/// Why: otherwise every parallel operation hands its work from the calling
+/// thread to the pool's workers and sleeps until they finish, and on a
+/// small model most operations are too short for that hand-off: the tiny
+/// model's training step took 0.40–0.47 s without and 0.28–0.36 s with
+/// (BENCHMARKS.md, "Seventh session"). Large ones do not change.
+pub fn join_cpu_pool() -> bool {
+    rayon::ThreadPoolBuilder::new().use_current_thread().build_global().is_ok()
+}

@@ -20,6 +20,6 @@ pub mod upsample;
 pub mod weights;
 
 pub use config::RamDepthConfig;
-pub use device::device_by_name;
+pub use device::{device_by_name, join_cpu_pool};
 pub use model::{rank_sources, Prediction, RamDepth, Upsampling, Views};
 pub use weights::{load_safetensors, save_safetensors, WeightsError};
