@@ -10,6 +10,7 @@ pub mod encoder;
 pub mod flops;
 pub mod geometry;
 pub mod layers;
+pub mod lookup_grad;
 pub mod model;
 pub mod normalization;
 pub mod shifted_conv;

@@ -3,7 +3,7 @@
 //! matmuls and the fused GRU gates. Run one at a time (they time the
 //! machine):
 //!
-//! `cargo bench --workspace --profile dev --bench profile -- stage|conv|matmul|conv_backward|gru_fusion|weight_grad`
+//! `cargo bench --workspace --profile dev --bench profile -- stage|conv|matmul|conv_backward|gru_fusion|weight_grad|lookup_backward`
 //!
 //! `stage` takes its size and iterations from `RAMDEPTH_PROFILE`
 //! (`HxW,iterations`, default `384x512,8`). flex is eager, but each timer
@@ -357,6 +357,52 @@ fn gru_fusion_profile() {
     }
 }
 
+/// The training lookup (four gathers, their backward a scatter-add) at
+/// 1/8 of 256×320, forward and backward into the volume, the coordinates'
+/// offsets and (through the volume) nothing else: one iteration's lookup.
+fn lookup_backward_profile() {
+    let device = Device::flex().autodiff();
+    let (h, w, r) = (32, 40, RamDepthConfig::paper().radius);
+    let z = (2 * r + 1) * (2 * r + 1);
+    let normal = burn::tensor::Distribution::Normal(0.0, 1.0);
+    let f0 = Tensor::<4>::random([1, 64, h, w], normal, &device).require_grad();
+    let f1 = Tensor::<4>::random([1, 64, h, w], normal, &device).require_grad();
+    let coords = Tensor::<4>::random([1, h, w, 2], burn::tensor::Distribution::Uniform(0.0, 40.0), &device);
+    let offsets = Tensor::<4>::random([1, 2 * z, h, w], normal, &device).require_grad();
+    let mut t = [0.0f64; 3];
+    let reps = 10;
+    for _ in 0..reps {
+        let start = Instant::now();
+        let volume = CorrelationVolume::new(f0.clone(), f1.clone());
+        sync(&volume.volume);
+        t[0] += start.elapsed().as_secs_f64() / reps as f64;
+        let start = Instant::now();
+        let out = volume.lookup(coords.clone(), Some(offsets.clone()), r);
+        sync(&out);
+        t[1] += start.elapsed().as_secs_f64() / reps as f64;
+        let start = Instant::now();
+        let grads = out.sum().backward();
+        sync(&offsets.grad(&grads).unwrap());
+        t[2] += start.elapsed().as_secs_f64() / reps as f64;
+    }
+    let mut alone = 0.0;
+    for _ in 0..reps {
+        let volume = CorrelationVolume::new(f0.clone(), f1.clone());
+        sync(&volume.volume);
+        let start = Instant::now();
+        let grads = volume.volume.sum().backward();
+        sync(&f0.grad(&grads).unwrap());
+        alone += start.elapsed().as_secs_f64() / reps as f64;
+    }
+    println!(
+        "| volume (forward) | {:.2} ms |\n| lookup forward | {:.2} ms |\n| backward (lookup and volume) | {:.2} ms |\n| the volume's backward alone | {:.2} ms |",
+        1e3 * t[0],
+        1e3 * t[1],
+        1e3 * t[2],
+        1e3 * alone
+    );
+}
+
 fn main() {
     let which = std::env::args().skip(1).find(|a| !a.starts_with('-')).unwrap_or_else(|| "stage".into());
     match which.as_str() {
@@ -366,6 +412,9 @@ fn main() {
         "conv_backward" => conv_backward_profile(),
         "gru_fusion" => gru_fusion_profile(),
         "weight_grad" => weight_grad_profile(),
-        other => eprintln!("unknown profile `{other}`: expected stage, conv, matmul, conv_backward, gru_fusion or weight_grad"),
+        "lookup_backward" => lookup_backward_profile(),
+        other => eprintln!(
+            "unknown profile `{other}`: expected stage, conv, matmul, conv_backward, gru_fusion, weight_grad or lookup_backward"
+        ),
     }
 }
