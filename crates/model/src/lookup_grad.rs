@@ -24,7 +24,7 @@ use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
 use crate::correlation::{transpose_samples, Window};
-use crate::shifted_conv::f32s;
+use crate::shifted_conv::{contiguous, f32s};
 
 /// Whether [`lookup_autodiff`] applies: everything f32 on flex with autodiff
 /// (without gradient checkpointing).
@@ -59,10 +59,6 @@ pub fn lookup_autodiff(volume: Tensor<2>, coords: Tensor<4>, offsets: Option<Ten
         OpsKind::UnTracked(prep) => prep.finish(out),
     };
     Tensor::from_primitive::<Backend>(out)
-}
-
-fn contiguous(t: FlexTensor) -> FlexTensor {
-    if t.as_slice::<f32>().is_some() { t } else { t.to_contiguous() }
 }
 
 #[derive(Debug)]

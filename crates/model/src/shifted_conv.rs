@@ -62,7 +62,11 @@ pub fn conv2d_shifted(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, 
 
 /// A flex tensor's contiguous storage, read in place where it already is.
 pub(crate) fn read_flex<const D: usize>(t: Tensor<D>) -> FlexTensor {
-    let t = t.try_into_primitive::<Flex>().expect("a flex tensor (checked by `applies`)");
+    contiguous(t.try_into_primitive::<Flex>().expect("a flex tensor (checked by `applies`)"))
+}
+
+/// `t` itself where its f32 storage is already contiguous, else a copy.
+pub(crate) fn contiguous(t: FlexTensor) -> FlexTensor {
     if t.as_slice::<f32>().is_some() { t } else { t.to_contiguous() }
 }
 
@@ -228,30 +232,33 @@ fn convolve(
             // SAFETY: the asserts above bound every element read; the
             // chunks write disjoint pixel ranges of each output channel.
             unsafe {
-                gemm::gemm(
-                    b - a,
-                    cout,
-                    cin,
-                    dst.at(a),
-                    dst_stride as isize,
-                    1,
-                    true,
-                    input.as_ptr().offset(a as isize + t.input_offset),
-                    input_stride as isize,
-                    1,
-                    weight.as_ptr().add(t.weight_tap),
-                    (weight_cin * taps) as isize,
-                    taps as isize,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
+                gemm_accumulate(
+                    [b - a, cout, cin],
+                    (dst.at(a), dst_stride as isize, 1),
+                    (input.as_ptr().offset(a as isize + t.input_offset), input_stride as isize, 1),
+                    (weight.as_ptr().add(t.weight_tap), (weight_cin * taps) as isize, taps as isize),
                 );
             }
         }
     });
+}
+
+/// dst += lhs · rhs for `[m, n, k]`, single-threaded (the callers split the
+/// work between threads themselves). Each operand is (pointer, column
+/// stride, row stride), as gemm takes them.
+///
+/// # Safety
+/// Every element the strides reach must lie in its allocation; `dst` must
+/// not overlap the operands or another thread's writes.
+pub(crate) unsafe fn gemm_accumulate(
+    [m, n, k]: [usize; 3],
+    (dst, dst_cs, dst_rs): (*mut f32, isize, isize),
+    (lhs, lhs_cs, lhs_rs): (*const f32, isize, isize),
+    (rhs, rhs_cs, rhs_rs): (*const f32, isize, isize),
+) {
+    unsafe {
+        gemm::gemm(m, n, k, dst, dst_cs, dst_rs, true, lhs, lhs_cs, lhs_rs, rhs, rhs_cs, rhs_rs, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+    }
 }
 
 /// The output pointer shared by the chunks, which write disjoint elements.
@@ -280,6 +287,24 @@ fn with_scratch<R>(f: impl FnOnce(&mut (Vec<f32>, Vec<f32>)) -> R) -> R {
     })
 }
 
+
+/// The geometries both convolutions' tests cover, (batch, C_in, C_out, h,
+/// w, kernel, padding): same padding, the GRU's separable kernels, no
+/// padding, asymmetric kernels and padding.
+#[cfg(test)]
+pub(crate) type TestGeometry = (usize, usize, usize, usize, usize, [usize; 2], [(usize, usize); 2]);
+#[cfg(test)]
+pub(crate) const TEST_GEOMETRIES: &[TestGeometry] = &[
+    (1, 256, 192, 12, 16, [3, 3], [(1, 1), (1, 1)]),
+    (2, 16, 17, 7, 9, [3, 3], [(1, 1), (1, 1)]),
+    (1, 32, 8, 10, 6, [7, 7], [(3, 3), (3, 3)]),
+    (2, 48, 32, 6, 8, [1, 5], [(0, 0), (2, 2)]),
+    (2, 48, 32, 6, 8, [5, 1], [(2, 2), (0, 0)]),
+    (3, 20, 5, 5, 7, [1, 1], [(0, 0), (0, 0)]),
+    (1, 24, 6, 8, 8, [3, 3], [(0, 0), (0, 0)]),
+    (1, 24, 6, 8, 8, [3, 2], [(2, 0), (1, 0)]),
+    (1, 24, 6, 9, 5, [4, 1], [(0, 3), (0, 0)]),
+];
 
 #[cfg(test)]
 mod tests {
@@ -313,24 +338,10 @@ mod tests {
     }
 
     #[test]
-    fn same_padding_square_kernels() {
-        check(1, 256, 192, 12, 16, [3, 3], [(1, 1), (1, 1)]);
-        check(2, 16, 17, 7, 9, [3, 3], [(1, 1), (1, 1)]);
-        check(1, 32, 8, 10, 6, [7, 7], [(3, 3), (3, 3)]);
-    }
-
-    #[test]
-    fn separable_gru_kernels() {
-        check(2, 48, 32, 6, 8, [1, 5], [(0, 0), (2, 2)]);
-        check(2, 48, 32, 6, 8, [5, 1], [(2, 2), (0, 0)]);
-    }
-
-    #[test]
-    fn unpadded_and_asymmetric() {
-        check(3, 20, 5, 5, 7, [1, 1], [(0, 0), (0, 0)]);
-        check(1, 24, 6, 8, 8, [3, 3], [(0, 0), (0, 0)]);
-        check(1, 24, 6, 8, 8, [3, 2], [(2, 0), (1, 0)]);
-        check(1, 24, 6, 9, 5, [4, 1], [(0, 3), (0, 0)]);
+    fn matches_burn_on_every_test_geometry() {
+        for &(b, cin, cout, h, w, kernel, padding) in TEST_GEOMETRIES {
+            check(b, cin, cout, h, w, kernel, padding);
+        }
     }
 
     #[test]

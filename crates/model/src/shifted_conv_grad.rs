@@ -27,7 +27,7 @@ use burn_autodiff::Autodiff;
 use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
-use crate::shifted_conv::{conv_parts, f32s, pad_planes, Part, MIN_CHANNELS_IN};
+use crate::shifted_conv::{contiguous, conv_parts, f32s, gemm_accumulate, pad_planes, Part, MIN_CHANNELS_IN};
 
 /// Whether [`conv2d_shifted_autodiff`] applies: f32 on flex with autodiff
 /// (without gradient checkpointing), stride and dilation 1, one group, a
@@ -71,10 +71,6 @@ pub fn conv2d_shifted_autodiff(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>,
         OpsKind::UnTracked(prep) => prep.finish(out),
     };
     Tensor::from_primitive::<Backend>(out)
-}
-
-fn contiguous(t: FlexTensor) -> FlexTensor {
-    if t.as_slice::<f32>().is_some() { t } else { t.to_contiguous() }
 }
 
 #[derive(Debug)]
@@ -185,26 +181,11 @@ fn weight_grad(
                     // SAFETY: pixel + shift < (ho + kh − 1)·wp + kw − 1 ≤ plane + kw
                     // for every channel's plane; pixels < q rows of `dy_t`.
                     unsafe {
-                        gemm::gemm(
-                            cout,
-                            cin,
-                            pixels.len(),
-                            acc.as_mut_ptr().add(t * cin * cout),
-                            cout as isize,
-                            1,
-                            true,
-                            dy_t.as_ptr().add(pixels.start * cout),
-                            cout as isize,
-                            1,
-                            padded.as_ptr().add(pixels.start + shift),
-                            plane as isize,
-                            1,
-                            1.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
-                            gemm::Parallelism::None,
+                        gemm_accumulate(
+                            [cout, cin, pixels.len()],
+                            (acc.as_mut_ptr().add(t * cin * cout), cout as isize, 1),
+                            (dy_t.as_ptr().add(pixels.start * cout), cout as isize, 1),
+                            (padded.as_ptr().add(pixels.start + shift), plane as isize, 1),
                         );
                     }
                 }
@@ -261,6 +242,7 @@ mod tests {
     use burn::tensor::{Distribution, Tensor};
 
     use super::*;
+    use crate::shifted_conv::TEST_GEOMETRIES;
 
     /// Relative L2 error of `a` against `b`.
     fn rel(a: Tensor<4>, b: Tensor<4>) -> f32 {
@@ -300,17 +282,12 @@ mod tests {
     }
 
     #[test]
-    fn square_kernels_match_burn_with_gradients() {
-        check(1, 32, 24, 12, 16, [3, 3], [(1, 1), (1, 1)]);
+    fn matches_burn_with_gradients_on_every_test_geometry() {
+        // 1×1 kernels stay with the matmul path (see `applies`).
+        for &(b, cin, cout, h, w, kernel, padding) in TEST_GEOMETRIES.iter().filter(|g| g.5 != [1, 1]) {
+            check(b, cin, cout, h, w, kernel, padding);
+        }
         check(2, 16, 5, 7, 9, [3, 3], [(1, 1), (1, 1)]);
-    }
-
-    #[test]
-    fn separable_and_asymmetric_kernels_match_burn_with_gradients() {
-        check(2, 48, 32, 6, 8, [1, 5], [(0, 0), (2, 2)]);
-        check(2, 48, 32, 6, 8, [5, 1], [(2, 2), (0, 0)]);
-        check(1, 24, 6, 8, 8, [3, 3], [(0, 0), (0, 0)]);
-        check(1, 24, 6, 8, 8, [3, 2], [(2, 0), (1, 0)]);
     }
 
     #[test]
