@@ -160,22 +160,19 @@ impl<'a> Window<'a> {
         Bilinear::new(x, y, self.w, self.h)
     }
 
-    /// `[B, Z, h, w]` samples of `volume` (`[B·h·w, h·w]`). A pixel's samples
-    /// all read its own row of the volume, so the loop runs pixel by pixel
-    /// (the row stays in the cache) into a pixel-major buffer, transposed
-    /// at the end.
+    /// `[B, Z, h, w]` samples of `volume` (`[B·h·w, h·w]`): one task per
+    /// image and sample index, each writing one output plane.
     pub fn read(&self, volume: &[f32]) -> Vec<f32> {
         let (z, hw) = (self.samples(), self.h * self.w);
         assert_eq!(volume.len(), self.b * hw * hw, "a volume of another grid");
-        let mut by_pixel = vec![0f32; self.b * hw * z];
-        by_pixel.par_chunks_exact_mut(z).enumerate().for_each(|(row, values)| {
-            let (n, p) = (row / hw, row % hw);
-            let plane = &volume[row * hw..][..hw];
-            for (zi, value) in values.iter_mut().enumerate() {
-                *value = self.sample(n, zi, p).read(plane);
+        let mut out = vec![0f32; self.b * z * hw];
+        out.par_chunks_exact_mut(hw).enumerate().for_each(|(k, plane)| {
+            let (n, zi) = (k / z, k % z);
+            for (p, value) in plane.iter_mut().enumerate() {
+                *value = self.sample(n, zi, p).read(&volume[(n * hw + p) * hw..][..hw]);
             }
         });
-        transpose_samples(&by_pixel, self.b, hw, z)
+        out
     }
 }
 
