@@ -52,6 +52,11 @@ pub fn run(args: Args) -> Result<(), String> {
         rows.push((format!("{start}, foreign sources"), report.initial_foreign.clone()));
         rows.push(("trained, foreign sources".into(), report.final_foreign.clone()));
     }
+    if let Some((step, best)) = &report.best_validation {
+        if *step != report.steps {
+            rows.push((format!("best checkpoint (step {step}, `{}`)", report.run_dir.join("best").display()), Some(best.clone())));
+        }
+    }
     rows.push(("oracle constant (each image's true median)".into(), report.oracle_constant.clone()));
     print!("{}", table(&rows));
     println!("\nlog {0}/metrics.jsonl, curve {0}/loss.svg, checkpoints {0}/checkpoints", report.run_dir.display());

@@ -78,6 +78,9 @@ pub struct TrainReport {
     /// The same with foreign sources (`data.val_foreign`).
     pub initial_foreign: Option<DepthMetrics>,
     pub final_foreign: Option<DepthMetrics>,
+    /// The checkpoint `best` keeps (lowest validation MAE): its step and
+    /// its validation, re-measured from the saved weights.
+    pub best_validation: Option<(usize, DepthMetrics)>,
     /// Each validation image predicted as its own true median depth.
     pub oracle_constant: Option<DepthMetrics>,
     pub run_dir: PathBuf,
@@ -275,6 +278,15 @@ pub fn train(
     let checked = validated(&model, &average);
     let final_validation = validate(&checked, val, val_iterations);
     let final_foreign = validate_foreign(&checked, val, val_iterations);
+    let best_validation = match state.best_mae {
+        Some((_, step)) if step == state.step => final_validation.clone().map(|m| (step, m)),
+        // From the saved weights: the run may have been resumed after it.
+        Some((_, step)) => {
+            let best = checkpoint::load_checkpoint_model(&run_dir.join("best"), model_config, &device)?;
+            validate(&best, val, val_iterations).map(|m| (step, m))
+        }
+        None => None,
+    };
     Ok(TrainReport {
         steps: state.step,
         seconds: start.elapsed().as_secs_f64(),
@@ -285,6 +297,7 @@ pub fn train(
         final_validation,
         initial_foreign,
         final_foreign,
+        best_validation,
         oracle_constant: oracle_constant(val),
         run_dir,
     })
