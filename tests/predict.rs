@@ -200,23 +200,25 @@ fn blurred_trials() -> Vec<Trial> {
 #[test]
 fn a_blurred_source_moves_its_own_score() {
     let trials = blurred_trials();
-    let report: Vec<String> = trials
+    // (clear by 3×, what moved) per trial.
+    let report: Vec<(bool, String)> = trials
         .iter()
         .map(|t| {
             let change = |k: usize| (t.moved[k].0 - t.clean[k].0).abs();
             let others = (0..t.clean.len()).filter(|&k| k != t.blurred).map(change).fold(0.0, f32::max);
             let clear = change(t.blurred) > 3.0 * others && change(t.blurred) > 1e-3 * t.clean[t.blurred].0.abs();
-            format!(
-                "reference {}, blurred source {}: its score moved by {:.2e}, another's by {others:.2e}{}",
+            let line = format!(
+                "reference {}, blurred source {}: its score moved by {:.2e}, another's by {others:.2e}",
                 t.reference,
                 t.blurred,
-                change(t.blurred),
-                if clear { "" } else { " (not 3×)" }
-            )
+                change(t.blurred)
+            );
+            (clear, line)
         })
         .collect();
-    let clear = report.iter().filter(|r| !r.ends_with("(not 3×)")).count();
-    assert!(6 * clear >= 5 * trials.len(), "{clear} of {} trials clear:\n{}", trials.len(), report.join("\n"));
+    let clear = report.iter().filter(|r| r.0).count();
+    let lines: Vec<String> = report.iter().map(|(c, l)| format!("{l}{}", if *c { "" } else { " (not 3×)" })).collect();
+    assert!(6 * clear >= 5 * trials.len(), "{clear} of {} trials clear:\n{}", trials.len(), lines.join("\n"));
 }
 
 /// The paper's claim, that a heavily blurred source drops to the bottom of
