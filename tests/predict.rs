@@ -196,7 +196,8 @@ fn blurred_trials() -> Vec<Trial> {
 /// more than 3× any other's; with this session's (the lookup's own
 /// backward changes the rounding) 17 did, at 6.7–2,267×, and one at 1.5×,
 /// where its own score moved by 0.27 % (BENCHMARKS.md, ranking section).
-/// So: at least 5 trials in 6 by more than 3×.
+/// So: in every trial more than any other's, and in at least 5 trials in 6
+/// by more than 3×.
 #[test]
 fn a_blurred_source_moves_its_own_score() {
     let trials = blurred_trials();
@@ -206,6 +207,14 @@ fn a_blurred_source_moves_its_own_score() {
         .map(|t| {
             let change = |k: usize| (t.moved[k].0 - t.clean[k].0).abs();
             let others = (0..t.clean.len()).filter(|&k| k != t.blurred).map(change).fold(0.0, f32::max);
+            // In every trial the blurred source's own score moves most.
+            assert!(
+                change(t.blurred) > others,
+                "reference {}, blurred source {}: its score moved by {:.2e}, another's by {others:.2e}",
+                t.reference,
+                t.blurred,
+                change(t.blurred)
+            );
             let clear = change(t.blurred) > 3.0 * others && change(t.blurred) > 1e-3 * t.clean[t.blurred].0.abs();
             let line = format!(
                 "reference {}, blurred source {}: its score moved by {:.2e}, another's by {others:.2e}",
