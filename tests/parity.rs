@@ -8,7 +8,7 @@
 use burn::tensor::{Device, Tensor};
 use ramdepth_model::geometry::{project, source_geometries};
 use ramdepth_model::{RamDepth, Upsampling, Views};
-use ramdepth_tests::{devices, fixture_model, fixture_views, host, max_abs_error, relative_l2, Fixture};
+use ramdepth_tests::{fixture_model, for_each_device, fixture_views, host, max_abs_error, relative_l2, Fixture};
 
 const EVAL_TOL: f32 = 1e-4;
 const LOSS_TOL: f32 = 1e-5;
@@ -31,20 +31,20 @@ fn check(name: &str, actual: &Tensor<4>, fx: &Fixture, key: &str) {
 #[test]
 fn projection_matches_fixture() {
     let fx = Fixture::load();
-    for (name, device) in devices() {
+    for_each_device(|name, device| {
         let v = views(&fx, &device);
         let depth: Tensor<4> = fx.tensor("project.depth", &device);
         let [_, _, h, w] = depth.dims();
         let geometry = source_geometries(&v.intrinsics, &v.poses, h, w);
         check(name, &project(depth, &geometry[0]), &fx, "project.uv");
-    }
+    });
 }
 
 #[test]
 fn inference_matches_fixture() {
     let fx = Fixture::load();
     let iterations = fx.int("input.iters") as usize;
-    for (name, device) in devices() {
+    for_each_device(|name, device| {
         let model = model(&fx, &device);
         let v = views(&fx, &device);
         check(name, &model.encode(&v).reference_features, &fx, "eval.feature_reference");
@@ -60,14 +60,14 @@ fn inference_matches_fixture() {
         let last = model.infer(&v, iterations);
         assert_eq!(last.depths.len(), 1);
         check(name, &last.depth(), &fx, &format!("eval.depth.{}", iterations - 1));
-    }
+    });
 }
 
 #[test]
 fn training_step_matches_fixture() {
     let fx = Fixture::load();
     let iterations = fx.int("input.iters") as usize;
-    for (name, device) in devices() {
+    for_each_device(|name, device| {
         let device = device.autodiff();
         let model = model(&fx, &device);
         let v = views(&fx, &device);
@@ -90,5 +90,14 @@ fn training_step_matches_fixture() {
             let err = relative_l2(got, &expected);
             assert!(err <= GRAD_TOL, "{name}: gradient of {param} off by {err:.3e} relative L2");
         }
+    });
+}
+
+/// Where `.ci/run` installed oneDNN (`RAMDEPTH_REQUIRE_ONEDNN=1`), the
+/// flex tests above ran on it: it must have loaded.
+#[test]
+fn onednn_loads_where_required() {
+    if ramdepth_model::onednn::required() {
+        assert!(ramdepth_model::onednn::available(), "{}", ramdepth_model::onednn::status());
     }
 }

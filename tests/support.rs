@@ -101,6 +101,18 @@ pub fn devices() -> Vec<(&'static str, Device)> {
     names.into_iter().map(|n| (n, ramdepth_model::device_by_name(n).unwrap())).collect()
 }
 
+/// Runs `check` on every device of [`devices`], and on flex once more with
+/// the model's own convolutions where oneDNN is loaded (`onednn::without`),
+/// so that both convolution paths meet the same tolerances.
+pub fn for_each_device(mut check: impl FnMut(&str, Device)) {
+    for (name, device) in devices() {
+        check(name, device.clone());
+        if name == "flex" && ramdepth_model::onednn::available() {
+            ramdepth_model::onednn::without(|| check("flex (own convolutions, without oneDNN)", device));
+        }
+    }
+}
+
 /// A tiny-model run on a generated 3-scene dataset, for the training tests.
 pub fn training_config(dir: &Path, data: &Path, name: &str, steps: usize, checkpoint_every: usize) -> RunConfig {
     let text = format!(

@@ -42,7 +42,14 @@ fn print(r: &BenchResult) {
 pub fn run(args: Args) -> Result<(), String> {
     let device = ramdepth_model::device::device_with_precision(&args.device, &args.precision)?;
     let config = RamDepthConfig::preset(&args.model).ok_or(format!("unknown model preset `{}`", args.model))?;
-    println!("model {}, device {} ({}), median of {} runs", args.model, args.device, args.precision, args.repeats);
+    println!(
+        "model {}, device {} ({}), median of {} runs; convolutions: {}",
+        args.model,
+        args.device,
+        args.precision,
+        args.repeats,
+        ramdepth_model::onednn::status()
+    );
     println!("| measurement | time | achieved | peak RSS |");
     println!("|---|---|---|---|");
     for s in &args.inference {

@@ -7,6 +7,7 @@ use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Slice, Tensor};
 
+use crate::onednn_conv;
 use crate::shifted_conv::{self, conv2d_shifted};
 use crate::shifted_conv_grad::{self, conv2d_shifted_autodiff};
 
@@ -53,6 +54,12 @@ pub fn constant_bias(mut conv: Conv2d, value: Option<f64>) -> Conv2d {
 pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let [kh, kw] = conv.kernel_size;
     let weight = conv.weight.val();
+    if onednn_conv::applies(&x, &weight, conv.groups) {
+        let bias = conv.bias.as_ref().map(|b| b.val());
+        if let Some(y) = onednn_conv::conv2d(x.clone(), weight.clone(), bias, conv.stride, explicit_padding(conv), conv.dilation) {
+            return y;
+        }
+    }
     if shifted_conv::applies(&x, &weight, conv.stride, conv.dilation, conv.groups) {
         return conv2d_shifted(x, weight, conv.bias.as_ref().map(|b| b.val()), explicit_padding(conv));
     }
@@ -114,6 +121,11 @@ pub fn fused_conv_forward(convs: &[&Conv2d], x: Tensor<4>) -> Tensor<4> {
     let weight = Tensor::cat(convs.iter().map(|c| c.weight.val()).collect(), 0);
     let bias = Tensor::cat(convs.iter().map(|c| c.bias.as_ref().expect("biased").val()).collect(), 0);
     let padding = [(top, bottom), (left, right)];
+    if onednn_conv::applies(&x, &weight, 1) {
+        if let Some(y) = onednn_conv::conv2d(x.clone(), weight.clone(), Some(bias.clone()), first.stride, padding, first.dilation) {
+            return y;
+        }
+    }
     if shifted_conv::applies(&x, &weight, first.stride, first.dilation, 1) {
         return conv2d_shifted(x, weight, Some(bias), padding);
     }

@@ -16,6 +16,8 @@ pub mod normalization;
 pub mod shifted_conv;
 pub mod shifted_conv_grad;
 pub mod offsets;
+pub mod onednn;
+pub mod onednn_conv;
 pub mod update;
 pub mod upsample;
 pub mod weights;

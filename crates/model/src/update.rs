@@ -9,7 +9,8 @@ use rayon::prelude::*;
 
 use crate::config::RamDepthConfig;
 use crate::layers::{constant_bias, conv, conv_forward, conv_k, explicit_padding, fused_conv_forward};
-use crate::shifted_conv::{self, conv_parts, f32s, read_flex, Part};
+use crate::onednn_conv::conv_parts_any;
+use crate::shifted_conv::{self, f32s, read_flex, Part};
 
 fn sigmoid_f32(v: f32) -> f32 {
     1.0 / (1.0 + (-v).exp())
@@ -70,7 +71,7 @@ impl ConvGru {
         let (h, x) = (f32s(&h), f32s(&x));
         let x_part = || Part::whole(x, inputs, plane);
 
-        let (mut zr, _) = conv_parts(
+        let (mut zr, _) = conv_parts_any(
             &[Part::whole(h, hidden, plane), x_part()],
             [b, height, width],
             f32s(&zr_weight),
@@ -89,7 +90,7 @@ impl ConvGru {
         });
         let rh = Part { data: &zr[hidden * plane..], channels: hidden, image_stride: 2 * hidden * plane };
         let (mut q, shape) =
-            conv_parts(&[rh, x_part()], [b, height, width], f32s(&q_weight), &[hidden, cin, kh, kw], Some(f32s(&q_bias)), padding);
+            conv_parts_any(&[rh, x_part()], [b, height, width], f32s(&q_weight), &[hidden, cin, kh, kw], Some(f32s(&q_bias)), padding);
         // h + z·(tanh(q) − h), per image.
         q.par_chunks_exact_mut(hidden * plane).enumerate().for_each(|(n, q)| {
             let z = &zr[n * 2 * hidden * plane..][..hidden * plane];

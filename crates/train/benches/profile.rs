@@ -77,13 +77,13 @@ fn stage_profile() {
         let offsets =
             timed(&mut t[4], || model.offsets.as_ref().unwrap().forward(context.clone(), hidden.clone(), depth.clone()));
         let corr = timed(&mut t[5], || volumes[i].lookup(coords, Some(offsets), model.radius));
-        let cf = timed(&mut t[6], || relu(up.corr1.forward(relu(up.corr0.forward(corr)))));
-        let d = timed(&mut t[7], || relu(up.depth1.forward(relu(up.depth0.forward(depth.clone())))));
-        let m = timed(&mut t[8], || relu(up.motion.forward(Tensor::cat(vec![cf, d], 1))));
+        let cf = timed(&mut t[6], || relu(conv_forward(&up.corr1, relu(conv_forward(&up.corr0, corr)))));
+        let d = timed(&mut t[7], || relu(conv_forward(&up.depth1, relu(conv_forward(&up.depth0, depth.clone())))));
+        let m = timed(&mut t[8], || relu(conv_forward(&up.motion, Tensor::cat(vec![cf, d], 1))));
         let x = Tensor::cat(vec![context.clone(), m, depth.clone()], 1);
         let hnew = timed(&mut t[9], || up.gru_v.forward(up.gru_h.forward(hidden.clone(), x.clone()), x));
         hidden = hnew;
-        let delta = timed(&mut t[10], || up.head1.forward(relu(up.head0.forward(hidden.clone()))));
+        let delta = timed(&mut t[10], || conv_forward(&up.head1, relu(conv_forward(&up.head0, hidden.clone()))));
         depth = depth + delta;
     }
     let _ = timed(&mut t[11], || {

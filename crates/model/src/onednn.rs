@@ -1,0 +1,623 @@
+//! oneDNN's convolutions, loaded at run time where `libdnnl.so.2` is
+//! installed (Debian/Ubuntu: `apt-get install libdnnl2.6`, or any oneDNN
+//! 2.x).
+//!
+//! Why: oneDNN is what PyTorch's CPU convolutions run on. Its JIT kernels
+//! reach 150–270 GFLOP/s on this machine's two AVX-512 cores where the
+//! GEMM-based convolutions of `shifted_conv` reach 90–150 (BENCHMARKS.md,
+//! "Eighth session"). Loading it with `dlopen` keeps it optional: without
+//! the library, or with `RAMDEPTH_ONEDNN=0`, the model runs on its own
+//! convolutions as before, and nothing extra is needed to build.
+//!
+//! Each convolution geometry gets a plan, made once and cached: oneDNN's
+//! primitives (forward, and for training the backward-data and
+//! backward-weights ones) with the memory layouts oneDNN picks for them
+//! (`format_tag::any`, usually channel-blocked), and the reorders between
+//! those and burn's NCHW. The reordered copies live in scratch buffers kept
+//! between calls.
+//!
+//! This targets the oneDNN 2.x C API (its ABI is stable within a major
+//! version); the struct sizes below are its `dnnl_types.h`'s.
+
+use std::collections::HashMap;
+use std::ffi::{c_char, c_int, c_void};
+use std::sync::{Mutex, OnceLock};
+
+/// `sizeof(dnnl_memory_desc_t)` in oneDNN 2.x.
+const MEMORY_DESC_BYTES: usize = 696;
+/// `sizeof(dnnl_convolution_desc_t)` is 5,976 in oneDNN 2.x; room to spare.
+const OP_DESC_BYTES: usize = 8192;
+
+#[repr(C, align(8))]
+#[derive(Clone, Copy)]
+struct MemoryDesc([u8; MEMORY_DESC_BYTES]);
+
+#[repr(C, align(8))]
+struct OpDesc([u8; OP_DESC_BYTES]);
+
+type Dims = [i64; 12];
+type Handle = *mut c_void;
+type Status = c_int;
+
+#[repr(C)]
+struct ExecArg {
+    arg: c_int,
+    memory: Handle,
+}
+
+#[repr(C)]
+struct Version {
+    major: c_int,
+    minor: c_int,
+    patch: c_int,
+    hash: *const c_char,
+    cpu_runtime: u32,
+    gpu_runtime: u32,
+}
+
+// Enumerations of oneDNN 2.x (`dnnl_types.h`).
+const SUCCESS: Status = 0;
+const ENGINE_CPU: c_int = 1;
+const STREAM_DEFAULT: u32 = 1;
+const F32: c_int = 3;
+const TAG_ANY: c_int = 1;
+const TAG_A: c_int = 2;
+const TAG_ABCD: c_int = 5;
+const FORWARD_TRAINING: c_int = 64;
+const FORWARD_INFERENCE: c_int = 96;
+const CONVOLUTION_DIRECT: c_int = 1;
+const QUERY_SRC: c_int = 129;
+const QUERY_DIFF_SRC: c_int = 130;
+const QUERY_WEIGHTS: c_int = 131;
+const QUERY_DIFF_WEIGHTS: c_int = 132;
+const QUERY_DST: c_int = 133;
+const QUERY_DIFF_DST: c_int = 134;
+const ARG_SRC: c_int = 1;
+const ARG_DST: c_int = 17;
+const ARG_WEIGHTS: c_int = 33;
+const ARG_BIAS: c_int = 41;
+const ARG_DIFF_SRC: c_int = 129;
+const ARG_DIFF_DST: c_int = 145;
+const ARG_DIFF_WEIGHTS: c_int = 161;
+const ARG_DIFF_BIAS: c_int = 169;
+
+/// The library's functions, looked up once.
+macro_rules! api {
+    ($($name:ident: fn($($arg:ty),*) -> $ret:ty;)*) => {
+        #[allow(non_snake_case)]
+        struct Api {
+            $($name: unsafe extern "C" fn($($arg),*) -> $ret,)*
+            _library: libloading::Library,
+        }
+
+        impl Api {
+            /// # Safety
+            /// `library` must be oneDNN 2.x, whose functions have these signatures.
+            unsafe fn load(library: libloading::Library) -> Result<Self, libloading::Error> {
+                unsafe {
+                    Ok(Self {
+                        $($name: *library.get(concat!(stringify!($name), "\0").as_bytes())?,)*
+                        _library: library,
+                    })
+                }
+            }
+        }
+    };
+}
+
+api! {
+    dnnl_version: fn() -> *const Version;
+    dnnl_engine_create: fn(*mut Handle, c_int, usize) -> Status;
+    dnnl_stream_create: fn(*mut Handle, Handle, u32) -> Status;
+    dnnl_memory_desc_init_by_tag: fn(*mut MemoryDesc, c_int, *const i64, c_int, c_int) -> Status;
+    dnnl_memory_desc_equal: fn(*const MemoryDesc, *const MemoryDesc) -> c_int;
+    dnnl_memory_desc_get_size: fn(*const MemoryDesc) -> usize;
+    dnnl_dilated_convolution_forward_desc_init: fn(
+        *mut OpDesc, c_int, c_int, *const MemoryDesc, *const MemoryDesc, *const MemoryDesc, *const MemoryDesc,
+        *const i64, *const i64, *const i64, *const i64
+    ) -> Status;
+    dnnl_dilated_convolution_backward_data_desc_init: fn(
+        *mut OpDesc, c_int, *const MemoryDesc, *const MemoryDesc, *const MemoryDesc, *const i64, *const i64, *const i64, *const i64
+    ) -> Status;
+    dnnl_dilated_convolution_backward_weights_desc_init: fn(
+        *mut OpDesc, c_int, *const MemoryDesc, *const MemoryDesc, *const MemoryDesc, *const MemoryDesc,
+        *const i64, *const i64, *const i64, *const i64
+    ) -> Status;
+    dnnl_primitive_desc_create: fn(*mut Handle, *const c_void, Handle, Handle, Handle) -> Status;
+    dnnl_primitive_desc_query_md: fn(Handle, c_int, c_int) -> *const MemoryDesc;
+    dnnl_primitive_desc_destroy: fn(Handle) -> Status;
+    dnnl_primitive_create: fn(*mut Handle, Handle) -> Status;
+    dnnl_primitive_destroy: fn(Handle) -> Status;
+    dnnl_reorder_primitive_desc_create: fn(*mut Handle, *const MemoryDesc, Handle, *const MemoryDesc, Handle, Handle) -> Status;
+    dnnl_memory_create: fn(*mut Handle, *const MemoryDesc, Handle, Handle) -> Status;
+    dnnl_memory_destroy: fn(Handle) -> Status;
+    dnnl_primitive_execute: fn(Handle, Handle, c_int, *const ExecArg) -> Status;
+    dnnl_stream_wait: fn(Handle) -> Status;
+}
+
+/// One convolution: shapes in burn's terms.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Geometry {
+    /// `[B, C_in, H, W]`.
+    pub input: [usize; 4],
+    /// `[C_out, C_in, k_h, k_w]`.
+    pub weight: [usize; 4],
+    pub stride: [usize; 2],
+    /// `[(top, bottom), (left, right)]`.
+    pub padding: [(usize, usize); 2],
+    pub dilation: [usize; 2],
+}
+
+impl Geometry {
+    /// `[B, C_out, H_out, W_out]`.
+    pub fn output(&self) -> [usize; 4] {
+        let [b, _, h, w] = self.input;
+        let [cout, _, kh, kw] = self.weight;
+        let size = |n: usize, (lo, hi): (usize, usize), k: usize, s: usize, d: usize| (n + lo + hi - d * (k - 1) - 1) / s + 1;
+        [
+            b,
+            cout,
+            size(h, self.padding[0], kh, self.stride[0], self.dilation[0]),
+            size(w, self.padding[1], kw, self.stride[1], self.dilation[1]),
+        ]
+    }
+
+    /// Whether the kernel fits the padded input.
+    fn valid(&self) -> bool {
+        let [_, cin, h, w] = self.input;
+        let [cout, wcin, kh, kw] = self.weight;
+        let fits = |n: usize, (lo, hi): (usize, usize), k: usize, d: usize| n + lo + hi > d * (k - 1);
+        cin == wcin
+            && cin > 0
+            && cout > 0
+            && self.input[0] > 0
+            && self.stride.iter().chain(&self.dilation).all(|&s| s > 0)
+            && fits(h, self.padding[0], kh, self.dilation[0])
+            && fits(w, self.padding[1], kw, self.dilation[1])
+    }
+}
+
+/// One argument of a primitive: its layout in burn's tensor and in oneDNN's
+/// primitive, with the reorder between them where they differ.
+struct Argument {
+    id: c_int,
+    user: MemoryDesc,
+    inner: MemoryDesc,
+    /// user → inner for inputs, inner → user for outputs.
+    reorder: Option<Handle>,
+    inner_bytes: usize,
+}
+
+/// A primitive with its inputs and outputs, in the order `execute` takes
+/// their pointers.
+struct Step {
+    primitive: Handle,
+    inputs: Vec<Argument>,
+    outputs: Vec<Argument>,
+}
+
+/// The primitives of one geometry: the forward, and for training the two
+/// backward ones.
+struct Plan {
+    forward: Step,
+    backward_data: Option<Step>,
+    backward_weights: Option<Step>,
+}
+
+struct Runtime {
+    api: Api,
+    engine: Handle,
+    stream: Handle,
+    plans: HashMap<(Geometry, bool), Option<Plan>>,
+    /// Reordered copies, one buffer per argument position (64-byte aligned
+    /// inside), kept between calls: fresh buffers of these sizes cost as
+    /// much in page faults as the copies.
+    scratch: Vec<Vec<f32>>,
+}
+
+// SAFETY: oneDNN's engine, stream and primitives may be used from any
+// thread; the mutex around the runtime serialises every use of them.
+unsafe impl Send for Runtime {}
+
+static RUNTIME: OnceLock<Option<Mutex<Runtime>>> = OnceLock::new();
+
+/// Why oneDNN is not in use, if it is not (for `ramdepth bench` and the docs).
+pub fn status() -> String {
+    match runtime() {
+        Some(rt) => {
+            let rt = rt.lock().unwrap_or_else(|e| e.into_inner());
+            // SAFETY: the library's own static version record.
+            let v = unsafe { &*(rt.api.dnnl_version)() };
+            format!("oneDNN {}.{}.{}", v.major, v.minor, v.patch)
+        }
+        None if disabled() => "oneDNN disabled (RAMDEPTH_ONEDNN=0)".into(),
+        None => "oneDNN not found (libdnnl.so.2); the model's own convolutions".into(),
+    }
+}
+
+/// Whether oneDNN is loaded and enabled (on this thread: see [`without`]).
+pub fn available() -> bool {
+    !SUSPENDED.get() && runtime().is_some()
+}
+
+thread_local! {
+    static SUSPENDED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with the model's own convolutions on this thread, oneDNN or
+/// not: to compare the two, and to test both in one process. (Backwards of
+/// convolutions already run by oneDNN still use it.)
+pub fn without<R>(f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            SUSPENDED.set(self.0);
+        }
+    }
+    let _restore = Restore(SUSPENDED.replace(true));
+    f()
+}
+
+/// Whether a test run requires oneDNN (`RAMDEPTH_REQUIRE_ONEDNN=1`, set by
+/// `.ci/run`, which installs it): the oneDNN tests then fail instead of
+/// being skipped where the library does not load.
+pub fn required() -> bool {
+    std::env::var("RAMDEPTH_REQUIRE_ONEDNN").is_ok_and(|v| v == "1")
+}
+
+fn disabled() -> bool {
+    std::env::var("RAMDEPTH_ONEDNN").is_ok_and(|v| v == "0" || v.eq_ignore_ascii_case("off"))
+}
+
+fn runtime() -> Option<&'static Mutex<Runtime>> {
+    RUNTIME.get_or_init(|| if disabled() { None } else { load().map(Mutex::new) }).as_ref()
+}
+
+fn load() -> Option<Runtime> {
+    // SAFETY: loading runs the library's initialisers (oneDNN's and its
+    // OpenMP runtime's), which have no preconditions.
+    let library = unsafe { libloading::Library::new("libdnnl.so.2") }.ok()?;
+    // SAFETY: a library named libdnnl.so.2 is oneDNN 2.x (checked below).
+    let api = unsafe { Api::load(library) }.ok()?;
+    unsafe {
+        let version = &*(api.dnnl_version)();
+        if version.major != 2 {
+            return None;
+        }
+        let mut engine = std::ptr::null_mut();
+        if (api.dnnl_engine_create)(&mut engine, ENGINE_CPU, 0) != SUCCESS {
+            return None;
+        }
+        let mut stream = std::ptr::null_mut();
+        if (api.dnnl_stream_create)(&mut stream, engine, STREAM_DEFAULT) != SUCCESS {
+            return None;
+        }
+        let rt = Runtime { api, engine, stream, plans: HashMap::new(), scratch: Vec::new() };
+        // The memory-descriptor size is the one ABI fact a wrong library
+        // could break: a plain 2×3×4×5 f32 tensor must take 480 bytes.
+        (rt.plain(&[2, 3, 4, 5], TAG_ABCD)?.1 == 480).then_some(rt)
+    }
+}
+
+fn dims(v: &[usize]) -> Dims {
+    let mut d = [0i64; 12];
+    for (d, &v) in d.iter_mut().zip(v) {
+        *d = v as i64;
+    }
+    d
+}
+
+fn check(status: Status) -> Option<()> {
+    (status == SUCCESS).then_some(())
+}
+
+impl Runtime {
+    /// A memory descriptor of `shape` with `tag`, and its size in bytes.
+    fn plain(&self, shape: &[usize], tag: c_int) -> Option<(MemoryDesc, usize)> {
+        let mut md = MemoryDesc([0; MEMORY_DESC_BYTES]);
+        unsafe {
+            check((self.api.dnnl_memory_desc_init_by_tag)(&mut md, shape.len() as c_int, dims(shape).as_ptr(), F32, tag))?;
+            Some((md, (self.api.dnnl_memory_desc_get_size)(&md)))
+        }
+    }
+
+    /// The primitive descriptor of `desc` (None if oneDNN has no kernel for it).
+    fn primitive_desc(&self, desc: &OpDesc, hint: Handle) -> Option<Handle> {
+        let mut pd = std::ptr::null_mut();
+        unsafe {
+            check((self.api.dnnl_primitive_desc_create)(
+                &mut pd,
+                desc as *const OpDesc as *const c_void,
+                std::ptr::null_mut(),
+                self.engine,
+                hint,
+            ))?;
+        }
+        Some(pd)
+    }
+
+    /// An argument of primitive descriptor `pd`, with a reorder from (input)
+    /// or to (output) the plain layout `user` where they differ.
+    fn argument(&self, pd: Handle, query: c_int, id: c_int, user: MemoryDesc, input: bool) -> Option<Argument> {
+        unsafe {
+            let inner_ptr = (self.api.dnnl_primitive_desc_query_md)(pd, query, 0);
+            if inner_ptr.is_null() {
+                return None;
+            }
+            let inner = *inner_ptr;
+            let inner_bytes = (self.api.dnnl_memory_desc_get_size)(&inner);
+            let reorder = if (self.api.dnnl_memory_desc_equal)(&user, &inner) != 0 {
+                None
+            } else {
+                let (from, to) = if input { (&user, &inner) } else { (&inner, &user) };
+                let mut rpd = std::ptr::null_mut();
+                check((self.api.dnnl_reorder_primitive_desc_create)(&mut rpd, from, self.engine, to, self.engine, std::ptr::null_mut()))?;
+                let primitive = self.primitive(rpd);
+                (self.api.dnnl_primitive_desc_destroy)(rpd);
+                Some(primitive?)
+            };
+            Some(Argument { id, user, inner, reorder, inner_bytes })
+        }
+    }
+
+    fn primitive(&self, pd: Handle) -> Option<Handle> {
+        let mut p = std::ptr::null_mut();
+        unsafe { check((self.api.dnnl_primitive_create)(&mut p, pd))? };
+        Some(p)
+    }
+
+    /// The primitives of `g` (`training`: with the two backward ones), or
+    /// None where oneDNN lacks a kernel.
+    fn plan(&self, g: &Geometry, training: bool) -> Option<Plan> {
+        let any = |shape: &[usize]| self.plain(shape, TAG_ANY).map(|(md, _)| md);
+        let [x, w, y] = [g.input, g.weight, g.output()].map(|s| self.plain(&s, TAG_ABCD).map(|(md, _)| md));
+        let (x, w, y) = (x?, w?, y?);
+        let b = self.plain(&[g.weight[0]], TAG_A)?.0;
+        let (xa, wa, ya) = (any(&g.input)?, any(&g.weight)?, any(&g.output())?);
+        let strides = dims(&g.stride);
+        // oneDNN counts dilation from 0 (no gaps).
+        let dilates = dims(&g.dilation.map(|d| d - 1));
+        let (pl, pr) = (dims(&[g.padding[0].0, g.padding[1].0]), dims(&[g.padding[0].1, g.padding[1].1]));
+        let prop = if training { FORWARD_TRAINING } else { FORWARD_INFERENCE };
+        let mut desc = Box::new(OpDesc([0; OP_DESC_BYTES]));
+        unsafe {
+            check((self.api.dnnl_dilated_convolution_forward_desc_init)(
+                &mut *desc,
+                prop,
+                CONVOLUTION_DIRECT,
+                &xa,
+                &wa,
+                &b,
+                &ya,
+                strides.as_ptr(),
+                dilates.as_ptr(),
+                pl.as_ptr(),
+                pr.as_ptr(),
+            ))?;
+        }
+        let fpd = self.primitive_desc(&desc, std::ptr::null_mut())?;
+        let result = (|| {
+            let forward = Step {
+                primitive: self.primitive(fpd)?,
+                inputs: vec![
+                    self.argument(fpd, QUERY_SRC, ARG_SRC, x, true)?,
+                    self.argument(fpd, QUERY_WEIGHTS, ARG_WEIGHTS, w, true)?,
+                    Argument { id: ARG_BIAS, user: b, inner: b, reorder: None, inner_bytes: 0 },
+                ],
+                outputs: vec![self.argument(fpd, QUERY_DST, ARG_DST, y, false)?],
+            };
+            if !training {
+                return Some(Plan { forward, backward_data: None, backward_weights: None });
+            }
+            unsafe {
+                check((self.api.dnnl_dilated_convolution_backward_data_desc_init)(
+                    &mut *desc,
+                    CONVOLUTION_DIRECT,
+                    &xa,
+                    &wa,
+                    &ya,
+                    strides.as_ptr(),
+                    dilates.as_ptr(),
+                    pl.as_ptr(),
+                    pr.as_ptr(),
+                ))?;
+            }
+            let dpd = self.primitive_desc(&desc, fpd)?;
+            let backward_data = (|| {
+                Some(Step {
+                    primitive: self.primitive(dpd)?,
+                    inputs: vec![
+                        self.argument(dpd, QUERY_DIFF_DST, ARG_DIFF_DST, y, true)?,
+                        self.argument(dpd, QUERY_WEIGHTS, ARG_WEIGHTS, w, true)?,
+                    ],
+                    outputs: vec![self.argument(dpd, QUERY_DIFF_SRC, ARG_DIFF_SRC, x, false)?],
+                })
+            })();
+            unsafe { (self.api.dnnl_primitive_desc_destroy)(dpd) };
+            unsafe {
+                check((self.api.dnnl_dilated_convolution_backward_weights_desc_init)(
+                    &mut *desc,
+                    CONVOLUTION_DIRECT,
+                    &xa,
+                    &wa,
+                    &b,
+                    &ya,
+                    strides.as_ptr(),
+                    dilates.as_ptr(),
+                    pl.as_ptr(),
+                    pr.as_ptr(),
+                ))?;
+            }
+            let wpd = self.primitive_desc(&desc, fpd)?;
+            let backward_weights = (|| {
+                Some(Step {
+                    primitive: self.primitive(wpd)?,
+                    inputs: vec![
+                        self.argument(wpd, QUERY_DIFF_DST, ARG_DIFF_DST, y, true)?,
+                        self.argument(wpd, QUERY_SRC, ARG_SRC, x, true)?,
+                    ],
+                    outputs: vec![
+                        self.argument(wpd, QUERY_DIFF_WEIGHTS, ARG_DIFF_WEIGHTS, w, false)?,
+                        Argument { id: ARG_DIFF_BIAS, user: b, inner: b, reorder: None, inner_bytes: 0 },
+                    ],
+                })
+            })();
+            unsafe { (self.api.dnnl_primitive_desc_destroy)(wpd) };
+            Some(Plan { forward, backward_data: Some(backward_data?), backward_weights: Some(backward_weights?) })
+        })();
+        unsafe { (self.api.dnnl_primitive_desc_destroy)(fpd) };
+        result
+    }
+
+    /// Runs `step` on burn's plain buffers, reordering through the scratch
+    /// buffers where oneDNN's layouts differ.
+    ///
+    /// # Safety
+    /// Each pointer must address a buffer of its argument's plain size.
+    unsafe fn execute(&mut self, which: impl Fn(&Plan) -> &Step, key: &(Geometry, bool), inputs: &[*const f32], outputs: &[*mut f32]) {
+        let Runtime { api, engine, stream, plans, scratch } = self;
+        let step = which(plans[key].as_ref().expect("a plan exists for this geometry"));
+        assert!(inputs.len() == step.inputs.len() && outputs.len() == step.outputs.len(), "oneDNN step arity");
+        let n = step.inputs.len() + step.outputs.len();
+        if scratch.len() < n {
+            scratch.resize_with(n, Vec::new);
+        }
+        let mut memories = Vec::with_capacity(2 * n);
+        let mut args = Vec::with_capacity(n);
+        let mut after = Vec::new();
+        let new_memory = |md: &MemoryDesc, ptr: *mut f32, memories: &mut Vec<Handle>| unsafe {
+            let mut m = std::ptr::null_mut();
+            assert_eq!((api.dnnl_memory_create)(&mut m, md, *engine, ptr as Handle), SUCCESS, "oneDNN memory_create");
+            memories.push(m);
+            m
+        };
+        let all = step.inputs.iter().zip(inputs.iter().map(|&p| p as *mut f32)).chain(step.outputs.iter().zip(outputs.iter().copied()));
+        for (slot, ((arg, ptr), is_input)) in all.zip((0..n).map(|i| i < step.inputs.len())).enumerate() {
+            let user = new_memory(&arg.user, ptr, &mut memories);
+            let Some(reorder) = arg.reorder else {
+                args.push(ExecArg { arg: arg.id, memory: user });
+                continue;
+            };
+            let buffer = &mut scratch[slot];
+            let floats = arg.inner_bytes.div_ceil(4) + 16;
+            if buffer.len() < floats {
+                *buffer = vec![0.0; floats];
+            }
+            // 64-byte aligned, as oneDNN's kernels prefer.
+            let offset = buffer.as_ptr().align_offset(64);
+            let inner = new_memory(&arg.inner, unsafe { buffer.as_mut_ptr().add(offset) }, &mut memories);
+            args.push(ExecArg { arg: arg.id, memory: inner });
+            let (from, to) = if is_input { (user, inner) } else { (inner, user) };
+            let pair = [ExecArg { arg: ARG_SRC, memory: from }, ExecArg { arg: ARG_DST, memory: to }];
+            if is_input {
+                unsafe { assert_eq!((api.dnnl_primitive_execute)(reorder, *stream, 2, pair.as_ptr()), SUCCESS, "oneDNN reorder") };
+            } else {
+                after.push((reorder, pair));
+            }
+        }
+        unsafe {
+            assert_eq!((api.dnnl_primitive_execute)(step.primitive, *stream, args.len() as c_int, args.as_ptr()), SUCCESS, "oneDNN convolution");
+            for (reorder, pair) in &after {
+                assert_eq!((api.dnnl_primitive_execute)(*reorder, *stream, 2, pair.as_ptr()), SUCCESS, "oneDNN reorder");
+            }
+            assert_eq!((api.dnnl_stream_wait)(*stream), SUCCESS, "oneDNN stream_wait");
+            for m in memories {
+                (api.dnnl_memory_destroy)(m);
+            }
+        }
+    }
+}
+
+/// The plans kept: a model has a few dozen geometries per input size.
+const MAX_PLANS: usize = 512;
+
+/// Runs `f` with the runtime, its plan for `key` made first; None where
+/// oneDNN is not loaded or has no kernel for the geometry.
+fn with_plan<R>(g: &Geometry, training: bool, f: impl FnOnce(&mut Runtime, &(Geometry, bool)) -> R) -> Option<R> {
+    if !g.valid() {
+        return None;
+    }
+    let mut rt = runtime()?.lock().unwrap_or_else(|e| e.into_inner());
+    let key = (*g, training);
+    if !rt.plans.contains_key(&key) {
+        if rt.plans.len() >= MAX_PLANS {
+            rt.clear_plans();
+        }
+        let plan = rt.plan(g, training);
+        rt.plans.insert(key, plan);
+    }
+    rt.plans[&key].as_ref()?;
+    Some(f(&mut rt, &key))
+}
+
+impl Runtime {
+    fn clear_plans(&mut self) {
+        for (_, plan) in self.plans.drain() {
+            let Some(plan) = plan else { continue };
+            for step in [Some(plan.forward), plan.backward_data, plan.backward_weights].into_iter().flatten() {
+                unsafe {
+                    (self.api.dnnl_primitive_destroy)(step.primitive);
+                    for arg in step.inputs.iter().chain(&step.outputs) {
+                        if let Some(r) = arg.reorder {
+                            (self.api.dnnl_primitive_destroy)(r);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn check_len(what: &str, data: &[f32], shape: [usize; 4]) {
+    assert_eq!(data.len(), shape.iter().product::<usize>(), "oneDNN convolution: {what} of shape {shape:?}");
+}
+
+/// The convolution of NCHW `x` with `weight` plus `bias` (zeros where None).
+/// `training` plans the backward too (oneDNN's training forward may keep
+/// other layouts). None where oneDNN is not loaded or lacks a kernel.
+pub fn forward(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, training: bool) -> Option<Vec<f32>> {
+    check_len("input", x, g.input);
+    check_len("weight", weight, g.weight);
+    let zeros;
+    let bias = match bias {
+        Some(b) => b,
+        None => {
+            zeros = vec![0.0; g.weight[0]];
+            &zeros
+        }
+    };
+    assert_eq!(bias.len(), g.weight[0], "oneDNN convolution: bias length");
+    let mut out = vec![0f32; g.output().iter().product()];
+    with_plan(g, training, |rt, key| unsafe {
+        rt.execute(|p| &p.forward, key, &[x.as_ptr(), weight.as_ptr(), bias.as_ptr()], &[out.as_mut_ptr()]);
+    })?;
+    Some(out)
+}
+
+/// dX of the convolution from dY (`[B, C_out, H_out, W_out]`).
+pub fn backward_data(g: &Geometry, dy: &[f32], weight: &[f32]) -> Option<Vec<f32>> {
+    check_len("output gradient", dy, g.output());
+    check_len("weight", weight, g.weight);
+    let mut dx = vec![0f32; g.input.iter().product()];
+    with_plan(g, true, |rt, key| unsafe {
+        rt.execute(|p| p.backward_data.as_ref().expect("a training plan"), key, &[dy.as_ptr(), weight.as_ptr()], &[dx.as_mut_ptr()]);
+    })?;
+    Some(dx)
+}
+
+/// (dW, d bias) of the convolution from dY and its input.
+pub fn backward_weights(g: &Geometry, dy: &[f32], x: &[f32]) -> Option<(Vec<f32>, Vec<f32>)> {
+    check_len("output gradient", dy, g.output());
+    check_len("input", x, g.input);
+    let mut dw = vec![0f32; g.weight.iter().product()];
+    let mut db = vec![0f32; g.weight[0]];
+    with_plan(g, true, |rt, key| unsafe {
+        rt.execute(
+            |p| p.backward_weights.as_ref().expect("a training plan"),
+            key,
+            &[dy.as_ptr(), x.as_ptr()],
+            &[dw.as_mut_ptr(), db.as_mut_ptr()],
+        );
+    })?;
+    Some((dw, db))
+}

@@ -1,0 +1,267 @@
+//! burn convolutions on flex run by [`crate::onednn`]: for inference a plain
+//! call, for training an `Autodiff<Flex>` operation whose backward is
+//! oneDNN's backward-data and backward-weights primitives.
+//!
+//! It keeps the input and the weight for the backward, as burn's own
+//! convolution does.
+
+use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn_autodiff::checkpoint::base::Checkpointer;
+use burn_autodiff::checkpoint::strategy::NoCheckpointing;
+use burn_autodiff::grads::Gradients;
+use burn_autodiff::ops::{Backward, Ops, OpsKind};
+use burn_autodiff::Autodiff;
+use burn_flex::{Flex, FlexTensor};
+
+use crate::onednn::{self, Geometry};
+use crate::shifted_conv::{contiguous, conv_parts, f32s, read_flex, Part};
+
+type Backend = Autodiff<Flex, NoCheckpointing>;
+
+/// Whether oneDNN can take this convolution: f32 on flex (with or without
+/// autodiff), one group, oneDNN loaded.
+pub fn applies(x: &Tensor<4>, weight: &Tensor<4>, groups: usize) -> bool {
+    let device = x.device();
+    groups == 1
+        && x.dtype() == DType::F32
+        && weight.dtype() == DType::F32
+        && (device == Device::flex() || (device.is_autodiff() && device.inner() == Device::flex()))
+        && onednn::available()
+}
+
+/// The convolution, or None where oneDNN has no kernel for its geometry.
+/// Under autodiff `bias` must be given (the model's convolutions all have
+/// one); without it, None.
+pub fn conv2d(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Option<Tensor<1>>,
+    stride: [usize; 2],
+    padding: [(usize, usize); 2],
+    dilation: [usize; 2],
+) -> Option<Tensor<4>> {
+    let g = Geometry { input: x.dims(), weight: weight.dims(), stride, padding, dilation };
+    if x.device().is_autodiff() {
+        return conv2d_autodiff(x, weight, bias?, g);
+    }
+    let device = x.device();
+    let (x, weight, bias) = (read_flex(x), read_flex(weight), bias.map(read_flex));
+    let out = onednn::forward(&g, f32s(&x), f32s(&weight), bias.as_ref().map(f32s), false)?;
+    Some(Tensor::from_data(TensorData::new(out, g.output()), &device))
+}
+
+fn conv2d_autodiff(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, g: Geometry) -> Option<Tensor<4>> {
+    let primitive = |t: Tensor<4>| t.try_into_primitive::<Backend>().expect("an autodiff flex tensor (checked by `applies`)");
+    let (x, weight) = (primitive(x), primitive(weight));
+    let bias = bias.try_into_primitive::<Backend>().expect("an autodiff flex tensor");
+    let prep = OneDnnConvBackward.prepare::<NoCheckpointing>([x.node(), weight.node(), bias.node()]).compute_bound().stateful();
+    let (x, weight, bias) = (contiguous(x.into_primitive()), contiguous(weight.into_primitive()), contiguous(bias.into_primitive()));
+    let out = onednn::forward(&g, f32s(&x), f32s(&weight), Some(f32s(&bias)), true)?;
+    let out = FlexTensor::from_data(TensorData::new(out, g.output()));
+    let out = match prep {
+        OpsKind::Tracked(prep) => prep.finish(Saved { x, weight, geometry: g }, out),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Some(Tensor::from_primitive::<Backend>(out))
+}
+
+#[derive(Debug)]
+struct OneDnnConvBackward;
+
+#[derive(Clone, Debug)]
+struct Saved {
+    x: FlexTensor,
+    weight: FlexTensor,
+    geometry: Geometry,
+}
+
+impl Backward<Flex, 3> for OneDnnConvBackward {
+    type State = Saved;
+
+    fn backward(self, ops: Ops<Saved, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_x, node_weight, node_bias] = ops.parents;
+        let dy = contiguous(grads.consume::<Flex>(&ops.node));
+        let Saved { x, weight, geometry: g } = ops.state;
+        let tensor = |data: Vec<f32>, shape: Vec<usize>| FlexTensor::from_data(TensorData::new(data, shape));
+        // The plan exists: the forward made it, with its backward steps.
+        if let Some(node) = node_x {
+            let dx = onednn::backward_data(&g, f32s(&dy), f32s(&weight)).expect("oneDNN backward-data plan");
+            grads.register::<Flex>(node.id, tensor(dx, g.input.to_vec()));
+        }
+        if node_weight.is_some() || node_bias.is_some() {
+            let (dw, db) = onednn::backward_weights(&g, f32s(&dy), f32s(&x)).expect("oneDNN backward-weights plan");
+            if let Some(node) = node_weight {
+                grads.register::<Flex>(node.id, tensor(dw, g.weight.to_vec()));
+            }
+            if let Some(node) = node_bias {
+                grads.register::<Flex>(node.id, tensor(db, vec![g.weight[0]]));
+            }
+        }
+    }
+}
+
+/// The convolution of the channel-wise concatenation of `parts` (stride 1,
+/// as [`conv_parts`]): by oneDNN where it is loaded, on one concatenated
+/// copy of the input (a small cost next to the convolution), else by
+/// [`conv_parts`] without the copy.
+pub(crate) fn conv_parts_any(
+    parts: &[Part],
+    [b, h, w]: [usize; 3],
+    weight: &[f32],
+    weight_shape: &[usize; 4],
+    bias: Option<&[f32]>,
+    padding: [(usize, usize); 2],
+) -> (Vec<f32>, [usize; 4]) {
+    if onednn::available() {
+        let cin = parts.iter().map(|p| p.channels).sum();
+        let plane = h * w;
+        let mut x = Vec::with_capacity(b * cin * plane);
+        for n in 0..b {
+            for p in parts {
+                x.extend_from_slice(&p.data[n * p.image_stride..][..p.channels * plane]);
+            }
+        }
+        let g = Geometry { input: [b, cin, h, w], weight: *weight_shape, stride: [1, 1], padding, dilation: [1, 1] };
+        if let Some(out) = onednn::forward(&g, &x, weight, bias, false) {
+            return (out, g.output());
+        }
+    }
+    conv_parts(parts, [b, h, w], weight, weight_shape, bias, padding)
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::module::conv2d as burn_conv2d;
+    use burn::tensor::ops::ConvOptions;
+    use burn::tensor::{Distribution, Tensor};
+
+    use super::*;
+    use crate::shifted_conv::TEST_GEOMETRIES;
+
+    /// False (and a note) where oneDNN does not load and the run does not
+    /// require it; a failure where it is required.
+    fn loaded() -> bool {
+        if onednn::available() {
+            return true;
+        }
+        assert!(!onednn::required(), "RAMDEPTH_REQUIRE_ONEDNN=1 but: {}", onednn::status());
+        eprintln!("skipped: {}", onednn::status());
+        false
+    }
+
+    fn rel(a: Tensor<4>, b: Tensor<4>) -> f32 {
+        let norm = b.clone().powf_scalar(2.0).sum().sqrt().into_scalar::<f32>();
+        (a - b).powf_scalar(2.0).sum().sqrt().into_scalar::<f32>() / norm.max(1e-12)
+    }
+
+    /// (batch, C_in, C_out, h, w, kernel, stride, padding, dilation).
+    type Case = (usize, usize, usize, usize, usize, [usize; 2], [usize; 2], [(usize, usize); 2], [usize; 2]);
+
+    /// The model's strided, 1×1, 7×7, single-channel and dilated shapes,
+    /// besides the stride-1 ones of `TEST_GEOMETRIES`.
+    fn cases() -> Vec<Case> {
+        let mut cases: Vec<Case> = vec![
+            (2, 3, 8, 20, 24, [7, 7], [2, 2], [(3, 3), (3, 3)], [1, 1]),
+            (1, 16, 24, 12, 16, [3, 3], [2, 2], [(1, 1), (1, 1)], [1, 1]),
+            (3, 8, 12, 9, 11, [1, 1], [2, 2], [(0, 0), (0, 0)], [1, 1]),
+            (1, 20, 6, 10, 10, [3, 3], [1, 1], [(2, 2), (2, 2)], [2, 2]),
+            (1, 1, 16, 8, 10, [7, 7], [1, 1], [(3, 3), (3, 3)], [1, 1]),
+            (1, 64, 1, 6, 8, [3, 3], [1, 1], [(1, 1), (1, 1)], [1, 1]),
+            (5, 8, 8, 15, 20, [3, 3], [1, 1], [(1, 1), (1, 1)], [1, 1]),
+        ];
+        cases.extend(TEST_GEOMETRIES.iter().map(|&(b, cin, cout, h, w, k, p)| (b, cin, cout, h, w, k, [1, 1], p, [1, 1])));
+        cases
+    }
+
+    /// Inference: every element within 1e-4 of max(1, |value|) of burn's
+    /// convolution (sums of up to 3,456 products in another order).
+    #[test]
+    fn inference_matches_burn() {
+        if !loaded() {
+            return;
+        }
+        let device = Device::flex();
+        for (b, cin, cout, h, w, kernel, stride, padding, dilation) in cases() {
+            let x = Tensor::<4>::random([b, cin, h, w], Distribution::Normal(0.0, 1.0), &device);
+            let weight = Tensor::<4>::random([cout, cin, kernel[0], kernel[1]], Distribution::Normal(0.0, 0.1), &device);
+            let bias = Tensor::<1>::random([cout], Distribution::Normal(0.0, 1.0), &device);
+            assert!(applies(&x, &weight, 1));
+            let ours = conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation).expect("a oneDNN kernel");
+            let reference = burn_conv2d(x, weight, Some(bias), ConvOptions::new_with_padding(stride, padding, dilation, 1));
+            assert_eq!(ours.dims(), reference.dims(), "{kernel:?} stride {stride:?}: output shape");
+            let scale = reference.clone().abs().clamp_min(1.0);
+            let err = ((ours - reference).abs() / scale).max().into_scalar::<f32>();
+            assert!(err < 1e-4, "{cin}→{cout} {kernel:?} stride {stride:?} {padding:?} dilation {dilation:?}: error {err}");
+        }
+    }
+
+    /// Training: output as above, and the gradients of the input, weight and
+    /// bias within 1e-5 relative L2 of burn's.
+    #[test]
+    fn training_matches_burn_with_gradients() {
+        if !loaded() {
+            return;
+        }
+        let device = Device::flex().autodiff();
+        for (b, cin, cout, h, w, kernel, stride, padding, dilation) in cases() {
+            let leaf = |shape: [usize; 4], std| Tensor::<4>::random(shape, Distribution::Normal(0.0, std), &device).require_grad();
+            let x = leaf([b, cin, h, w], 1.0);
+            let weight = leaf([cout, cin, kernel[0], kernel[1]], 0.1);
+            let bias = Tensor::<1>::random([cout], Distribution::Normal(0.0, 1.0), &device).require_grad();
+            let options = ConvOptions::new_with_padding(stride, padding, dilation, 1);
+            let reference = burn_conv2d(x.clone(), weight.clone(), Some(bias.clone()), options);
+            // A fixed random output gradient: the loss is Σ g·y.
+            let g = Tensor::<4>::random(reference.dims(), Distribution::Normal(0.0, 1.0), &device);
+            let grads_ref = (reference.clone() * g.clone()).sum().backward();
+            let ours = conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation).expect("a oneDNN kernel");
+            let grads_ours = (ours.clone() * g).sum().backward();
+            let what = format!("{cin}→{cout} {kernel:?} stride {stride:?} {padding:?} dilation {dilation:?}");
+            let scale = reference.clone().abs().clamp_min(1.0);
+            let err = ((ours - reference).abs() / scale).max().into_scalar::<f32>();
+            assert!(err < 1e-4, "{what}: output error {err}");
+            let grad = |t: &Tensor<4>, grads| t.grad(grads).expect("a gradient");
+            let dx = rel(grad(&x, &grads_ours), grad(&x, &grads_ref));
+            let dw = rel(grad(&weight, &grads_ours), grad(&weight, &grads_ref));
+            let db = rel(bias.grad(&grads_ours).unwrap().reshape([1, 1, 1, cout]), bias.grad(&grads_ref).unwrap().reshape([1, 1, 1, cout]));
+            assert!(dx < 1e-5 && dw < 1e-5 && db < 1e-5, "{what}: gradient errors x {dx}, weight {dw}, bias {db}");
+        }
+    }
+
+    #[test]
+    fn a_frozen_input_gets_no_gradient_and_without_suspends_it() {
+        if !loaded() {
+            return;
+        }
+        let device = Device::flex().autodiff();
+        let x = Tensor::<4>::random([1, 3, 8, 8], Distribution::Normal(0.0, 1.0), &device);
+        let weight = Tensor::<4>::random([4, 3, 3, 3], Distribution::Normal(0.0, 0.1), &device).require_grad();
+        let bias = Tensor::<1>::zeros([4], &device).require_grad();
+        let grads = conv2d(x.clone(), weight.clone(), Some(bias), [1, 1], [(1, 1), (1, 1)], [1, 1]).unwrap().sum().backward();
+        assert!(x.grad(&grads).is_none());
+        assert!(weight.grad(&grads).expect("a weight gradient").abs().sum().into_scalar::<f32>() > 0.0);
+        assert!(!onednn::without(|| applies(&x, &weight, 1)), "suspended on this thread");
+        assert!(applies(&x, &weight, 1), "restored after `without`");
+        assert!(!applies(&x, &weight, 2), "grouped");
+        assert!(!applies(&Tensor::<4>::zeros([1, 3, 8, 8], &Device::ndarray()), &weight, 1), "ndarray");
+    }
+
+    #[test]
+    fn the_concatenated_parts_match_the_whole_input() {
+        if !loaded() {
+            return;
+        }
+        let device = Device::flex();
+        let (h, w) = (6, 8);
+        let a = Tensor::<4>::random([2, 16, h, w], Distribution::Normal(0.0, 1.0), &device);
+        let c = Tensor::<4>::random([2, 24, h, w], Distribution::Normal(0.0, 1.0), &device);
+        let weight = Tensor::<4>::random([8, 40, 1, 5], Distribution::Normal(0.0, 0.1), &device);
+        let padding = [(0, 0), (2, 2)];
+        let whole = burn_conv2d(Tensor::cat(vec![a.clone(), c.clone()], 1), weight.clone(), None, ConvOptions::new_with_padding([1, 1], padding, [1, 1], 1));
+        let (a, c, wt) = (read_flex(a), read_flex(c), read_flex(weight));
+        let parts = [Part::whole(f32s(&a), 16, h * w), Part::whole(f32s(&c), 24, h * w)];
+        let (out, shape) = conv_parts_any(&parts, [2, h, w], f32s(&wt), &[8, 40, 1, 5], None, padding);
+        let ours = Tensor::<4>::from_data(TensorData::new(out, shape), &device);
+        let err = (ours - whole).abs().max().into_scalar::<f32>();
+        assert!(err < 1e-4, "error {err}");
+    }
+}
