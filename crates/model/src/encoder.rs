@@ -29,6 +29,11 @@ impl ConvBn {
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         self.bn.forward(conv_forward(&self.conv, x))
     }
+
+    /// ReLU(BN(conv(x))), the normalisation and ReLU in one pass where it can.
+    pub fn forward_relu(&self, x: Tensor<4>) -> Tensor<4> {
+        self.bn.forward_relu(conv_forward(&self.conv, x))
+    }
 }
 
 /// y = ReLU(BN(conv(x))) twice; out = ReLU(shortcut(x) + y).
@@ -54,8 +59,8 @@ impl ResidualBlock {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = relu(self.bn1.forward(conv_forward(&self.conv1, x.clone())));
-        let y = relu(self.bn2.forward(conv_forward(&self.conv2, y)));
+        let y = self.bn1.forward_relu(conv_forward(&self.conv1, x.clone()));
+        let y = self.bn2.forward_relu(conv_forward(&self.conv2, y));
         let x = match &self.downsample {
             Some(d) => d.forward(x),
             None => x,
@@ -99,7 +104,7 @@ impl Encoder {
 
     /// `[B, 3, H, W]` normalised images → `[B, out_dim, H/8, W/8]`.
     pub fn forward(&self, images: Tensor<4>) -> Tensor<4> {
-        let mut x = relu(self.stem.forward(images));
+        let mut x = self.stem.forward_relu(images);
         for block in self.stages.iter().flatten() {
             x = block.forward(x);
         }

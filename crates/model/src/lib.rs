@@ -3,6 +3,7 @@
 //! weights, nor of datasets.
 
 pub mod batch_norm;
+pub mod batch_norm_grad;
 pub mod config;
 pub mod correlation;
 pub mod device;

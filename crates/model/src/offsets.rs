@@ -2,7 +2,6 @@
 
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
-use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
 use crate::config::RamDepthConfig;
@@ -28,6 +27,6 @@ impl OffsetHead {
 
     pub fn forward(&self, context: Tensor<4>, hidden: Tensor<4>, depth: Tensor<4>) -> Tensor<4> {
         let x = Tensor::cat(vec![context, hidden, depth], 1);
-        conv_forward(&self.out, relu(self.conv.forward(x)))
+        conv_forward(&self.out, self.conv.forward_relu(x))
     }
 }
