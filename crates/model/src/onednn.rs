@@ -162,6 +162,13 @@ impl Geometry {
         ]
     }
 
+    /// Multiply-adds × 2 of the forward.
+    pub fn flops(&self) -> f64 {
+        let [b, cout, ho, wo] = self.output();
+        let [_, cin, kh, kw] = self.weight;
+        2.0 * (b * cout * ho * wo) as f64 * (cin * kh * kw) as f64
+    }
+
     /// Whether the kernel fits the padded input.
     fn valid(&self) -> bool {
         let [_, cin, h, w] = self.input;
@@ -209,6 +216,9 @@ struct Runtime {
     engine: Handle,
     stream: Handle,
     plans: HashMap<(Geometry, bool), Option<Plan>>,
+    /// OpenMP's `omp_set_num_threads` and the thread count it started with.
+    omp_set_num_threads: Option<unsafe extern "C" fn(c_int)>,
+    max_threads: c_int,
     /// Reordered copies, one buffer per argument position (64-byte aligned
     /// inside), kept between calls: fresh buffers of these sizes cost as
     /// much in page faults as the copies.
@@ -292,7 +302,12 @@ fn load() -> Option<Runtime> {
         if (api.dnnl_stream_create)(&mut stream, engine, STREAM_DEFAULT) != SUCCESS {
             return None;
         }
-        let rt = Runtime { api, engine, stream, plans: HashMap::new(), scratch: Vec::new() };
+        // oneDNN's OpenMP runtime, a dependency of the library: found through it.
+        type SetThreads = unsafe extern "C" fn(c_int);
+        type GetThreads = unsafe extern "C" fn() -> c_int;
+        let omp_set_num_threads = api._library.get::<SetThreads>(b"omp_set_num_threads\0").ok().map(|f| *f);
+        let max_threads = api._library.get::<GetThreads>(b"omp_get_max_threads\0").ok().map_or(1, |f| f());
+        let rt = Runtime { api, engine, stream, plans: HashMap::new(), omp_set_num_threads, max_threads, scratch: Vec::new() };
         // The memory-descriptor size is the one ABI fact a wrong library
         // could break: a plain 2×3×4×5 f32 tensor must take 480 bytes.
         (rt.plain(&[2, 3, 4, 5], TAG_ABCD)?.1 == 480).then_some(rt)
@@ -475,7 +490,7 @@ impl Runtime {
     /// # Safety
     /// Each pointer must address a buffer of its argument's plain size.
     unsafe fn execute(&mut self, which: impl Fn(&Plan) -> &Step, key: &(Geometry, bool), inputs: &[*const f32], outputs: &[*mut f32]) {
-        let Runtime { api, engine, stream, plans, scratch } = self;
+        let Runtime { api, engine, stream, plans, scratch, .. } = self;
         let step = which(plans[key].as_ref().expect("a plan exists for this geometry"));
         assert!(inputs.len() == step.inputs.len() && outputs.len() == step.outputs.len(), "oneDNN step arity");
         let n = step.inputs.len() + step.outputs.len();
@@ -528,6 +543,11 @@ impl Runtime {
     }
 }
 
+/// Convolutions below this many FLOPs run on one thread (see `with_plan`).
+fn serial_below() -> f64 {
+    std::env::var("RAMDEPTH_ONEDNN_SERIAL").ok().and_then(|v| v.parse().ok()).unwrap_or(100e6)
+}
+
 /// The plans kept: a model has a few dozen geometries per input size.
 const MAX_PLANS: usize = 512;
 
@@ -538,6 +558,14 @@ fn with_plan<R>(g: &Geometry, training: bool, f: impl FnOnce(&mut Runtime, &(Geo
         return None;
     }
     let mut rt = runtime()?.lock().unwrap_or_else(|e| e.into_inner());
+    // Small convolutions on one thread: OpenMP's fork and join, and its
+    // worker spinning afterwards beside rayon's, cost more than the second
+    // core gains (the tiny model's training step: 0.19–0.21 → 0.16–0.17 s). The count
+    // is set before planning too, as oneDNN splits its work when planning.
+    if let Some(set) = rt.omp_set_num_threads {
+        let threads = if g.flops() < serial_below() { 1 } else { rt.max_threads };
+        unsafe { set(threads) };
+    }
     let key = (*g, training);
     if !rt.plans.contains_key(&key) {
         if rt.plans.len() >= MAX_PLANS {

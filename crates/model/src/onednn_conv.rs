@@ -157,8 +157,9 @@ mod tests {
     /// (batch, C_in, C_out, h, w, kernel, stride, padding, dilation).
     type Case = (usize, usize, usize, usize, usize, [usize; 2], [usize; 2], [(usize, usize); 2], [usize; 2]);
 
-    /// The model's strided, 1×1, 7×7, single-channel and dilated shapes,
-    /// besides the stride-1 ones of `TEST_GEOMETRIES`.
+    /// The model's strided, 1×1, 7×7, single-channel and dilated shapes, one
+    /// large enough to run multi-threaded, besides the stride-1 ones of
+    /// `TEST_GEOMETRIES`.
     fn cases() -> Vec<Case> {
         let mut cases: Vec<Case> = vec![
             (2, 3, 8, 20, 24, [7, 7], [2, 2], [(3, 3), (3, 3)], [1, 1]),
@@ -168,6 +169,8 @@ mod tests {
             (1, 1, 16, 8, 10, [7, 7], [1, 1], [(3, 3), (3, 3)], [1, 1]),
             (1, 64, 1, 6, 8, [3, 3], [1, 1], [(1, 1), (1, 1)], [1, 1]),
             (5, 8, 8, 15, 20, [3, 3], [1, 1], [(1, 1), (1, 1)], [1, 1]),
+            // Above `serial_below` (2.3·10⁸ FLOPs): oneDNN on all its threads.
+            (1, 64, 64, 48, 64, [3, 3], [1, 1], [(1, 1), (1, 1)], [1, 1]),
         ];
         cases.extend(TEST_GEOMETRIES.iter().map(|&(b, cin, cout, h, w, k, p)| (b, cin, cout, h, w, k, [1, 1], p, [1, 1])));
         cases
