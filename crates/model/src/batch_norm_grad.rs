@@ -143,11 +143,7 @@ mod tests {
     use burn::tensor::Distribution;
 
     use super::*;
-
-    fn rel<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
-        let norm = b.clone().powf_scalar(2.0).sum().sqrt().into_scalar::<f32>();
-        (a - b).powf_scalar(2.0).sum().sqrt().into_scalar::<f32>() / norm.max(1e-12)
-    }
+    use crate::test_util::relative_l2 as rel;
 
     /// Output, statistics and the three gradients against burn's
     /// `batch_norm_train`: output and statistics within 1e-4 of max(1, |v|)

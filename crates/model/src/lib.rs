@@ -16,6 +16,8 @@ pub mod model;
 pub mod normalization;
 pub mod shifted_conv;
 pub mod shifted_conv_grad;
+#[cfg(test)]
+mod test_util;
 pub mod offsets;
 pub mod onednn;
 pub mod onednn_conv;

@@ -136,12 +136,9 @@ mod tests {
     use burn::tensor::{Bool, Distribution};
 
     use super::*;
+    use crate::test_util::relative_l2 as rel;
     use crate::correlation::CorrelationVolume;
 
-    fn rel<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
-        let norm = b.clone().powf_scalar(2.0).sum().sqrt().into_scalar::<f32>();
-        (a - b).powf_scalar(2.0).sum().sqrt().into_scalar::<f32>() / norm.max(1e-12)
-    }
 
     /// Against the gather version on the same autodiff device, through the
     /// volume's matmul: samples inside, across and outside the grid edges,

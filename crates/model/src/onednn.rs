@@ -381,6 +381,28 @@ impl Runtime {
         Some(p)
     }
 
+    /// A step of primitive descriptor `pd`: its inputs and outputs as
+    /// (query, argument, plain layout); query 0 marks the bias, always plain.
+    fn step(&self, pd: Handle, inputs: &[(c_int, c_int, MemoryDesc)], outputs: &[(c_int, c_int, MemoryDesc)]) -> Option<Step> {
+        let arg = |&(query, id, user): &(c_int, c_int, MemoryDesc), input| match query {
+            0 => Some(Argument { id, user, inner: user, reorder: None, inner_bytes: 0 }),
+            _ => self.argument(pd, query, id, user, input),
+        };
+        Some(Step {
+            primitive: self.primitive(pd)?,
+            inputs: inputs.iter().map(|a| arg(a, true)).collect::<Option<_>>()?,
+            outputs: outputs.iter().map(|a| arg(a, false)).collect::<Option<_>>()?,
+        })
+    }
+
+    /// The primitive descriptor initialised by `init` (a `*_desc_init` call
+    /// on the descriptor it is given), with `hint` as its forward.
+    fn described(&self, init: impl FnOnce(*mut OpDesc) -> Status, hint: Handle) -> Option<Handle> {
+        let mut desc = Box::new(OpDesc([0; OP_DESC_BYTES]));
+        check(init(&mut *desc))?;
+        self.primitive_desc(&desc, hint)
+    }
+
     /// The primitives of `g` (`training`: with the two backward ones), or
     /// None where oneDNN lacks a kernel.
     fn plan(&self, g: &Geometry, training: bool) -> Option<Plan> {
@@ -393,94 +415,37 @@ impl Runtime {
         // oneDNN counts dilation from 0 (no gaps).
         let dilates = dims(&g.dilation.map(|d| d - 1));
         let (pl, pr) = (dims(&[g.padding[0].0, g.padding[1].0]), dims(&[g.padding[0].1, g.padding[1].1]));
+        let [st, di, l, r] = [strides.as_ptr(), dilates.as_ptr(), pl.as_ptr(), pr.as_ptr()];
+        let api = &self.api;
         let prop = if training { FORWARD_TRAINING } else { FORWARD_INFERENCE };
-        let mut desc = Box::new(OpDesc([0; OP_DESC_BYTES]));
-        unsafe {
-            check((self.api.dnnl_dilated_convolution_forward_desc_init)(
-                &mut *desc,
-                prop,
-                CONVOLUTION_DIRECT,
-                &xa,
-                &wa,
-                &b,
-                &ya,
-                strides.as_ptr(),
-                dilates.as_ptr(),
-                pl.as_ptr(),
-                pr.as_ptr(),
-            ))?;
-        }
-        let fpd = self.primitive_desc(&desc, std::ptr::null_mut())?;
+        let fpd = self.described(
+            |d| unsafe { (api.dnnl_dilated_convolution_forward_desc_init)(d, prop, CONVOLUTION_DIRECT, &xa, &wa, &b, &ya, st, di, l, r) },
+            std::ptr::null_mut(),
+        )?;
         let result = (|| {
-            let forward = Step {
-                primitive: self.primitive(fpd)?,
-                inputs: vec![
-                    self.argument(fpd, QUERY_SRC, ARG_SRC, x, true)?,
-                    self.argument(fpd, QUERY_WEIGHTS, ARG_WEIGHTS, w, true)?,
-                    Argument { id: ARG_BIAS, user: b, inner: b, reorder: None, inner_bytes: 0 },
-                ],
-                outputs: vec![self.argument(fpd, QUERY_DST, ARG_DST, y, false)?],
-            };
+            let forward = self.step(fpd, &[(QUERY_SRC, ARG_SRC, x), (QUERY_WEIGHTS, ARG_WEIGHTS, w), (0, ARG_BIAS, b)], &[(QUERY_DST, ARG_DST, y)])?;
             if !training {
                 return Some(Plan { forward, backward_data: None, backward_weights: None });
             }
-            unsafe {
-                check((self.api.dnnl_dilated_convolution_backward_data_desc_init)(
-                    &mut *desc,
-                    CONVOLUTION_DIRECT,
-                    &xa,
-                    &wa,
-                    &ya,
-                    strides.as_ptr(),
-                    dilates.as_ptr(),
-                    pl.as_ptr(),
-                    pr.as_ptr(),
-                ))?;
-            }
-            let dpd = self.primitive_desc(&desc, fpd)?;
-            let backward_data = (|| {
-                Some(Step {
-                    primitive: self.primitive(dpd)?,
-                    inputs: vec![
-                        self.argument(dpd, QUERY_DIFF_DST, ARG_DIFF_DST, y, true)?,
-                        self.argument(dpd, QUERY_WEIGHTS, ARG_WEIGHTS, w, true)?,
-                    ],
-                    outputs: vec![self.argument(dpd, QUERY_DIFF_SRC, ARG_DIFF_SRC, x, false)?],
-                })
-            })();
-            unsafe { (self.api.dnnl_primitive_desc_destroy)(dpd) };
-            unsafe {
-                check((self.api.dnnl_dilated_convolution_backward_weights_desc_init)(
-                    &mut *desc,
-                    CONVOLUTION_DIRECT,
-                    &xa,
-                    &wa,
-                    &b,
-                    &ya,
-                    strides.as_ptr(),
-                    dilates.as_ptr(),
-                    pl.as_ptr(),
-                    pr.as_ptr(),
-                ))?;
-            }
-            let wpd = self.primitive_desc(&desc, fpd)?;
-            let backward_weights = (|| {
-                Some(Step {
-                    primitive: self.primitive(wpd)?,
-                    inputs: vec![
-                        self.argument(wpd, QUERY_DIFF_DST, ARG_DIFF_DST, y, true)?,
-                        self.argument(wpd, QUERY_SRC, ARG_SRC, x, true)?,
-                    ],
-                    outputs: vec![
-                        self.argument(wpd, QUERY_DIFF_WEIGHTS, ARG_DIFF_WEIGHTS, w, false)?,
-                        Argument { id: ARG_DIFF_BIAS, user: b, inner: b, reorder: None, inner_bytes: 0 },
-                    ],
-                })
-            })();
-            unsafe { (self.api.dnnl_primitive_desc_destroy)(wpd) };
-            Some(Plan { forward, backward_data: Some(backward_data?), backward_weights: Some(backward_weights?) })
+            let backward = |init: &dyn Fn(*mut OpDesc) -> Status, inputs: &[_], outputs: &[_]| {
+                let pd = self.described(init, fpd)?;
+                let step = self.step(pd, inputs, outputs);
+                unsafe { (api.dnnl_primitive_desc_destroy)(pd) };
+                step
+            };
+            let backward_data = backward(
+                &|d| unsafe { (api.dnnl_dilated_convolution_backward_data_desc_init)(d, CONVOLUTION_DIRECT, &xa, &wa, &ya, st, di, l, r) },
+                &[(QUERY_DIFF_DST, ARG_DIFF_DST, y), (QUERY_WEIGHTS, ARG_WEIGHTS, w)],
+                &[(QUERY_DIFF_SRC, ARG_DIFF_SRC, x)],
+            )?;
+            let backward_weights = backward(
+                &|d| unsafe { (api.dnnl_dilated_convolution_backward_weights_desc_init)(d, CONVOLUTION_DIRECT, &xa, &wa, &b, &ya, st, di, l, r) },
+                &[(QUERY_DIFF_DST, ARG_DIFF_DST, y), (QUERY_SRC, ARG_SRC, x)],
+                &[(QUERY_DIFF_WEIGHTS, ARG_DIFF_WEIGHTS, w), (0, ARG_DIFF_BIAS, b)],
+            )?;
+            Some(Plan { forward, backward_data: Some(backward_data), backward_weights: Some(backward_weights) })
         })();
-        unsafe { (self.api.dnnl_primitive_desc_destroy)(fpd) };
+        unsafe { (api.dnnl_primitive_desc_destroy)(fpd) };
         result
     }
 

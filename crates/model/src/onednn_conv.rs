@@ -136,6 +136,7 @@ mod tests {
     use burn::tensor::{Distribution, Tensor};
 
     use super::*;
+    use crate::test_util::relative_l2 as rel;
     use crate::shifted_conv::TEST_GEOMETRIES;
 
     /// False (and a note) where oneDNN does not load and the run does not
@@ -149,10 +150,6 @@ mod tests {
         false
     }
 
-    fn rel(a: Tensor<4>, b: Tensor<4>) -> f32 {
-        let norm = b.clone().powf_scalar(2.0).sum().sqrt().into_scalar::<f32>();
-        (a - b).powf_scalar(2.0).sum().sqrt().into_scalar::<f32>() / norm.max(1e-12)
-    }
 
     /// (batch, C_in, C_out, h, w, kernel, stride, padding, dilation).
     type Case = (usize, usize, usize, usize, usize, [usize; 2], [usize; 2], [(usize, usize); 2], [usize; 2]);

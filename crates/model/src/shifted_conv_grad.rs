@@ -242,13 +242,9 @@ mod tests {
     use burn::tensor::{Distribution, Tensor};
 
     use super::*;
+    use crate::test_util::relative_l2 as rel;
     use crate::shifted_conv::TEST_GEOMETRIES;
 
-    /// Relative L2 error of `a` against `b`.
-    fn rel(a: Tensor<4>, b: Tensor<4>) -> f32 {
-        let norm = b.clone().powf_scalar(2.0).sum().sqrt().into_scalar::<f32>();
-        (a - b).powf_scalar(2.0).sum().sqrt().into_scalar::<f32>() / norm.max(1e-12)
-    }
 
     /// Output and all three gradients against burn's convolution on the same
     /// autodiff device: output within 1e-4 of max(1, |value|) per element,

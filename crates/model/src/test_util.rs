@@ -1,0 +1,9 @@
+//! Helpers shared by the unit tests of the model's own operations.
+
+use burn::tensor::Tensor;
+
+/// Relative L2 error of `a` against `b`.
+pub(crate) fn relative_l2<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
+    let norm = b.clone().powf_scalar(2.0).sum().sqrt().into_scalar::<f32>();
+    (a - b).powf_scalar(2.0).sum().sqrt().into_scalar::<f32>() / norm.max(1e-12)
+}
