@@ -41,6 +41,9 @@ pub fn run(args: Args) -> Result<(), String> {
         val.len(),
         config.run_dir().display()
     );
+    if config.device == "flex" {
+        println!("convolutions: {}", ramdepth_model::onednn::status());
+    }
     // With --init the starting point is those weights, not an untrained model.
     let start = if args.init.is_some() { "at --init" } else { "untrained" };
     let options = StartOptions { resume: args.resume, init: args.init, stop_after: None, quiet: args.quiet };
