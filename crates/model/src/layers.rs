@@ -39,7 +39,8 @@ pub fn constant_bias(mut conv: Conv2d, value: Option<f64>) -> Conv2d {
     conv
 }
 
-/// `conv.forward(x)`: on flex, stride-1 convolutions through
+/// `conv.forward(x)`: on flex every convolution through oneDNN where it is
+/// installed ([`onednn_conv`]); otherwise stride-1 convolutions through
 /// [`shifted_conv`] (inference) or [`shifted_conv_grad`] (training), and
 /// elsewhere 1×1 convolutions (any stride, no padding) as a matrix product
 /// `[C_out, C_in] · [C_in, H·W]`.

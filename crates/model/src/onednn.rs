@@ -1,5 +1,5 @@
 //! oneDNN's convolutions, loaded at run time where `libdnnl.so.2` is
-//! installed (Debian/Ubuntu: `apt-get install libdnnl2.6`, or any oneDNN
+//! installed (Debian/Ubuntu: `apt-get install libdnnl2`, or any oneDNN
 //! 2.x).
 //!
 //! Why: oneDNN is what PyTorch's CPU convolutions run on. Its JIT kernels

@@ -53,8 +53,8 @@ impl ConvGru {
     }
 
     /// The same step for inference on flex, without its concatenations
-    /// (the convolutions read h, x and r·h where they lie) and with each
-    /// gate in one pass: about a third of the step was those copies and
+    /// (the convolutions read h, x and r·h where they lie; oneDNN, where
+    /// installed, on one copy of them) and with each gate in one pass: about a third of the step was those copies and
     /// element-wise passes (BENCHMARKS.md, "Sixth session").
     fn forward_fused(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
         let device = h.device();
