@@ -27,9 +27,10 @@ pub struct Args {
     /// views sit in, i.e. the baseline relative to depth.
     #[arg(long, default_value_t = 0.55)]
     spread: f64,
-    /// BlendedMVS and COLMAP layouts: orbit (views in the cone) or
-    /// ground-ring (a camera on a mast, views on a small ring; needs
-    /// --scene ground-boxes).
+    /// BlendedMVS and COLMAP layouts: orbit (views in the cone),
+    /// ground-ring (a camera on a mast, views on a small ring) or
+    /// ground-track (the mast moved sideways, sources to each view's right);
+    /// the last two need --scene ground-boxes.
     #[arg(long, default_value = "orbit")]
     rig: Rig,
     /// UnrealStereo4K: stereo baseline range per scene, MIN,MAX (scene units).

@@ -68,16 +68,22 @@ impl BatchNorm2d {
         if then_relu { relu(y) } else { y }
     }
 
-    /// y = a·x + d per channel, with a = γ/√(var + ε) and d = β − a·mean
-    /// from the running statistics, and the ReLU in the same pass.
-    fn inference_flex(&self, x: Tensor<4>, then_relu: bool) -> Tensor<4> {
-        let device = x.device();
-        let [b, c, h, w] = x.dims();
+    /// Inference as an affine map per channel, y = a·x + d, with
+    /// a = γ/√(var + ε) and d = β − a·mean from the running statistics.
+    pub fn inference_affine(&self) -> (Vec<f32>, Vec<f32>) {
         let values = |t: Tensor<1>| t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 statistics");
         let (gamma, beta) = (values(self.weight.val()), values(self.bias.val()));
         let (mean, var) = (values(self.running_mean.value_sync()), values(self.running_var.value_sync()));
-        let a: Vec<f32> = (0..c).map(|k| (gamma[k] as f64 / (var[k] as f64 + self.epsilon).sqrt()) as f32).collect();
-        let d: Vec<f32> = (0..c).map(|k| beta[k] - a[k] * mean[k]).collect();
+        let a: Vec<f32> = (0..gamma.len()).map(|k| (gamma[k] as f64 / (var[k] as f64 + self.epsilon).sqrt()) as f32).collect();
+        let d: Vec<f32> = (0..gamma.len()).map(|k| beta[k] - a[k] * mean[k]).collect();
+        (a, d)
+    }
+
+    /// [`Self::inference_affine`] in one pass, with the ReLU in it.
+    fn inference_flex(&self, x: Tensor<4>, then_relu: bool) -> Tensor<4> {
+        let device = x.device();
+        let [b, c, h, w] = x.dims();
+        let (a, d) = self.inference_affine();
         let x = read_flex(x);
         let mut y = vec![0f32; b * c * h * w];
         y.par_chunks_exact_mut(h * w).zip(f32s(&x).par_chunks_exact(h * w)).enumerate().for_each(|(k, (y, x))| {

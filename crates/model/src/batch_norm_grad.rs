@@ -63,10 +63,11 @@ pub fn batch_norm_train(x: Tensor<4>, gamma: Tensor<1>, beta: Tensor<1>, epsilon
     let mut y = vec![0f32; xs.len()];
     y.par_chunks_exact_mut(plane).zip(xs.par_chunks_exact(plane)).enumerate().for_each(|(k, (y, x))| {
         let ch = k % c;
-        // y = a·x + d, with a = γ/σ̂ and d = β − a·μ.
-        let a = g[ch] * inv_std[ch];
-        let d = bt[ch] - a * mean[ch];
-        y.iter_mut().zip(x).for_each(|(y, &x)| *y = a * x + d);
+        // y = a·(x − μ) + β with a = γ/σ̂. Not a·x + (β − a·μ): where σ̂ is
+        // tiny (one value per channel), a·x is large and its rounding
+        // shows in y.
+        let (a, m, beta) = (g[ch] * inv_std[ch], mean[ch], bt[ch]);
+        y.iter_mut().zip(x).for_each(|(y, &x)| *y = a * (x - m) + beta);
     });
     let out = FlexTensor::from_data(TensorData::new(y, [b, c, h, w]));
     let variance: Vec<f32> = stats.iter().map(|&(_, v)| v as f32).collect();

@@ -4,12 +4,15 @@
 
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
-use burn::tensor::activation::relu;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{DType, Device, Tensor, TensorData};
+use rayon::prelude::*;
 
 use crate::batch_norm::BatchNorm2d;
 use crate::config::RamDepthConfig;
-use crate::layers::{conv_forward, conv_k};
+use crate::layers::{add_relu, conv_bn_forward, conv_forward, conv_k, explicit_padding, fold_batch_norm};
+use crate::onednn::{self, Activation, Geometry, Layout};
+use crate::onednn_conv::ELEMENTWISE_CHUNK;
+use crate::shifted_conv::{f32s, read_flex};
 
 /// conv + BN, the unit of the stem and of each downsample branch.
 #[derive(Module, Debug)]
@@ -27,12 +30,12 @@ impl ConvBn {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward(conv_forward(&self.conv, x))
+        conv_bn_forward(&self.conv, &self.bn, false, x)
     }
 
     /// ReLU(BN(conv(x))), the normalisation and ReLU in one pass where it can.
     pub fn forward_relu(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward_relu(conv_forward(&self.conv, x))
+        conv_bn_forward(&self.conv, &self.bn, true, x)
     }
 }
 
@@ -59,13 +62,13 @@ impl ResidualBlock {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = self.bn1.forward_relu(conv_forward(&self.conv1, x.clone()));
-        let y = self.bn2.forward_relu(conv_forward(&self.conv2, y));
+        let y = conv_bn_forward(&self.conv1, &self.bn1, true, x.clone());
+        let y = conv_bn_forward(&self.conv2, &self.bn2, true, y);
         let x = match &self.downsample {
             Some(d) => d.forward(x),
             None => x,
         };
-        relu(x + y)
+        add_relu(x, y)
     }
 }
 
@@ -104,10 +107,123 @@ impl Encoder {
 
     /// `[B, 3, H, W]` normalised images → `[B, out_dim, H/8, W/8]`.
     pub fn forward(&self, images: Tensor<4>) -> Tensor<4> {
+        if let Some(y) = self.forward_blocked(&images) {
+            return y;
+        }
         let mut x = self.stem.forward_relu(images);
         for block in self.stages.iter().flatten() {
             x = block.forward(x);
         }
         conv_forward(&self.out, x)
+    }
+
+    /// Inference on flex with oneDNN where every width is a multiple of 16
+    /// (the paper config): the maps stay in oneDNN's blocked layout from
+    /// the stem to `out`, each BatchNorm folded into its convolution. The
+    /// reorders to and from NCHW around each convolution cost about a third
+    /// of the convolution itself on the large early maps (BENCHMARKS.md,
+    /// "Ninth session"). None where it does not apply.
+    fn forward_blocked(&self, images: &Tensor<4>) -> Option<Tensor<4>> {
+        let widths = std::iter::once(&self.stem.conv).chain(self.stages.iter().flatten().map(|b| &b.conv2)).map(|c| c.weight.dims()[0]);
+        let device = images.device();
+        if device.is_autodiff() || device != Device::flex() || images.dtype() != DType::F32 || !onednn::available() || !widths.into_iter().all(|w| w % 16 == 0) {
+            return None;
+        }
+        let images = read_flex(images.clone());
+        let (mut x, mut dims) = conv_layouts(&self.stem.conv, Some(&self.stem.bn), f32s(&images), images_dims(&images), Layout::Nchw, true, Layout::Blocked16)?;
+        for block in self.stages.iter().flatten() {
+            let (y, y_dims) = conv_layouts(&block.conv1, Some(&block.bn1), &x, dims, Layout::Blocked16, true, Layout::Blocked16)?;
+            let (mut y, y_dims) = conv_layouts(&block.conv2, Some(&block.bn2), &y, y_dims, Layout::Blocked16, true, Layout::Blocked16)?;
+            let shortcut = match &block.downsample {
+                Some(d) => conv_layouts(&d.conv, Some(&d.bn), &x, dims, Layout::Blocked16, false, Layout::Blocked16)?.0,
+                None => x,
+            };
+            // ReLU(shortcut + y): element-wise, the same in any layout both share.
+            y.par_chunks_mut(ELEMENTWISE_CHUNK).zip(shortcut.par_chunks(ELEMENTWISE_CHUNK)).for_each(|(y, s)| {
+                y.iter_mut().zip(s).for_each(|(y, &s)| *y = (*y + s).max(0.0));
+            });
+            (x, dims) = (y, y_dims);
+        }
+        let (out, out_dims) = conv_layouts(&self.out, None, &x, dims, Layout::Blocked16, false, Layout::Nchw)?;
+        Some(Tensor::from_data(TensorData::new(out, out_dims), &device))
+    }
+}
+
+fn images_dims(t: &burn_flex::FlexTensor) -> [usize; 4] {
+    t.layout().shape().dims::<4>()
+}
+
+/// One convolution (BatchNorm folded in, ReLU post-op if `relu`) of `x`
+/// (`dims`, in layout `input`) by oneDNN, its output in layout `output`.
+fn conv_layouts(
+    conv: &Conv2d,
+    bn: Option<&BatchNorm2d>,
+    x: &[f32],
+    dims: [usize; 4],
+    input: Layout,
+    relu: bool,
+    output: Layout,
+) -> Option<(Vec<f32>, [usize; 4])> {
+    let (weight, bias) = match bn {
+        Some(bn) => fold_batch_norm(conv, bn),
+        None => {
+            let w = read_flex(conv.weight.val());
+            let b = conv.bias.as_ref().map(|b| f32s(&read_flex(b.val())).to_vec()).unwrap_or_else(|| vec![0.0; conv.weight.dims()[0]]);
+            (f32s(&w).to_vec(), b)
+        }
+    };
+    let g = Geometry { input: dims, weight: conv.weight.dims(), stride: conv.stride, padding: explicit_padding(conv), dilation: conv.dilation };
+    let activation = if relu { Activation::Relu } else { Activation::Identity };
+    let out = onednn::forward_in_layouts(&g, x, input, &weight, Some(&bias), activation, output)?;
+    Some((out, g.output()))
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::module::{Param, RunningState};
+    use burn::tensor::Distribution;
+
+    use super::*;
+    use crate::test_util::onednn_loaded;
+
+    /// The paper config's encoder with its maps kept in oneDNN's blocked
+    /// layout against the same encoder on burn's own operations (oneDNN
+    /// suspended), with BatchNorm statistics far from their initial values:
+    /// within 1e-4 of max(1, |value|) per element.
+    #[test]
+    fn blocked_encoder_matches_the_plain_one() {
+        if !onednn_loaded() {
+            return;
+        }
+        let device = Device::flex();
+        let cfg = RamDepthConfig::paper();
+        let mut encoder = Encoder::new(&cfg, 256, &device);
+        let randomise = |bn: &mut BatchNorm2d| {
+            let c = bn.weight.dims()[0];
+            let random = |mean, std| Tensor::<1>::random([c], Distribution::Normal(mean, std), &device);
+            bn.weight = Param::from_tensor(random(1.0, 0.3));
+            bn.bias = Param::from_tensor(random(0.0, 0.3));
+            bn.running_mean = RunningState::new(random(0.0, 0.5));
+            bn.running_var = RunningState::new(random(1.0, 0.3).abs().add_scalar(0.2));
+        };
+        randomise(&mut encoder.stem.bn);
+        for block in encoder.stages.iter_mut().flatten() {
+            randomise(&mut block.bn1);
+            randomise(&mut block.bn2);
+            if let Some(d) = &mut block.downsample {
+                randomise(&mut d.bn);
+            }
+        }
+        let images = Tensor::<4>::random([2, 3, 48, 64], Distribution::Normal(0.0, 1.0), &device);
+        let blocked = encoder.forward_blocked(&images).expect("the paper config's widths are multiples of 16");
+        let plain = onednn::without(|| encoder.forward(images));
+        assert_eq!(blocked.dims(), [2, 256, 6, 8]);
+        let err = ((blocked - plain.clone()).abs() / plain.abs().clamp_min(1.0)).max().into_scalar::<f32>();
+        assert!(err < 1e-4, "blocked encoder differs by {err}");
+        // Training (autodiff) and the tiny config (widths 8 and 12) keep the plain path.
+        let trained = Encoder::new(&cfg, 256, &device.clone().autodiff());
+        assert!(trained.forward_blocked(&Tensor::zeros([1, 3, 16, 16], &device.clone().autodiff())).is_none());
+        let tiny = Encoder::new(&RamDepthConfig::tiny(), 16, &device);
+        assert!(tiny.forward_blocked(&Tensor::zeros([1, 3, 16, 16], &device)).is_none());
     }
 }

@@ -5,9 +5,14 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::PaddingConfig2d;
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
-use burn::tensor::{Device, Slice, Tensor};
+use burn::tensor::activation::relu;
+use burn::tensor::{DType, Device, Slice, Tensor};
+use burn_flex::Flex;
+use rayon::prelude::*;
 
-use crate::onednn_conv;
+use crate::batch_norm::BatchNorm2d;
+use crate::onednn_conv::{self, Activation, ELEMENTWISE_CHUNK};
+use crate::shifted_conv::{f32s, read_flex};
 use crate::shifted_conv::{self, conv2d_shifted};
 use crate::shifted_conv_grad::{self, conv2d_shifted_autodiff};
 
@@ -100,6 +105,75 @@ pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     out.reshape([b, cout, h, w])
 }
 
+/// ReLU(conv(x)): in inference on flex with oneDNN the ReLU is a post-op
+/// of its kernel, without a pass of its own.
+pub fn conv_relu_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    if !x.device().is_autodiff() && onednn_conv::applies(&x, &conv.weight.val(), conv.groups) {
+        let (weight, shape) = (read_flex(conv.weight.val()), conv.weight.dims());
+        let bias = match &conv.bias {
+            Some(b) => f32s(&read_flex(b.val())).to_vec(),
+            None => vec![0.0; shape[0]],
+        };
+        let padding = explicit_padding(conv);
+        if let Some(y) = onednn_conv::conv2d_activated(x.clone(), f32s(&weight), shape, &bias, conv.stride, padding, conv.dilation, Activation::Relu) {
+            return y;
+        }
+    }
+    relu(conv_forward(conv, x))
+}
+
+/// BN(conv(x)), then a ReLU if `then_relu`. In inference on flex with
+/// oneDNN the BatchNorm is folded into the convolution (weights scaled by
+/// γ/√(var + ε) per output channel, the shift in the bias) and the ReLU is
+/// a post-op of oneDNN's kernel: one pass over the output instead of
+/// three. Otherwise [`conv_forward`] and [`BatchNorm2d`].
+pub fn conv_bn_forward(conv: &Conv2d, bn: &BatchNorm2d, then_relu: bool, x: Tensor<4>) -> Tensor<4> {
+    if !x.device().is_autodiff() && onednn_conv::applies(&x, &conv.weight.val(), conv.groups) {
+        let (weight, bias) = fold_batch_norm(conv, bn);
+        let activation = if then_relu { Activation::Relu } else { Activation::Identity };
+        let padding = explicit_padding(conv);
+        let y = onednn_conv::conv2d_activated(x.clone(), &weight, conv.weight.dims(), &bias, conv.stride, padding, conv.dilation, activation);
+        if let Some(y) = y {
+            return y;
+        }
+    }
+    let y = conv_forward(conv, x);
+    if then_relu { bn.forward_relu(y) } else { bn.forward(y) }
+}
+
+/// The weight and bias of one convolution equal to BN(conv(·)) with the
+/// running statistics: each output channel's weights scaled by
+/// γ/√(var + ε), the shift folded into the bias.
+pub fn fold_batch_norm(conv: &Conv2d, bn: &BatchNorm2d) -> (Vec<f32>, Vec<f32>) {
+    let weight = read_flex(conv.weight.val().to_device(&Device::flex()));
+    let w = f32s(&weight);
+    let (a, d) = bn.inference_affine();
+    let per_out = w.len() / a.len();
+    let folded = w.iter().enumerate().map(|(i, &v)| v * a[i / per_out]).collect();
+    let bias = match &conv.bias {
+        Some(b) => f32s(&read_flex(b.val().to_device(&Device::flex()))).iter().zip(&a).zip(&d).map(|((b, a), d)| a * b + d).collect(),
+        None => d,
+    };
+    (folded, bias)
+}
+
+/// ReLU(x + y), the residual join. In inference on flex one parallel pass
+/// into y's buffer (burn makes two passes and two fresh maps, each as large
+/// as a stage's whole activation).
+pub fn add_relu(x: Tensor<4>, y: Tensor<4>) -> Tensor<4> {
+    let flex_f32 = |t: &Tensor<4>| !t.device().is_autodiff() && t.device() == Device::flex() && t.dtype() == DType::F32;
+    if !(flex_f32(&x) && flex_f32(&y) && x.dims() == y.dims()) {
+        return relu(x + y);
+    }
+    let x = read_flex(x);
+    let mut y = read_flex(y);
+    let ys: &mut [f32] = y.storage_mut();
+    ys.par_chunks_mut(ELEMENTWISE_CHUNK).zip(f32s(&x).par_chunks(ELEMENTWISE_CHUNK)).for_each(|(y, x)| {
+        y.iter_mut().zip(x).for_each(|(y, &x)| *y = (*y + x).max(0.0));
+    });
+    Tensor::<4>::from_primitive::<Flex>(y)
+}
+
 /// Several convolutions of the same input and geometry (kernel, stride,
 /// padding; biased) run as one, their output channels concatenated in order:
 /// one im2col and one larger GEMM instead of one each.
@@ -173,5 +247,59 @@ pub(crate) fn explicit_padding(conv: &Conv2d) -> [(usize, usize); 2] {
         PaddingConfig2d::Explicit(top, left, bottom, right) => [(top, bottom), (left, right)],
         PaddingConfig2d::Valid => [(0, 0), (0, 0)],
         ref other => panic!("convolution padding {other:?}: the model uses explicit padding"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::module::{Param, RunningState};
+    use burn::tensor::Distribution;
+
+    use super::*;
+
+    fn max_scaled_error(a: Tensor<4>, r: Tensor<4>) -> f32 {
+        ((a - r.clone()).abs() / r.abs().clamp_min(1.0)).max().into_scalar::<f32>()
+    }
+
+    /// The folded BatchNorm (and its ReLU post-op) against the convolution
+    /// followed by the BatchNorm layer, within 1e-4 of max(1, |value|),
+    /// with running statistics far from the initial ones; on flex (oneDNN
+    /// where loaded) and on ndarray (never folded).
+    #[test]
+    fn folded_batch_norm_matches_conv_then_batch_norm() {
+        for device in [Device::flex(), Device::ndarray()] {
+            let c = 12;
+            let conv = conv_k(5, c, 3, 2, &device);
+            let mut bn = BatchNorm2d::new(c, 1e-5, 0.1, &device);
+            let random = |mean, std| Tensor::<1>::random([c], Distribution::Normal(mean, std), &device);
+            bn.weight = Param::from_tensor(random(1.0, 0.5));
+            bn.bias = Param::from_tensor(random(0.0, 1.0));
+            bn.running_mean = RunningState::new(random(0.5, 1.0));
+            bn.running_var = RunningState::new(random(0.0, 1.0).abs().add_scalar(0.05));
+            let x = Tensor::<4>::random([2, 5, 11, 14], Distribution::Normal(0.0, 1.0), &device);
+            let reference = bn.forward(conv.forward(x.clone()));
+            assert!(max_scaled_error(conv_bn_forward(&conv, &bn, false, x.clone()), reference.clone()) < 1e-4, "{device:?}");
+            assert!(max_scaled_error(conv_bn_forward(&conv, &bn, true, x.clone()), relu(reference)) < 1e-4, "{device:?} with ReLU");
+            assert!(max_scaled_error(conv_relu_forward(&conv, x.clone()), relu(conv.forward(x))) < 1e-4, "{device:?} conv + ReLU");
+        }
+    }
+
+    /// The one-pass residual join equals relu(x + y) exactly, and leaves a
+    /// y that is still shared untouched.
+    #[test]
+    fn add_relu_matches_burn_and_respects_shared_inputs() {
+        let device = Device::flex();
+        let x = Tensor::<4>::random([2, 3, 40, 50], Distribution::Normal(0.0, 1.0), &device);
+        let y = Tensor::<4>::random([2, 3, 40, 50], Distribution::Normal(0.0, 1.0), &device);
+        let kept = y.clone();
+        let before = kept.clone().into_data();
+        let ours = add_relu(x.clone(), y.clone());
+        assert_eq!(ours.clone().into_data(), relu(x + y).into_data());
+        assert_eq!(kept.into_data(), before);
+        // Under autodiff it stays differentiable.
+        let device = device.autodiff();
+        let x = Tensor::<4>::random([1, 2, 3, 4], Distribution::Normal(0.0, 1.0), &device).require_grad();
+        let grads = add_relu(x.clone(), Tensor::ones([1, 2, 3, 4], &device)).sum().backward();
+        assert!(x.grad(&grads).is_some());
     }
 }

@@ -63,9 +63,14 @@ const F32: c_int = 3;
 const TAG_ANY: c_int = 1;
 const TAG_A: c_int = 2;
 const TAG_ABCD: c_int = 5;
+/// `dnnl_aBcd16b`, also called `nChw16c`.
+const TAG_BLOCKED16: c_int = 69;
 const FORWARD_TRAINING: c_int = 64;
 const FORWARD_INFERENCE: c_int = 96;
 const CONVOLUTION_DIRECT: c_int = 1;
+const ELTWISE_RELU: c_int = 0x1f;
+const ELTWISE_TANH: c_int = 0x2f;
+const ELTWISE_LOGISTIC: c_int = 0xaf;
 const QUERY_SRC: c_int = 129;
 const QUERY_DIFF_SRC: c_int = 130;
 const QUERY_WEIGHTS: c_int = 131;
@@ -124,6 +129,12 @@ api! {
         *const i64, *const i64, *const i64, *const i64
     ) -> Status;
     dnnl_primitive_desc_create: fn(*mut Handle, *const c_void, Handle, Handle, Handle) -> Status;
+    dnnl_primitive_attr_create: fn(*mut Handle) -> Status;
+    dnnl_primitive_attr_destroy: fn(Handle) -> Status;
+    dnnl_primitive_attr_set_post_ops: fn(Handle, Handle) -> Status;
+    dnnl_post_ops_create: fn(*mut Handle) -> Status;
+    dnnl_post_ops_destroy: fn(Handle) -> Status;
+    dnnl_post_ops_append_eltwise: fn(Handle, f32, c_int, f32, f32) -> Status;
     dnnl_primitive_desc_query_md: fn(Handle, c_int, c_int) -> *const MemoryDesc;
     dnnl_primitive_desc_destroy: fn(Handle) -> Status;
     dnnl_primitive_create: fn(*mut Handle, Handle) -> Status;
@@ -184,6 +195,67 @@ impl Geometry {
     }
 }
 
+/// An element-wise function applied to a convolution's output inside
+/// oneDNN's kernel (a post-op), while the output is still in cache: the
+/// ConvGRU's gates and the update's ReLUs, without a pass of their own.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Activation {
+    Identity,
+    Relu,
+    Sigmoid,
+    Tanh,
+}
+
+impl Activation {
+    /// The same function on one value (where oneDNN is not used).
+    pub fn apply(self, v: f32) -> f32 {
+        match self {
+            Activation::Identity => v,
+            Activation::Relu => v.max(0.0),
+            Activation::Sigmoid => 1.0 / (1.0 + (-v).exp()),
+            Activation::Tanh => v.tanh(),
+        }
+    }
+
+    fn algorithm(self) -> Option<c_int> {
+        match self {
+            Activation::Identity => None,
+            Activation::Relu => Some(ELTWISE_RELU),
+            Activation::Sigmoid => Some(ELTWISE_LOGISTIC),
+            Activation::Tanh => Some(ELTWISE_TANH),
+        }
+    }
+}
+
+/// How the caller holds an input or output feature map.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Layout {
+    /// burn's NCHW.
+    Nchw,
+    /// oneDNN's `nChw16c`, `[B, C/16, H, W, 16]`, the layout its kernels
+    /// choose for these convolutions: a chain of convolutions that keeps
+    /// its maps in it skips the reorders to and from NCHW around each one.
+    /// Channel counts must be multiples of 16 (no padding).
+    Blocked16,
+}
+
+impl Layout {
+    fn tag(self) -> c_int {
+        match self {
+            Layout::Nchw => TAG_ABCD,
+            Layout::Blocked16 => TAG_BLOCKED16,
+        }
+    }
+}
+
+/// What a plan serves: training (forward and both backwards, NCHW, no
+/// post-op) or inference with a post-op, between the given layouts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+enum Mode {
+    Training,
+    Inference(Activation, [Layout; 2]),
+}
+
 /// One argument of a primitive: its layout in burn's tensor and in oneDNN's
 /// primitive, with the reorder between them where they differ.
 struct Argument {
@@ -215,7 +287,7 @@ struct Runtime {
     api: Api,
     engine: Handle,
     stream: Handle,
-    plans: HashMap<(Geometry, bool), Option<Plan>>,
+    plans: HashMap<(Geometry, Mode), Option<Plan>>,
     /// OpenMP's `omp_set_num_threads` and the thread count it started with.
     omp_set_num_threads: Option<unsafe extern "C" fn(c_int)>,
     max_threads: c_int,
@@ -336,17 +408,32 @@ impl Runtime {
         }
     }
 
-    /// The primitive descriptor of `desc` (None if oneDNN has no kernel for it).
-    fn primitive_desc(&self, desc: &OpDesc, hint: Handle) -> Option<Handle> {
+    /// The primitive descriptor of `desc` (None if oneDNN has no kernel for
+    /// it), with `activation` as its post-op.
+    fn primitive_desc(&self, desc: &OpDesc, hint: Handle, activation: Activation) -> Option<Handle> {
+        let api = &self.api;
         let mut pd = std::ptr::null_mut();
         unsafe {
-            check((self.api.dnnl_primitive_desc_create)(
-                &mut pd,
-                desc as *const OpDesc as *const c_void,
-                std::ptr::null_mut(),
-                self.engine,
-                hint,
-            ))?;
+            let mut attr = std::ptr::null_mut();
+            if let Some(algorithm) = activation.algorithm() {
+                check((api.dnnl_primitive_attr_create)(&mut attr))?;
+                let mut ops = std::ptr::null_mut();
+                let made = check((api.dnnl_post_ops_create)(&mut ops)).and_then(|()| {
+                    let set = check((api.dnnl_post_ops_append_eltwise)(ops, 1.0, algorithm, 0.0, 0.0))
+                        .and_then(|()| check((api.dnnl_primitive_attr_set_post_ops)(attr, ops)));
+                    (api.dnnl_post_ops_destroy)(ops);
+                    set
+                });
+                if made.is_none() {
+                    (api.dnnl_primitive_attr_destroy)(attr);
+                    return None;
+                }
+            }
+            let status = (api.dnnl_primitive_desc_create)(&mut pd, desc as *const OpDesc as *const c_void, attr, self.engine, hint);
+            if !attr.is_null() {
+                (api.dnnl_primitive_attr_destroy)(attr);
+            }
+            check(status)?;
         }
         Some(pd)
     }
@@ -397,17 +484,21 @@ impl Runtime {
 
     /// The primitive descriptor initialised by `init` (a `*_desc_init` call
     /// on the descriptor it is given), with `hint` as its forward.
-    fn described(&self, init: impl FnOnce(*mut OpDesc) -> Status, hint: Handle) -> Option<Handle> {
+    fn described(&self, init: impl FnOnce(*mut OpDesc) -> Status, hint: Handle, activation: Activation) -> Option<Handle> {
         let mut desc = Box::new(OpDesc([0; OP_DESC_BYTES]));
         check(init(&mut *desc))?;
-        self.primitive_desc(&desc, hint)
+        self.primitive_desc(&desc, hint, activation)
     }
 
-    /// The primitives of `g` (`training`: with the two backward ones), or
+    /// The primitives of `g` (training: with the two backward ones), or
     /// None where oneDNN lacks a kernel.
-    fn plan(&self, g: &Geometry, training: bool) -> Option<Plan> {
+    fn plan(&self, g: &Geometry, mode: Mode) -> Option<Plan> {
+        let (training, activation, [input, output]) = match mode {
+            Mode::Training => (true, Activation::Identity, [Layout::Nchw; 2]),
+            Mode::Inference(a, layouts) => (false, a, layouts),
+        };
         let any = |shape: &[usize]| self.plain(shape, TAG_ANY).map(|(md, _)| md);
-        let [x, w, y] = [g.input, g.weight, g.output()].map(|s| self.plain(&s, TAG_ABCD).map(|(md, _)| md));
+        let [x, w, y] = [(g.input, input.tag()), (g.weight, TAG_ABCD), (g.output(), output.tag())].map(|(s, tag)| self.plain(&s, tag).map(|(md, _)| md));
         let (x, w, y) = (x?, w?, y?);
         let b = self.plain(&[g.weight[0]], TAG_A)?.0;
         let (xa, wa, ya) = (any(&g.input)?, any(&g.weight)?, any(&g.output())?);
@@ -421,6 +512,7 @@ impl Runtime {
         let fpd = self.described(
             |d| unsafe { (api.dnnl_dilated_convolution_forward_desc_init)(d, prop, CONVOLUTION_DIRECT, &xa, &wa, &b, &ya, st, di, l, r) },
             std::ptr::null_mut(),
+            activation,
         )?;
         let result = (|| {
             let forward = self.step(fpd, &[(QUERY_SRC, ARG_SRC, x), (QUERY_WEIGHTS, ARG_WEIGHTS, w), (0, ARG_BIAS, b)], &[(QUERY_DST, ARG_DST, y)])?;
@@ -428,7 +520,7 @@ impl Runtime {
                 return Some(Plan { forward, backward_data: None, backward_weights: None });
             }
             let backward = |init: &dyn Fn(*mut OpDesc) -> Status, inputs: &[_], outputs: &[_]| {
-                let pd = self.described(init, fpd)?;
+                let pd = self.described(init, fpd, Activation::Identity)?;
                 let step = self.step(pd, inputs, outputs);
                 unsafe { (api.dnnl_primitive_desc_destroy)(pd) };
                 step
@@ -454,7 +546,7 @@ impl Runtime {
     ///
     /// # Safety
     /// Each pointer must address a buffer of its argument's plain size.
-    unsafe fn execute(&mut self, which: impl Fn(&Plan) -> &Step, key: &(Geometry, bool), inputs: &[*const f32], outputs: &[*mut f32]) {
+    unsafe fn execute(&mut self, which: impl Fn(&Plan) -> &Step, key: &(Geometry, Mode), inputs: &[*const f32], outputs: &[*mut f32]) {
         let Runtime { api, engine, stream, plans, scratch, .. } = self;
         let step = which(plans[key].as_ref().expect("a plan exists for this geometry"));
         assert!(inputs.len() == step.inputs.len() && outputs.len() == step.outputs.len(), "oneDNN step arity");
@@ -518,7 +610,7 @@ const MAX_PLANS: usize = 512;
 
 /// Runs `f` with the runtime, its plan for `key` made first; None where
 /// oneDNN is not loaded or has no kernel for the geometry.
-fn with_plan<R>(g: &Geometry, training: bool, f: impl FnOnce(&mut Runtime, &(Geometry, bool)) -> R) -> Option<R> {
+fn with_plan<R>(g: &Geometry, mode: Mode, f: impl FnOnce(&mut Runtime, &(Geometry, Mode)) -> R) -> Option<R> {
     if !g.valid() {
         return None;
     }
@@ -531,12 +623,12 @@ fn with_plan<R>(g: &Geometry, training: bool, f: impl FnOnce(&mut Runtime, &(Geo
         let threads = if g.flops() < serial_below() { 1 } else { rt.max_threads };
         unsafe { set(threads) };
     }
-    let key = (*g, training);
+    let key = (*g, mode);
     if !rt.plans.contains_key(&key) {
         if rt.plans.len() >= MAX_PLANS {
             rt.clear_plans();
         }
-        let plan = rt.plan(g, training);
+        let plan = rt.plan(g, mode);
         rt.plans.insert(key, plan);
     }
     rt.plans[&key].as_ref()?;
@@ -569,6 +661,34 @@ fn check_len(what: &str, data: &[f32], shape: [usize; 4]) {
 /// `training` plans the backward too (oneDNN's training forward may keep
 /// other layouts). None where oneDNN is not loaded or lacks a kernel.
 pub fn forward(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, training: bool) -> Option<Vec<f32>> {
+    let mode = if training { Mode::Training } else { Mode::Inference(Activation::Identity, [Layout::Nchw; 2]) };
+    forward_in(g, x, weight, bias, mode)
+}
+
+/// The inference forward followed by `activation`, which oneDNN applies
+/// inside its kernel. None where oneDNN is not loaded or lacks a kernel.
+pub fn forward_activated(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, activation: Activation) -> Option<Vec<f32>> {
+    forward_in(g, x, weight, bias, Mode::Inference(activation, [Layout::Nchw; 2]))
+}
+
+/// [`forward_activated`] with the input and the output in the given
+/// layouts (the weight stays `[C_out, C_in, k_h, k_w]`).
+pub fn forward_in_layouts(
+    g: &Geometry,
+    x: &[f32],
+    input: Layout,
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    activation: Activation,
+    output: Layout,
+) -> Option<Vec<f32>> {
+    for (layout, channels, what) in [(input, g.input[1], "input"), (output, g.weight[0], "output")] {
+        assert!(layout != Layout::Blocked16 || channels % 16 == 0, "oneDNN blocked {what}: {channels} channels, not a multiple of 16");
+    }
+    forward_in(g, x, weight, bias, Mode::Inference(activation, [input, output]))
+}
+
+fn forward_in(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, mode: Mode) -> Option<Vec<f32>> {
     check_len("input", x, g.input);
     check_len("weight", weight, g.weight);
     let zeros;
@@ -581,7 +701,7 @@ pub fn forward(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, tr
     };
     assert_eq!(bias.len(), g.weight[0], "oneDNN convolution: bias length");
     let mut out = vec![0f32; g.output().iter().product()];
-    with_plan(g, training, |rt, key| unsafe {
+    with_plan(g, mode, |rt, key| unsafe {
         rt.execute(|p| &p.forward, key, &[x.as_ptr(), weight.as_ptr(), bias.as_ptr()], &[out.as_mut_ptr()]);
     })?;
     Some(out)
@@ -592,7 +712,7 @@ pub fn backward_data(g: &Geometry, dy: &[f32], weight: &[f32]) -> Option<Vec<f32
     check_len("output gradient", dy, g.output());
     check_len("weight", weight, g.weight);
     let mut dx = vec![0f32; g.input.iter().product()];
-    with_plan(g, true, |rt, key| unsafe {
+    with_plan(g, Mode::Training, |rt, key| unsafe {
         rt.execute(|p| p.backward_data.as_ref().expect("a training plan"), key, &[dy.as_ptr(), weight.as_ptr()], &[dx.as_mut_ptr()]);
     })?;
     Some(dx)
@@ -604,7 +724,7 @@ pub fn backward_weights(g: &Geometry, dy: &[f32], x: &[f32]) -> Option<(Vec<f32>
     check_len("input", x, g.input);
     let mut dw = vec![0f32; g.weight.iter().product()];
     let mut db = vec![0f32; g.weight[0]];
-    with_plan(g, true, |rt, key| unsafe {
+    with_plan(g, Mode::Training, |rt, key| unsafe {
         rt.execute(
             |p| p.backward_weights.as_ref().expect("a training plan"),
             key,

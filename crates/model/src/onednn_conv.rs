@@ -13,6 +13,9 @@ use burn_autodiff::ops::{Backward, Ops, OpsKind};
 use burn_autodiff::Autodiff;
 use burn_flex::{Flex, FlexTensor};
 
+use rayon::prelude::*;
+
+pub use crate::onednn::Activation;
 use crate::onednn::{self, Geometry};
 use crate::shifted_conv::{contiguous, conv_parts, f32s, read_flex, Part};
 
@@ -47,6 +50,28 @@ pub fn conv2d(
     let device = x.device();
     let (x, weight, bias) = (read_flex(x), read_flex(weight), bias.map(read_flex));
     let out = onednn::forward(&g, f32s(&x), f32s(&weight), bias.as_ref().map(f32s), false)?;
+    Some(Tensor::from_data(TensorData::new(out, g.output()), &device))
+}
+
+/// Inference only (not autodiff): the convolution followed by
+/// `activation`, applied inside oneDNN's kernel. The weight and bias are
+/// plain f32 values (e.g. with a BatchNorm folded in). None where oneDNN
+/// does not take it.
+pub fn conv2d_activated(
+    x: Tensor<4>,
+    weight: &[f32],
+    weight_shape: [usize; 4],
+    bias: &[f32],
+    stride: [usize; 2],
+    padding: [(usize, usize); 2],
+    dilation: [usize; 2],
+    activation: Activation,
+) -> Option<Tensor<4>> {
+    assert!(!x.device().is_autodiff(), "conv2d_activated is for inference");
+    let g = Geometry { input: x.dims(), weight: weight_shape, stride, padding, dilation };
+    let device = x.device();
+    let x = read_flex(x);
+    let out = onednn::forward_activated(&g, f32s(&x), weight, Some(bias), activation)?;
     Some(Tensor::from_data(TensorData::new(out, g.output()), &device))
 }
 
@@ -111,6 +136,7 @@ pub(crate) fn conv_parts_any(
     weight_shape: &[usize; 4],
     bias: Option<&[f32]>,
     padding: [(usize, usize); 2],
+    activation: Activation,
 ) -> (Vec<f32>, [usize; 4]) {
     if onednn::available() {
         let cin = parts.iter().map(|p| p.channels).sum();
@@ -122,33 +148,33 @@ pub(crate) fn conv_parts_any(
             }
         }
         let g = Geometry { input: [b, cin, h, w], weight: *weight_shape, stride: [1, 1], padding, dilation: [1, 1] };
-        if let Some(out) = onednn::forward(&g, &x, weight, bias, false) {
+        if let Some(out) = onednn::forward_activated(&g, &x, weight, bias, activation) {
             return (out, g.output());
         }
     }
-    conv_parts(parts, [b, h, w], weight, weight_shape, bias, padding)
+    let (mut out, shape) = conv_parts(parts, [b, h, w], weight, weight_shape, bias, padding);
+    if activation != Activation::Identity {
+        out.par_chunks_mut(ELEMENTWISE_CHUNK).for_each(|c| c.iter_mut().for_each(|v| *v = activation.apply(*v)));
+    }
+    (out, shape)
 }
+
+/// Elements per task of the element-wise passes beside the convolutions:
+/// large enough to amortise a task, small enough to split a single image's
+/// map between the cores.
+pub(crate) const ELEMENTWISE_CHUNK: usize = 1 << 15;
 
 #[cfg(test)]
 mod tests {
+    use burn::tensor::activation::{relu, sigmoid, tanh};
     use burn::tensor::module::conv2d as burn_conv2d;
     use burn::tensor::ops::ConvOptions;
     use burn::tensor::{Distribution, Tensor};
 
     use super::*;
-    use crate::test_util::relative_l2 as rel;
+    use crate::test_util::{onednn_loaded as loaded, relative_l2 as rel};
     use crate::shifted_conv::TEST_GEOMETRIES;
 
-    /// False (and a note) where oneDNN does not load and the run does not
-    /// require it; a failure where it is required.
-    fn loaded() -> bool {
-        if onednn::available() {
-            return true;
-        }
-        assert!(!onednn::required(), "RAMDEPTH_REQUIRE_ONEDNN=1 but: {}", onednn::status());
-        eprintln!("skipped: {}", onednn::status());
-        false
-    }
 
 
     /// (batch, C_in, C_out, h, w, kernel, stride, padding, dilation).
@@ -259,9 +285,23 @@ mod tests {
         let whole = burn_conv2d(Tensor::cat(vec![a.clone(), c.clone()], 1), weight.clone(), None, ConvOptions::new_with_padding([1, 1], padding, [1, 1], 1));
         let (a, c, wt) = (read_flex(a), read_flex(c), read_flex(weight));
         let parts = [Part::whole(f32s(&a), 16, h * w), Part::whole(f32s(&c), 24, h * w)];
-        let (out, shape) = conv_parts_any(&parts, [2, h, w], f32s(&wt), &[8, 40, 1, 5], None, padding);
+        let (out, shape) = conv_parts_any(&parts, [2, h, w], f32s(&wt), &[8, 40, 1, 5], None, padding, Activation::Identity);
         let ours = Tensor::<4>::from_data(TensorData::new(out, shape), &device);
-        let err = (ours - whole).abs().max().into_scalar::<f32>();
+        let err = (ours - whole.clone()).abs().max().into_scalar::<f32>();
         assert!(err < 1e-4, "error {err}");
+        // The post-ops, in oneDNN's kernel and (suspended) after our own convolution.
+        for (activation, expected) in [
+            (Activation::Relu, relu(whole.clone())),
+            (Activation::Sigmoid, sigmoid(whole.clone())),
+            (Activation::Tanh, tanh(whole.clone())),
+        ] {
+            for suspended in [false, true] {
+                let run = || conv_parts_any(&parts, [2, h, w], f32s(&wt), &[8, 40, 1, 5], None, padding, activation);
+                let (out, shape) = if suspended { onednn::without(run) } else { run() };
+                let ours = Tensor::<4>::from_data(TensorData::new(out, shape), &device);
+                let err = (ours - expected.clone()).abs().max().into_scalar::<f32>();
+                assert!(err < 1e-5, "{activation:?} (oneDNN suspended: {suspended}): error {err}");
+            }
+        }
     }
 }

@@ -3,18 +3,14 @@
 
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
-use burn::tensor::activation::{relu, sigmoid, tanh};
+use burn::tensor::activation::{sigmoid, tanh};
 use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 
 use crate::config::RamDepthConfig;
-use crate::layers::{constant_bias, conv, conv_forward, conv_k, explicit_padding, fused_conv_forward};
-use crate::onednn_conv::conv_parts_any;
+use crate::layers::{constant_bias, conv, conv_forward, conv_k, conv_relu_forward, explicit_padding, fused_conv_forward};
+use crate::onednn_conv::{conv_parts_any, Activation, ELEMENTWISE_CHUNK};
 use crate::shifted_conv::{self, f32s, read_flex, Part};
-
-fn sigmoid_f32(v: f32) -> f32 {
-    1.0 / (1.0 + (-v).exp())
-}
 
 /// One ConvGRU with a 1-D kernel (1×5 or 5×1).
 #[derive(Module, Debug)]
@@ -54,8 +50,10 @@ impl ConvGru {
 
     /// The same step for inference on flex, without its concatenations
     /// (the convolutions read h, x and r·h where they lie; oneDNN, where
-    /// installed, on one copy of them) and with each gate in one pass: about a third of the step was those copies and
-    /// element-wise passes (BENCHMARKS.md, "Sixth session").
+    /// installed, on one copy of them, applying σ and tanh in its kernel)
+    /// and with each remaining element-wise step in one parallel pass:
+    /// about a third of the step was those copies and passes
+    /// (BENCHMARKS.md, "Sixth session" and "Ninth session").
     fn forward_fused(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
         let device = h.device();
         let [b, hidden, height, width] = h.dims();
@@ -71,6 +69,7 @@ impl ConvGru {
         let (h, x) = (f32s(&h), f32s(&x));
         let x_part = || Part::whole(x, inputs, plane);
 
+        // [z, r] = σ(convz, convr) per image.
         let (mut zr, _) = conv_parts_any(
             &[Part::whole(h, hidden, plane), x_part()],
             [b, height, width],
@@ -78,26 +77,34 @@ impl ConvGru {
             &[2 * hidden, cin, kh, kw],
             Some(f32s(&zr_bias)),
             padding,
+            Activation::Sigmoid,
         );
-        // Per image: z = σ(·) in the first half, r·h = σ(·)·h in the second.
-        zr.par_chunks_exact_mut(hidden * plane).enumerate().for_each(|(k, gate)| {
-            if k % 2 == 0 {
-                gate.iter_mut().for_each(|v| *v = sigmoid_f32(*v));
-            } else {
-                let h = &h[(k / 2) * hidden * plane..][..hidden * plane];
-                gate.iter_mut().zip(h).for_each(|(v, h)| *v = sigmoid_f32(*v) * h);
-            }
+        // r ← r·h in place.
+        let map = hidden * plane;
+        zr.par_chunks_exact_mut(map).skip(1).step_by(2).zip(h.par_chunks_exact(map)).for_each(|(r, h)| {
+            r.par_chunks_mut(ELEMENTWISE_CHUNK).zip(h.par_chunks(ELEMENTWISE_CHUNK)).for_each(|(r, h)| {
+                r.iter_mut().zip(h).for_each(|(r, h)| *r *= h);
+            });
         });
-        let rh = Part { data: &zr[hidden * plane..], channels: hidden, image_stride: 2 * hidden * plane };
-        let (mut q, shape) =
-            conv_parts_any(&[rh, x_part()], [b, height, width], f32s(&q_weight), &[hidden, cin, kh, kw], Some(f32s(&q_bias)), padding);
-        // h + z·(tanh(q) − h), per image.
-        q.par_chunks_exact_mut(hidden * plane).enumerate().for_each(|(n, q)| {
-            let z = &zr[n * 2 * hidden * plane..][..hidden * plane];
-            let h = &h[n * hidden * plane..][..hidden * plane];
-            for ((q, z), h) in q.iter_mut().zip(z).zip(h) {
-                *q = h + z * (q.tanh() - h);
-            }
+        let rh = Part { data: &zr[map..], channels: hidden, image_stride: 2 * map };
+        let (mut q, shape) = conv_parts_any(
+            &[rh, x_part()],
+            [b, height, width],
+            f32s(&q_weight),
+            &[hidden, cin, kh, kw],
+            Some(f32s(&q_bias)),
+            padding,
+            Activation::Tanh,
+        );
+        // h + z·(q − h), per image.
+        q.par_chunks_exact_mut(map).zip(zr.par_chunks_exact(2 * map)).zip(h.par_chunks_exact(map)).for_each(|((q, zr), h)| {
+            q.par_chunks_mut(ELEMENTWISE_CHUNK).zip(zr[..map].par_chunks(ELEMENTWISE_CHUNK)).zip(h.par_chunks(ELEMENTWISE_CHUNK)).for_each(
+                |((q, z), h)| {
+                    for ((q, z), h) in q.iter_mut().zip(z).zip(h) {
+                        *q = h + z * (*q - h);
+                    }
+                },
+            );
         });
         Tensor::from_data(TensorData::new(q, shape), &device)
     }
@@ -142,12 +149,12 @@ impl UpdateBlock {
         corr: Tensor<4>,
         depth: Tensor<4>,
     ) -> (Tensor<4>, Tensor<4>) {
-        let c = relu(conv_forward(&self.corr1, relu(conv_forward(&self.corr0, corr))));
-        let d = relu(conv_forward(&self.depth1, relu(conv_forward(&self.depth0, depth.clone()))));
-        let m = relu(conv_forward(&self.motion, Tensor::cat(vec![c, d], 1)));
+        let c = conv_relu_forward(&self.corr1, conv_relu_forward(&self.corr0, corr));
+        let d = conv_relu_forward(&self.depth1, conv_relu_forward(&self.depth0, depth.clone()));
+        let m = conv_relu_forward(&self.motion, Tensor::cat(vec![c, d], 1));
         let x = Tensor::cat(vec![context, m, depth], 1);
         let h = self.gru_v.forward(self.gru_h.forward(hidden, x.clone()), x);
-        let delta = conv_forward(&self.head1, relu(conv_forward(&self.head0, h.clone())));
+        let delta = conv_forward(&self.head1, conv_relu_forward(&self.head0, h.clone()));
         (h, delta)
     }
 }

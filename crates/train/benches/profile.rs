@@ -14,7 +14,7 @@ use burn::tensor::activation::{relu, tanh};
 use burn::tensor::{Device, Tensor};
 use ramdepth_model::correlation::CorrelationVolume;
 use ramdepth_model::geometry::{project, source_geometries};
-use ramdepth_model::layers::{conv_forward, fused_conv_forward};
+use ramdepth_model::layers::{conv_forward, conv_relu_forward, fused_conv_forward};
 use ramdepth_model::RamDepthConfig;
 
 use ramdepth_train::bench::random_views;
@@ -77,13 +77,13 @@ fn stage_profile() {
         let offsets =
             timed(&mut t[4], || model.offsets.as_ref().unwrap().forward(context.clone(), hidden.clone(), depth.clone()));
         let corr = timed(&mut t[5], || volumes[i].lookup(coords, Some(offsets), model.radius));
-        let cf = timed(&mut t[6], || relu(conv_forward(&up.corr1, relu(conv_forward(&up.corr0, corr)))));
-        let d = timed(&mut t[7], || relu(conv_forward(&up.depth1, relu(conv_forward(&up.depth0, depth.clone())))));
-        let m = timed(&mut t[8], || relu(conv_forward(&up.motion, Tensor::cat(vec![cf, d], 1))));
+        let cf = timed(&mut t[6], || conv_relu_forward(&up.corr1, conv_relu_forward(&up.corr0, corr)));
+        let d = timed(&mut t[7], || conv_relu_forward(&up.depth1, conv_relu_forward(&up.depth0, depth.clone())));
+        let m = timed(&mut t[8], || conv_relu_forward(&up.motion, Tensor::cat(vec![cf, d], 1)));
         let x = Tensor::cat(vec![context.clone(), m, depth.clone()], 1);
         let hnew = timed(&mut t[9], || up.gru_v.forward(up.gru_h.forward(hidden.clone(), x.clone()), x));
         hidden = hnew;
-        let delta = timed(&mut t[10], || conv_forward(&up.head1, relu(conv_forward(&up.head0, hidden.clone()))));
+        let delta = timed(&mut t[10], || conv_forward(&up.head1, conv_relu_forward(&up.head0, hidden.clone())));
         depth = depth + delta;
     }
     let _ = timed(&mut t[11], || {

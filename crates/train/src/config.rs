@@ -161,8 +161,9 @@ pub struct GenerateSection {
     #[serde(default = "default_spread")]
     pub spread: f64,
     /// BlendedMVS layout: how the views are placed, `orbit` (default: in
-    /// the cone above) or `ground-ring` (a camera on a mast above the ground
-    /// of a ground-boxes scene, views on a small ring).
+    /// the cone above), `ground-ring` (a camera on a mast above the ground
+    /// of a ground-boxes scene, views on a small ring) or `ground-track`
+    /// (the mast moved sideways along a line, sources to each view's right).
     #[serde(default = "default_rig")]
     pub rig: String,
     /// UnrealStereo4K layout: `[min, max]` of the stereo baseline per scene
@@ -179,9 +180,9 @@ impl GenerateSection {
     /// The scene kind and rig, or an error naming the key.
     pub fn kind_and_rig(&self) -> Result<(ramdepth_data::SceneKind, ramdepth_data::Rig), String> {
         let kind = self.scene.parse().map_err(|e: String| format!("data.generate.scene: {e}"))?;
-        let rig = self.rig.parse().map_err(|e: String| format!("data.generate.rig: {e}"))?;
-        if rig == ramdepth_data::Rig::GroundRing && kind != ramdepth_data::SceneKind::GroundBoxes {
-            return Err("data.generate.rig = \"ground-ring\" needs scene = \"ground-boxes\"".into());
+        let rig: ramdepth_data::Rig = self.rig.parse().map_err(|e: String| format!("data.generate.rig: {e}"))?;
+        if rig.needs_ground() && kind != ramdepth_data::SceneKind::GroundBoxes {
+            return Err(format!("data.generate.rig = \"{}\" needs scene = \"ground-boxes\"", self.rig));
         }
         Ok((kind, rig))
     }
@@ -413,6 +414,8 @@ checkpoint_every = 5
         // The ring stands on the ground of a ground-boxes scene.
         let e = RunConfig::from_toml(&with("rig = \"ground-ring\""), Path::new("g.toml")).unwrap_err().to_string();
         assert!(e.contains("ground-boxes"), "{e}");
+        let e = RunConfig::from_toml(&with("rig = \"ground-track\""), Path::new("g.toml")).unwrap_err().to_string();
+        assert!(e.contains("ground-track") && e.contains("ground-boxes"), "{e}");
     }
 
     #[test]

@@ -8,7 +8,7 @@ use std::path::Path;
 use rand::Rng;
 
 use super::camera::{cluster, Rig};
-use super::render::{pair_entries, pair_entries_by_distance};
+use super::render::{pair_entries, pair_entries_by_distance, pair_entries_to_the_right};
 use super::scene::{build_scene, SceneKind};
 use super::{draw_scale, render_view, split_of, Files, SynthConfig, SynthDataset, SynthScene};
 use crate::datasets::blendedmvs::{TRAINING_LIST, VALIDATION_LIST};
@@ -39,6 +39,7 @@ pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl R
             let pairs = match config.rig {
                 Rig::Orbit => pair_entries(&scaled, &depths, 10),
                 Rig::GroundRing => pair_entries_by_distance(&scaled, 10),
+                Rig::GroundTrack => pair_entries_to_the_right(&scaled, 10),
             };
             SynthScene { name, split: split_of(i, config.scenes), scale, views, pairs, low_res_depth: Vec::new() }
         })

@@ -154,6 +154,21 @@ pub enum Rig {
     /// function of the image in every scene (read off the horizon and the
     /// ground), and matching refines it.
     GroundRing,
+    /// The mast camera of [`Rig::GroundRing`] moved sideways along a
+    /// straight track, its views [`TRACK_STEP`] apart with a common
+    /// heading: a strafing pass. Each view's sources are the views to its
+    /// right, nearest first, so that in every sample depth grows in the same
+    /// direction along the epipolar line (leftwards in the sources), as on
+    /// a stereo rig; the last views, with fewer than two on their right,
+    /// serve only as sources.
+    GroundTrack,
+}
+
+impl Rig {
+    /// Whether the rig stands on a ground plane (needs ground-boxes scenes).
+    pub fn needs_ground(self) -> bool {
+        matches!(self, Rig::GroundRing | Rig::GroundTrack)
+    }
 }
 
 impl std::str::FromStr for Rig {
@@ -162,7 +177,8 @@ impl std::str::FromStr for Rig {
         match s {
             "orbit" => Ok(Rig::Orbit),
             "ground-ring" | "ground_ring" => Ok(Rig::GroundRing),
-            other => Err(format!("unknown rig `{other}`: expected orbit or ground-ring")),
+            "ground-track" | "ground_track" => Ok(Rig::GroundTrack),
+            other => Err(format!("unknown rig `{other}`: expected orbit, ground-ring or ground-track")),
         }
     }
 }
@@ -183,6 +199,8 @@ pub const RING_HEIGHT: f64 = 1.0;
 /// Distance between neighbouring views of [`Rig::GroundRing`] (the side
 /// of the ring's polygon).
 pub const RING_SIDE: f64 = 0.25;
+/// Distance between neighbouring views of [`Rig::GroundTrack`].
+pub const TRACK_STEP: f64 = 0.25;
 
 /// Views of one scene on `rig`.
 pub fn cluster(rig: Rig, views: usize, width: usize, height: usize, above_ground: bool, spread: f64, rng: &mut impl Rng) -> Cluster {
@@ -192,7 +210,34 @@ pub fn cluster(rig: Rig, views: usize, width: usize, height: usize, above_ground
             Cluster { cameras, focus: vec![target], ground: None }
         }
         Rig::GroundRing => ground_ring(views, width, height, rng),
+        Rig::GroundTrack => ground_track(views, width, height, rng),
     }
+}
+
+/// Heading (yaw) and pitch of a mast camera, a per-view jitter added by the
+/// caller, as a hand on the mast.
+fn mast_camera(centre: V3, yaw: f64, pitch: f64, k: Mat3, width: usize, height: usize) -> Camera {
+    let dir = [yaw.cos() * pitch.cos(), yaw.sin() * pitch.cos(), -pitch.sin()];
+    Camera { k, e: look_at(centre, std::array::from_fn(|j| centre[j] + dir[j]), 0.0), width, height }
+}
+
+/// [`Rig::GroundTrack`]: the ground is the plane z = 0.
+fn ground_track(views: usize, width: usize, height: usize, rng: &mut impl Rng) -> Cluster {
+    let yaw = rng.random_range(0.0..std::f64::consts::TAU);
+    let pitch: f64 = rng.random_range(0.22..0.30);
+    let k = pinhole(width, height, 60.0, (0.0, 0.0));
+    // The camera's right is (sin yaw, −cos yaw, 0); the track is centred on the origin.
+    let right = [yaw.sin(), -yaw.cos(), 0.0];
+    let cameras = (0..views)
+        .map(|i| {
+            let offset = TRACK_STEP * (i as f64 - (views as f64 - 1.0) / 2.0);
+            let centre = [offset * right[0], offset * right[1], RING_HEIGHT];
+            let (y, p) = (yaw + rng.random_range(-0.01..0.01), pitch + rng.random_range(-0.005..0.005));
+            mast_camera(centre, y, p, k, width, height)
+        })
+        .collect();
+    let ahead = |d: f64| [d * yaw.cos(), d * yaw.sin(), 0.0];
+    Cluster { cameras, focus: vec![ahead(2.5), ahead(5.0)], ground: Some(0.0) }
 }
 
 /// [`Rig::GroundRing`]: the ground is the plane z = 0.
@@ -209,8 +254,7 @@ fn ground_ring(views: usize, width: usize, height: usize, rng: &mut impl Rng) ->
             let centre = [radius * a.cos(), radius * a.sin(), RING_HEIGHT];
             // Small per-view jitter of heading and pitch, as a hand on the mast.
             let (y, p): (f64, f64) = (yaw + rng.random_range(-0.02..0.02), pitch + rng.random_range(-0.01..0.01));
-            let dir = [y.cos() * p.cos(), y.sin() * p.cos(), -p.sin()];
-            Camera { k, e: look_at(centre, std::array::from_fn(|j| centre[j] + dir[j]), 0.0), width, height }
+            mast_camera(centre, y, p, k, width, height)
         })
         .collect();
     let ahead = |d: f64| [d * yaw.cos(), d * yaw.sin(), 0.0];

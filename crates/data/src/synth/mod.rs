@@ -112,8 +112,8 @@ pub struct SynthConfig {
     /// BlendedMVS-like and COLMAP views are placed in: the baseline relative
     /// to depth. 0.55 by default; small values give short baselines.
     pub spread: f64,
-    /// How BlendedMVS-like and COLMAP views are placed (`ground-ring` needs
-    /// the ground-boxes scene kind).
+    /// How BlendedMVS-like and COLMAP views are placed (`ground-ring` and
+    /// `ground-track` need the ground-boxes scene kind).
     pub rig: Rig,
     /// UnrealStereo4K: range of the stereo baseline in scene units before
     /// the global scale, drawn log-uniformly per scene. A fixed baseline
@@ -281,8 +281,8 @@ fn check(config: &SynthConfig) -> Result<()> {
     if !(a > 0.0 && b >= a && b.is_finite()) {
         return bad("stereo baseline range must be 0 < min ≤ max");
     }
-    if config.rig == Rig::GroundRing && config.kind != SceneKind::GroundBoxes {
-        return bad("the ground-ring rig needs the ground-boxes scene kind");
+    if config.rig.needs_ground() && config.kind != SceneKind::GroundBoxes {
+        return bad("the ground-ring and ground-track rigs need the ground-boxes scene kind");
     }
     Ok(())
 }

@@ -99,6 +99,29 @@ pub fn pair_entries_by_distance(cameras: &[Camera], max_sources: usize) -> Vec<P
     entries_from_scores(&scores, max_sources)
 }
 
+/// Pair entries listing, for each view, only the views to its right (a
+/// positive offset along its camera x axis), nearest first: every source
+/// lies on the same side, as on a stereo rig.
+pub fn pair_entries_to_the_right(cameras: &[Camera], max_sources: usize) -> Vec<PairEntry> {
+    let centres: Vec<_> = cameras.iter().map(Camera::centre).collect();
+    let scores: Vec<Vec<f64>> = cameras
+        .iter()
+        .zip(&centres)
+        .map(|(cam, a)| {
+            centres
+                .iter()
+                .map(|b| {
+                    let d: [f64; 3] = std::array::from_fn(|k| b[k] - a[k]);
+                    let along_x = (0..3).map(|k| cam.e[0][k] * d[k]).sum::<f64>();
+                    let distance = d.iter().map(|x| x * x).sum::<f64>().sqrt();
+                    if along_x > 1e-9 * (1.0 + distance) { 1.0 / distance } else { 0.0 }
+                })
+                .collect()
+        })
+        .collect();
+    entries_from_scores(&scores, max_sources)
+}
+
 /// Ranks a score matrix into pair entries.
 pub fn entries_from_scores(scores: &[Vec<f64>], max_sources: usize) -> Vec<PairEntry> {
     (0..scores.len())

@@ -137,3 +137,33 @@ fn ground_ring_sources_are_one_ring_side_away_in_every_sample() {
     let e = ramdepth_data::generate(Format::BlendedMvs, &room).unwrap_err().to_string();
     assert!(e.contains("ground-ring") && e.contains("ground-boxes"), "{e}");
 }
+
+#[test]
+fn ground_track_sources_lie_to_the_right_one_and_two_steps_away() {
+    use ramdepth_data::synth::camera::TRACK_STEP;
+    use ramdepth_data::{Rig, SceneKind};
+    let dir = tempfile::tempdir().unwrap();
+    let config = ramdepth_data::SynthConfig { kind: SceneKind::GroundBoxes, rig: Rig::GroundTrack, ..small(2, 5, 64, 48) };
+    let data = write(Format::BlendedMvs, &config, dir.path());
+    let mut options = BlendedMvsOptions::new(dir.path(), Split::All);
+    options.num_sources = 2;
+    let ds = BlendedMvs::open(options).unwrap();
+    // Of 5 views on a line, the last two have fewer than two on their right.
+    assert_eq!(ds.len(), 2 * 3);
+    for i in 0..ds.len() {
+        let s = ds.sample(i).unwrap();
+        let scale = data.scenes.iter().find(|sc| sc.name == s.id.scene).unwrap().scale;
+        for k in 1..3 {
+            // A source to the right sees the reference's points shifted
+            // left: its centre is at +x in the reference frame, so t_x < 0.
+            let t = ramdepth_data::geometry::relative_pose(&s.extrinsics[0], &s.extrinsics[k]);
+            let baseline = (0..3).map(|r| t[r][3] * t[r][3]).sum::<f64>().sqrt();
+            assert!((baseline / scale - k as f64 * TRACK_STEP).abs() < 1e-3 * TRACK_STEP, "{} source {k}: baseline {baseline} at scale {scale}", s.id);
+            assert!(t[0][3] < -0.99 * baseline, "{} source {k}: t = ({}, {}, {})", s.id, t[0][3], t[1][3], t[2][3]);
+        }
+    }
+    check_dataset(&ds, 1, 1, "blendedmvs ground track");
+    let room = ramdepth_data::SynthConfig { rig: Rig::GroundTrack, ..small(1, 3, 32, 24) };
+    let e = ramdepth_data::generate(Format::BlendedMvs, &room).unwrap_err().to_string();
+    assert!(e.contains("ground-track") && e.contains("ground-boxes"), "{e}");
+}
