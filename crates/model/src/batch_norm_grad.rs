@@ -63,11 +63,17 @@ pub fn batch_norm_train(x: Tensor<4>, gamma: Tensor<1>, beta: Tensor<1>, epsilon
     let mut y = vec![0f32; xs.len()];
     y.par_chunks_exact_mut(plane).zip(xs.par_chunks_exact(plane)).enumerate().for_each(|(k, (y, x))| {
         let ch = k % c;
-        // y = a·(x − μ) + β with a = γ/σ̂. Not a·x + (β − a·μ): where σ̂ is
-        // tiny (one value per channel), a·x is large and its rounding
-        // shows in y.
+        // y = a·x + d, with a = γ/σ̂ and d = β − a·μ; centred, a·(x − μ) + β,
+        // where a·μ dwarfs β (σ̂ tiny, e.g. one value per channel), as the
+        // rounding of a·x would then show in y. Only there: the centred
+        // form made the whole training step slower.
         let (a, m, beta) = (g[ch] * inv_std[ch], mean[ch], bt[ch]);
-        y.iter_mut().zip(x).for_each(|(y, &x)| *y = a * (x - m) + beta);
+        if (a * m).abs() > 10.0 * beta.abs().max(1.0) {
+            y.iter_mut().zip(x).for_each(|(y, &x)| *y = a * (x - m) + beta);
+        } else {
+            let d = beta - a * m;
+            y.iter_mut().zip(x).for_each(|(y, &x)| *y = a * x + d);
+        }
     });
     let out = FlexTensor::from_data(TensorData::new(y, [b, c, h, w]));
     let variance: Vec<f32> = stats.iter().map(|&(_, v)| v as f32).collect();

@@ -222,7 +222,7 @@ mod tests {
     }
 
     /// Training: output as above, and the gradients of the input, weight and
-    /// bias within 1e-5 relative L2 of burn's.
+    /// bias within 1e-5 relative L2 of burn's (the bias: see below).
     #[test]
     fn training_matches_burn_with_gradients() {
         if !loaded() {
@@ -240,7 +240,7 @@ mod tests {
             let g = Tensor::<4>::random(reference.dims(), Distribution::Normal(0.0, 1.0), &device);
             let grads_ref = (reference.clone() * g.clone()).sum().backward();
             let ours = conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation).expect("a oneDNN kernel");
-            let grads_ours = (ours.clone() * g).sum().backward();
+            let grads_ours = (ours.clone() * g.clone()).sum().backward();
             let what = format!("{cin}→{cout} {kernel:?} stride {stride:?} {padding:?} dilation {dilation:?}");
             let scale = reference.clone().abs().clamp_min(1.0);
             let err = ((ours - reference).abs() / scale).max().into_scalar::<f32>();
@@ -248,8 +248,19 @@ mod tests {
             let grad = |t: &Tensor<4>, grads| t.grad(grads).expect("a gradient");
             let dx = rel(grad(&x, &grads_ours), grad(&x, &grads_ref));
             let dw = rel(grad(&weight, &grads_ours), grad(&weight, &grads_ref));
-            let db = rel(bias.grad(&grads_ours).unwrap().reshape([1, 1, 1, cout]), bias.grad(&grads_ref).unwrap().reshape([1, 1, 1, cout]));
-            assert!(dx < 1e-5 && dw < 1e-5 && db < 1e-5, "{what}: gradient errors x {dx}, weight {dw}, bias {db}");
+            assert!(dx < 1e-5 && dw < 1e-5, "{what}: gradient errors x {dx}, weight {dw}");
+            // The bias gradient is Σ g per channel, a sum that cancels: burn's
+            // f32 sum is no exact reference for it. Against the f64 sum, the
+            // error must stay within 1e-5 of Σ |g| (one term missing or
+            // doubled would be ~1e-3 of it).
+            let g = g.into_data().convert::<f32>().to_vec::<f32>().unwrap();
+            let db = bias.grad(&grads_ours).unwrap().into_data().convert::<f32>().to_vec::<f32>().unwrap();
+            let plane = g.len() / (b * cout);
+            for (c, &db) in db.iter().enumerate() {
+                let terms = (0..b).flat_map(|n| g[(n * cout + c) * plane..][..plane].iter().map(|&v| v as f64));
+                let (sum, magnitude) = terms.fold((0.0, 0.0), |(s, m), v| (s + v, m + v.abs()));
+                assert!((db as f64 - sum).abs() <= 1e-5 * magnitude, "{what}: bias gradient {db} against {sum} (Σ|g| {magnitude})");
+            }
         }
     }
 
