@@ -134,11 +134,7 @@ mod tests {
         let device = Device::flex();
         let c = 6;
         let mut bn = BatchNorm2d::new(c, 1e-5, 0.1, &device);
-        let random = |mean, std| Tensor::<1>::random([c], Distribution::Normal(mean, std), &device);
-        bn.weight = Param::from_tensor(random(1.0, 0.5));
-        bn.bias = Param::from_tensor(random(0.0, 1.0));
-        bn.running_mean = RunningState::new(random(2.0, 1.0));
-        bn.running_var = RunningState::new(random(0.0, 1.0).abs().add_scalar(0.1));
+        crate::test_util::randomise_batch_norm(&mut bn);
         let x = Tensor::<4>::random([3, c, 5, 7], Distribution::Normal(2.0, 2.0), &device);
         let reference = batch_norm(
             x.clone(),

@@ -188,6 +188,8 @@ mod tests {
     fn only_for_flex_autodiff_in_f32() {
         assert!(applies(&Tensor::<4>::zeros([1, 2, 3, 3], &Device::flex().autodiff())));
         assert!(!applies(&Tensor::<4>::zeros([1, 2, 3, 3], &Device::flex())), "inference uses running statistics");
-        assert!(!applies(&Tensor::<4>::zeros([1, 2, 3, 3], &Device::ndarray().autodiff())));
+        #[allow(deprecated)]
+        let ndarray = Device::ndarray();
+        assert!(!applies(&Tensor::<4>::zeros([1, 2, 3, 3], &ndarray.autodiff())));
     }
 }

@@ -180,11 +180,10 @@ fn conv_layouts(
 
 #[cfg(test)]
 mod tests {
-    use burn::module::{Param, RunningState};
     use burn::tensor::Distribution;
 
     use super::*;
-    use crate::test_util::onednn_loaded;
+    use crate::test_util::{onednn_loaded, randomise_batch_norm};
 
     /// The paper config's encoder with its maps kept in oneDNN's blocked
     /// layout against the same encoder on burn's own operations (oneDNN
@@ -198,14 +197,7 @@ mod tests {
         let device = Device::flex();
         let cfg = RamDepthConfig::paper();
         let mut encoder = Encoder::new(&cfg, 256, &device);
-        let randomise = |bn: &mut BatchNorm2d| {
-            let c = bn.weight.dims()[0];
-            let random = |mean, std| Tensor::<1>::random([c], Distribution::Normal(mean, std), &device);
-            bn.weight = Param::from_tensor(random(1.0, 0.3));
-            bn.bias = Param::from_tensor(random(0.0, 0.3));
-            bn.running_mean = RunningState::new(random(0.0, 0.5));
-            bn.running_var = RunningState::new(random(1.0, 0.3).abs().add_scalar(0.2));
-        };
+        let randomise = randomise_batch_norm;
         randomise(&mut encoder.stem.bn);
         for block in encoder.stages.iter_mut().flatten() {
             randomise(&mut block.bn1);

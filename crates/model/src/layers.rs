@@ -252,10 +252,10 @@ pub(crate) fn explicit_padding(conv: &Conv2d) -> [(usize, usize); 2] {
 
 #[cfg(test)]
 mod tests {
-    use burn::module::{Param, RunningState};
     use burn::tensor::Distribution;
 
     use super::*;
+    use crate::test_util::randomise_batch_norm;
 
     fn max_scaled_error(a: Tensor<4>, r: Tensor<4>) -> f32 {
         ((a - r.clone()).abs() / r.abs().clamp_min(1.0)).max().into_scalar::<f32>()
@@ -267,15 +267,13 @@ mod tests {
     /// where loaded) and on ndarray (never folded).
     #[test]
     fn folded_batch_norm_matches_conv_then_batch_norm() {
-        for device in [Device::flex(), Device::ndarray()] {
+        #[allow(deprecated)]
+        let ndarray = Device::ndarray();
+        for device in [Device::flex(), ndarray] {
             let c = 12;
             let conv = conv_k(5, c, 3, 2, &device);
             let mut bn = BatchNorm2d::new(c, 1e-5, 0.1, &device);
-            let random = |mean, std| Tensor::<1>::random([c], Distribution::Normal(mean, std), &device);
-            bn.weight = Param::from_tensor(random(1.0, 0.5));
-            bn.bias = Param::from_tensor(random(0.0, 1.0));
-            bn.running_mean = RunningState::new(random(0.5, 1.0));
-            bn.running_var = RunningState::new(random(0.0, 1.0).abs().add_scalar(0.05));
+            randomise_batch_norm(&mut bn);
             let x = Tensor::<4>::random([2, 5, 11, 14], Distribution::Normal(0.0, 1.0), &device);
             let reference = bn.forward(conv.forward(x.clone()));
             assert!(max_scaled_error(conv_bn_forward(&conv, &bn, false, x.clone()), reference.clone()) < 1e-4, "{device:?}");

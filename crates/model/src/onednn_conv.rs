@@ -253,8 +253,8 @@ mod tests {
             // f32 sum is no exact reference for it. Against the f64 sum, the
             // error must stay within 1e-5 of Σ |g| (one term missing or
             // doubled would be ~1e-3 of it).
-            let g = g.into_data().convert::<f32>().to_vec::<f32>().unwrap();
-            let db = bias.grad(&grads_ours).unwrap().into_data().convert::<f32>().to_vec::<f32>().unwrap();
+            let g = g.into_data().convert::<f32>().try_to_vec::<f32>().unwrap();
+            let db = bias.grad(&grads_ours).unwrap().into_data().convert::<f32>().try_to_vec::<f32>().unwrap();
             let plane = g.len() / (b * cout);
             for (c, &db) in db.iter().enumerate() {
                 let terms = (0..b).flat_map(|n| g[(n * cout + c) * plane..][..plane].iter().map(|&v| v as f64));
@@ -279,7 +279,9 @@ mod tests {
         assert!(!onednn::without(|| applies(&x, &weight, 1)), "suspended on this thread");
         assert!(applies(&x, &weight, 1), "restored after `without`");
         assert!(!applies(&x, &weight, 2), "grouped");
-        assert!(!applies(&Tensor::<4>::zeros([1, 3, 8, 8], &Device::ndarray()), &weight, 1), "ndarray");
+        #[allow(deprecated)]
+        let ndarray = Device::ndarray();
+        assert!(!applies(&Tensor::<4>::zeros([1, 3, 8, 8], &ndarray), &weight, 1), "ndarray");
     }
 
     #[test]

@@ -18,3 +18,17 @@ pub(crate) fn onednn_loaded() -> bool {
     eprintln!("skipped: {}", crate::onednn::status());
     false
 }
+
+/// Affine parameters and running statistics of `bn` drawn far from their
+/// initial values (γ ≈ 1 ± 0.5, β ≈ ±1, mean ≈ 0.5 ± 1, var in 0.1–1.1),
+/// so that a folding or normalisation bug shows.
+pub(crate) fn randomise_batch_norm(bn: &mut crate::batch_norm::BatchNorm2d) {
+    use burn::module::{Param, RunningState};
+    use burn::tensor::Distribution;
+    let (c, device) = (bn.weight.dims()[0], bn.weight.device());
+    let random = |mean, std| Tensor::<1>::random([c], Distribution::Normal(mean, std), &device);
+    bn.weight = Param::from_tensor(random(1.0, 0.5));
+    bn.bias = Param::from_tensor(random(0.0, 1.0));
+    bn.running_mean = RunningState::new(random(0.5, 1.0));
+    bn.running_var = RunningState::new(random(0.0, 0.5).abs().add_scalar(0.1));
+}

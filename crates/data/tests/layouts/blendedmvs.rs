@@ -110,60 +110,64 @@ fn masked_images_option_reads_the_masked_files() {
 
 use ramdepth_data::{SceneKind, SynthConfig};
 
-#[test]
-fn ground_ring_sources_are_one_ring_side_away_in_every_sample() {
-    use ramdepth_data::synth::camera::RING_SIDE;
-    use ramdepth_data::{Rig, SceneKind};
+/// A small ground-boxes dataset on `rig` (scenes × views), opened with two
+/// sources: its number of samples and, per sample, each source's translation of
+/// `T_src_from_ref` divided by the scene's scale (‖t‖ is the distance
+/// between the centres). Also checks the rig on room scenes is refused.
+fn rig_samples(rig: ramdepth_data::Rig, scenes: usize, views: usize, name: &str) -> (usize, Vec<(String, [[f64; 3]; 2])>) {
     let dir = tempfile::tempdir().unwrap();
-    let config = ramdepth_data::SynthConfig { kind: SceneKind::GroundBoxes, rig: Rig::GroundRing, ..small(3, 6, 64, 48) };
+    let config = ramdepth_data::SynthConfig { kind: SceneKind::GroundBoxes, rig, ..small(scenes, views, 64, 48) };
     let data = write(Format::BlendedMvs, &config, dir.path());
     let mut options = BlendedMvsOptions::new(dir.path(), Split::All);
     options.num_sources = 2;
     let ds = BlendedMvs::open(options).unwrap();
-    assert_eq!(ds.len(), 18);
-    for i in 0..ds.len() {
-        let s = ds.sample(i).unwrap();
-        let scale = data.scenes.iter().find(|sc| sc.name == s.id.scene).unwrap().scale;
-        for k in 1..3 {
-            // ‖t‖ of T_src_from_ref is the distance between the centres.
-            let t = ramdepth_data::geometry::relative_pose(&s.extrinsics[0], &s.extrinsics[k]);
-            let baseline = (0..3).map(|r| t[r][3] * t[r][3]).sum::<f64>().sqrt();
-            assert!((baseline / scale - RING_SIDE).abs() < 1e-6 * RING_SIDE, "{} source {k}: baseline {baseline} at scale {scale}", s.id);
+    let translations = (0..ds.len())
+        .map(|i| {
+            let s = ds.sample(i).unwrap();
+            let scale = data.scenes.iter().find(|sc| sc.name == s.id.scene).unwrap().scale;
+            let t = |k: usize| {
+                let t = ramdepth_data::geometry::relative_pose(&s.extrinsics[0], &s.extrinsics[k]);
+                [0, 1, 2].map(|r| t[r][3] / scale)
+            };
+            (s.id.to_string(), [t(1), t(2)])
+        })
+        .collect();
+    check_dataset(&ds, 1, 1, name);
+    let room = ramdepth_data::SynthConfig { rig, ..small(1, 3, 32, 24) };
+    let e = ramdepth_data::generate(Format::BlendedMvs, &room).unwrap_err().to_string();
+    assert!(e.contains(name) && e.contains("ground-boxes"), "{e}");
+    (ds.len(), translations)
+}
+
+fn norm(t: [f64; 3]) -> f64 {
+    t.iter().map(|v| v * v).sum::<f64>().sqrt()
+}
+
+#[test]
+fn ground_ring_sources_are_one_ring_side_away_in_every_sample() {
+    use ramdepth_data::synth::camera::RING_SIDE;
+    let (len, samples) = rig_samples(ramdepth_data::Rig::GroundRing, 3, 6, "ground-ring");
+    assert_eq!(len, 18);
+    for (id, t) in samples {
+        for (k, t) in t.into_iter().enumerate() {
+            assert!((norm(t) - RING_SIDE).abs() < 1e-6 * RING_SIDE, "{id} source {k}: baseline {}", norm(t));
         }
     }
-    check_dataset(&ds, 1, 1, "blendedmvs ground ring");
-    // A ring stands on ground-boxes only.
-    let room = ramdepth_data::SynthConfig { rig: Rig::GroundRing, ..small(1, 3, 32, 24) };
-    let e = ramdepth_data::generate(Format::BlendedMvs, &room).unwrap_err().to_string();
-    assert!(e.contains("ground-ring") && e.contains("ground-boxes"), "{e}");
 }
 
 #[test]
 fn ground_track_sources_lie_to_the_right_one_and_two_steps_away() {
     use ramdepth_data::synth::camera::TRACK_STEP;
-    use ramdepth_data::{Rig, SceneKind};
-    let dir = tempfile::tempdir().unwrap();
-    let config = ramdepth_data::SynthConfig { kind: SceneKind::GroundBoxes, rig: Rig::GroundTrack, ..small(2, 5, 64, 48) };
-    let data = write(Format::BlendedMvs, &config, dir.path());
-    let mut options = BlendedMvsOptions::new(dir.path(), Split::All);
-    options.num_sources = 2;
-    let ds = BlendedMvs::open(options).unwrap();
+    let (len, samples) = rig_samples(ramdepth_data::Rig::GroundTrack, 2, 5, "ground-track");
     // Of 5 views on a line, the last two have fewer than two on their right.
-    assert_eq!(ds.len(), 2 * 3);
-    for i in 0..ds.len() {
-        let s = ds.sample(i).unwrap();
-        let scale = data.scenes.iter().find(|sc| sc.name == s.id.scene).unwrap().scale;
-        for k in 1..3 {
+    assert_eq!(len, 2 * 3);
+    for (id, t) in samples {
+        for (k, t) in t.into_iter().enumerate() {
+            let baseline = norm(t);
+            assert!((baseline - (k + 1) as f64 * TRACK_STEP).abs() < 1e-3 * TRACK_STEP, "{id} source {k}: baseline {baseline}");
             // A source to the right sees the reference's points shifted
             // left: its centre is at +x in the reference frame, so t_x < 0.
-            let t = ramdepth_data::geometry::relative_pose(&s.extrinsics[0], &s.extrinsics[k]);
-            let baseline = (0..3).map(|r| t[r][3] * t[r][3]).sum::<f64>().sqrt();
-            assert!((baseline / scale - k as f64 * TRACK_STEP).abs() < 1e-3 * TRACK_STEP, "{} source {k}: baseline {baseline} at scale {scale}", s.id);
-            assert!(t[0][3] < -0.99 * baseline, "{} source {k}: t = ({}, {}, {})", s.id, t[0][3], t[1][3], t[2][3]);
+            assert!(t[0] < -0.99 * baseline, "{id} source {k}: t = {t:?}");
         }
     }
-    check_dataset(&ds, 1, 1, "blendedmvs ground track");
-    let room = ramdepth_data::SynthConfig { rig: Rig::GroundTrack, ..small(1, 3, 32, 24) };
-    let e = ramdepth_data::generate(Format::BlendedMvs, &room).unwrap_err().to_string();
-    assert!(e.contains("ground-track") && e.contains("ground-boxes"), "{e}");
 }
