@@ -107,7 +107,7 @@ impl Encoder {
 
     /// `[B, 3, H, W]` normalised images → `[B, out_dim, H/8, W/8]`.
     pub fn forward(&self, images: Tensor<4>) -> Tensor<4> {
-        if let Some(y) = self.forward_blocked(&images) {
+        if let Some(y) = self.forward_channels_last(&images) {
             return y;
         }
         let mut x = self.stem.forward_relu(images);
@@ -117,25 +117,24 @@ impl Encoder {
         conv_forward(&self.out, x)
     }
 
-    /// Inference on flex with oneDNN where every width is a multiple of 16
-    /// (the paper config): the maps stay in oneDNN's blocked layout from
-    /// the stem to `out`, each BatchNorm folded into its convolution. The
-    /// reorders to and from NCHW around each convolution cost about a third
-    /// of the convolution itself on the large early maps (BENCHMARKS.md,
+    /// Inference on flex with oneDNN: the maps stay channels-last (NHWC,
+    /// the layout oneDNN's kernels pick for these convolutions) from the
+    /// stem to `out`, each BatchNorm folded into its convolution. The
+    /// reorders to and from NCHW around each convolution cost half as much
+    /// again as the convolution on the large early maps (BENCHMARKS.md,
     /// "Ninth session"). None where it does not apply.
-    fn forward_blocked(&self, images: &Tensor<4>) -> Option<Tensor<4>> {
-        let widths = std::iter::once(&self.stem.conv).chain(self.stages.iter().flatten().map(|b| &b.conv2)).map(|c| c.weight.dims()[0]);
+    fn forward_channels_last(&self, images: &Tensor<4>) -> Option<Tensor<4>> {
         let device = images.device();
-        if device.is_autodiff() || device != Device::flex() || images.dtype() != DType::F32 || !onednn::available() || !widths.into_iter().all(|w| w % 16 == 0) {
+        if device.is_autodiff() || device != Device::flex() || images.dtype() != DType::F32 || !onednn::available() {
             return None;
         }
         let images = read_flex(images.clone());
-        let (mut x, mut dims) = conv_layouts(&self.stem.conv, Some(&self.stem.bn), f32s(&images), images_dims(&images), Layout::Nchw, true, Layout::Blocked16)?;
+        let (mut x, mut dims) = conv_layouts(&self.stem.conv, Some(&self.stem.bn), f32s(&images), images_dims(&images), Layout::Nchw, true, Layout::Nhwc)?;
         for block in self.stages.iter().flatten() {
-            let (y, y_dims) = conv_layouts(&block.conv1, Some(&block.bn1), &x, dims, Layout::Blocked16, true, Layout::Blocked16)?;
-            let (mut y, y_dims) = conv_layouts(&block.conv2, Some(&block.bn2), &y, y_dims, Layout::Blocked16, true, Layout::Blocked16)?;
+            let (y, y_dims) = conv_layouts(&block.conv1, Some(&block.bn1), &x, dims, Layout::Nhwc, true, Layout::Nhwc)?;
+            let (mut y, y_dims) = conv_layouts(&block.conv2, Some(&block.bn2), &y, y_dims, Layout::Nhwc, true, Layout::Nhwc)?;
             let shortcut = match &block.downsample {
-                Some(d) => conv_layouts(&d.conv, Some(&d.bn), &x, dims, Layout::Blocked16, false, Layout::Blocked16)?.0,
+                Some(d) => conv_layouts(&d.conv, Some(&d.bn), &x, dims, Layout::Nhwc, false, Layout::Nhwc)?.0,
                 None => x,
             };
             // ReLU(shortcut + y): element-wise, the same in any layout both share.
@@ -144,7 +143,7 @@ impl Encoder {
             });
             (x, dims) = (y, y_dims);
         }
-        let (out, out_dims) = conv_layouts(&self.out, None, &x, dims, Layout::Blocked16, false, Layout::Nchw)?;
+        let (out, out_dims) = conv_layouts(&self.out, None, &x, dims, Layout::Nhwc, false, Layout::Nchw)?;
         Some(Tensor::from_data(TensorData::new(out, out_dims), &device))
     }
 }
@@ -185,37 +184,36 @@ mod tests {
     use super::*;
     use crate::test_util::{onednn_loaded, randomise_batch_norm};
 
-    /// The paper config's encoder with its maps kept in oneDNN's blocked
-    /// layout against the same encoder on burn's own operations (oneDNN
-    /// suspended), with BatchNorm statistics far from their initial values:
-    /// within 1e-4 of max(1, |value|) per element.
+    /// The encoder with its maps kept channels-last through oneDNN against
+    /// the same encoder on burn's own operations (oneDNN suspended), with
+    /// BatchNorm statistics far from their initial values, for the paper
+    /// and the tiny config: within 1e-4 of max(1, |value|) per element.
     #[test]
-    fn blocked_encoder_matches_the_plain_one() {
+    fn channels_last_encoder_matches_the_plain_one() {
         if !onednn_loaded() {
             return;
         }
         let device = Device::flex();
-        let cfg = RamDepthConfig::paper();
-        let mut encoder = Encoder::new(&cfg, 256, &device);
-        let randomise = randomise_batch_norm;
-        randomise(&mut encoder.stem.bn);
-        for block in encoder.stages.iter_mut().flatten() {
-            randomise(&mut block.bn1);
-            randomise(&mut block.bn2);
-            if let Some(d) = &mut block.downsample {
-                randomise(&mut d.bn);
+        for (cfg, out) in [(RamDepthConfig::paper(), 256), (RamDepthConfig::tiny(), 16)] {
+            let mut encoder = Encoder::new(&cfg, out, &device);
+            randomise_batch_norm(&mut encoder.stem.bn);
+            for block in encoder.stages.iter_mut().flatten() {
+                randomise_batch_norm(&mut block.bn1);
+                randomise_batch_norm(&mut block.bn2);
+                if let Some(d) = &mut block.downsample {
+                    randomise_batch_norm(&mut d.bn);
+                }
             }
+            let images = Tensor::<4>::random([2, 3, 48, 64], Distribution::Normal(0.0, 1.0), &device);
+            let nhwc = encoder.forward_channels_last(&images).expect("flex inference with oneDNN");
+            let plain = onednn::without(|| encoder.forward(images));
+            assert_eq!(nhwc.dims(), [2, out, 6, 8]);
+            let err = ((nhwc - plain.clone()).abs() / plain.abs().clamp_min(1.0)).max().into_scalar::<f32>();
+            assert!(err < 1e-4, "channels-last encoder ({out} features) differs by {err}");
         }
-        let images = Tensor::<4>::random([2, 3, 48, 64], Distribution::Normal(0.0, 1.0), &device);
-        let blocked = encoder.forward_blocked(&images).expect("the paper config's widths are multiples of 16");
-        let plain = onednn::without(|| encoder.forward(images));
-        assert_eq!(blocked.dims(), [2, 256, 6, 8]);
-        let err = ((blocked - plain.clone()).abs() / plain.abs().clamp_min(1.0)).max().into_scalar::<f32>();
-        assert!(err < 1e-4, "blocked encoder differs by {err}");
-        // Training (autodiff) and the tiny config (widths 8 and 12) keep the plain path.
-        let trained = Encoder::new(&cfg, 256, &device.clone().autodiff());
-        assert!(trained.forward_blocked(&Tensor::zeros([1, 3, 16, 16], &device.clone().autodiff())).is_none());
-        let tiny = Encoder::new(&RamDepthConfig::tiny(), 16, &device);
-        assert!(tiny.forward_blocked(&Tensor::zeros([1, 3, 16, 16], &device)).is_none());
+        // Training (autodiff) keeps the plain path.
+        let device = device.autodiff();
+        let trained = Encoder::new(&RamDepthConfig::paper(), 256, &device);
+        assert!(trained.forward_channels_last(&Tensor::zeros([1, 3, 16, 16], &device)).is_none());
     }
 }

@@ -63,8 +63,8 @@ const F32: c_int = 3;
 const TAG_ANY: c_int = 1;
 const TAG_A: c_int = 2;
 const TAG_ABCD: c_int = 5;
-/// `dnnl_aBcd16b`, also called `nChw16c`.
-const TAG_BLOCKED16: c_int = 69;
+/// `dnnl_acdb`, also called `nhwc`.
+const TAG_NHWC: c_int = 20;
 const FORWARD_TRAINING: c_int = 64;
 const FORWARD_INFERENCE: c_int = 96;
 const CONVOLUTION_DIRECT: c_int = 1;
@@ -232,18 +232,18 @@ impl Activation {
 pub enum Layout {
     /// burn's NCHW.
     Nchw,
-    /// oneDNN's `nChw16c`, `[B, C/16, H, W, 16]`, the layout its kernels
-    /// choose for these convolutions: a chain of convolutions that keeps
-    /// its maps in it skips the reorders to and from NCHW around each one.
-    /// Channel counts must be multiples of 16 (no padding).
-    Blocked16,
+    /// NHWC (channels last), the layout oneDNN's AVX-512 kernels (brgconv)
+    /// choose for the encoder's convolutions: a chain of convolutions that
+    /// keeps its maps in it skips the reorders to and from NCHW around each
+    /// one.
+    Nhwc,
 }
 
 impl Layout {
     fn tag(self) -> c_int {
         match self {
             Layout::Nchw => TAG_ABCD,
-            Layout::Blocked16 => TAG_BLOCKED16,
+            Layout::Nhwc => TAG_NHWC,
         }
     }
 }
@@ -682,9 +682,6 @@ pub fn forward_in_layouts(
     activation: Activation,
     output: Layout,
 ) -> Option<Vec<f32>> {
-    for (layout, channels, what) in [(input, g.input[1], "input"), (output, g.weight[0], "output")] {
-        assert!(layout != Layout::Blocked16 || channels % 16 == 0, "oneDNN blocked {what}: {channels} channels, not a multiple of 16");
-    }
     forward_in(g, x, weight, bias, Mode::Inference(activation, [input, output]))
 }
 
