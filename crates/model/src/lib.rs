@@ -4,6 +4,7 @@
 
 pub mod batch_norm;
 pub mod batch_norm_grad;
+mod channels_last;
 pub mod config;
 pub mod correlation;
 pub mod device;

@@ -5,6 +5,7 @@ use burn::module::Module;
 use burn::tensor::activation::{relu, tanh};
 use burn::tensor::{Device, FloatDType, Tensor};
 
+use crate::channels_last;
 use crate::config::RamDepthConfig;
 use crate::correlation::CorrelationVolume;
 use crate::encoder::Encoder;
@@ -164,6 +165,12 @@ impl RamDepth {
             .collect();
 
         let reference_output = encoded.reference_output;
+        if upsampling == Upsampling::LastOnly && channels_last::applies(&reference_output) {
+            if let Some(r) = channels_last::refine(self, &reference_output, &volumes, &geometry, iterations) {
+                let depths = vec![self.upsample_depth(r.depth.clone(), r.hidden, reference_output).cast(FloatDType::F32)];
+                return Prediction { depths, depth_low: r.depth, scores: collect_scores(r.scores, b, &device) };
+            }
+        }
         let mut hidden = tanh(reference_output.clone().slice_dim(1, 0..self.hidden_dim));
         let context = relu(reference_output.clone().slice_dim(1, self.hidden_dim..reference_output.dims()[1]));
         // The depth state is f32 at any precision (16-bit floats step by
@@ -191,11 +198,7 @@ impl RamDepth {
             }
         }
 
-        let scores = scores
-            .into_iter()
-            .map(|s| s.unwrap_or_else(|| Tensor::<1>::full([b], f32::NEG_INFINITY, &device).cast(FloatDType::F32)))
-            .collect();
-        Prediction { depths, depth_low: depth, scores: Tensor::stack(scores, 1) }
+        Prediction { depths, depth_low: depth, scores: collect_scores(scores, b, &device) }
     }
 
     fn upsample_depth(&self, depth: Tensor<4>, hidden: Tensor<4>, reference_output: Tensor<4>) -> Tensor<4> {
@@ -204,6 +207,15 @@ impl RamDepth {
             None => bilinear_upsample(depth),
         }
     }
+}
+
+/// `[B, N]` scores, −∞ for a source no iteration visited.
+fn collect_scores(scores: Vec<Option<Tensor<1>>>, b: usize, device: &Device) -> Tensor<2> {
+    let scores = scores
+        .into_iter()
+        .map(|s| s.unwrap_or_else(|| Tensor::<1>::full([b], f32::NEG_INFINITY, device).cast(FloatDType::F32)))
+        .collect();
+    Tensor::stack(scores, 1)
 }
 
 /// Input height and width must be multiples of the encoder stride.

@@ -685,6 +685,29 @@ pub fn forward_in_layouts(
     forward_in(g, x, weight, bias, Mode::Inference(activation, [input, output]))
 }
 
+/// [`forward_in_layouts`] into the caller's buffer `out` (of the output's
+/// size), so that a loop of convolutions reuses its maps instead of
+/// touching fresh memory on every call. None (and `out` untouched) where
+/// oneDNN does not take it.
+pub fn forward_into(
+    g: &Geometry,
+    x: &[f32],
+    input: Layout,
+    weight: &[f32],
+    bias: &[f32],
+    activation: Activation,
+    output: Layout,
+    out: &mut [f32],
+) -> Option<()> {
+    check_len("input", x, g.input);
+    check_len("weight", weight, g.weight);
+    check_len("output", out, g.output());
+    assert_eq!(bias.len(), g.weight[0], "oneDNN convolution: bias length");
+    with_plan(g, Mode::Inference(activation, [input, output]), |rt, key| unsafe {
+        rt.execute(|p| &p.forward, key, &[x.as_ptr(), weight.as_ptr(), bias.as_ptr()], &[out.as_mut_ptr()]);
+    })
+}
+
 fn forward_in(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, mode: Mode) -> Option<Vec<f32>> {
     check_len("input", x, g.input);
     check_len("weight", weight, g.weight);
