@@ -12,7 +12,15 @@
 //! and whose `m` and `D` parts each iteration writes. The arithmetic is the
 //! model's ([`crate::model::RamDepth::forward`], [`crate::update`]); BatchNorm
 //! is folded into the offset head's convolution, the activations are
-//! oneDNN post-ops. Tested against the plain loop in `model::tests`.
+//! oneDNN post-ops.
+//!
+//! The context is the same in every iteration, so each convolution that
+//! reads it (the two GRUs' z‖r and q, the offset head's first) is split by
+//! input channels: the context's part of its response, bias included, is
+//! computed once, and each iteration convolves only the rest and adds it
+//! (oneDNN's sum post-op, before the activation). A third of the GRUs' and
+//! half of the offset head's work per iteration. Tested against the plain
+//! loop below.
 
 use burn::nn::conv::Conv2d;
 use burn::tensor::{DType, Device, FloatDType, Tensor, TensorData};
@@ -62,21 +70,20 @@ pub(crate) fn refine(
     let pixels = b * hw;
     let weights = Weights::of(model);
     let motion = weights.motion.cout();
-    let gru_in = hd + cx + motion + 1;
-    let offset_in = cx + hd + 1;
+    // The inputs without the context: h ‖ m ‖ D and hidden ‖ D.
+    let gru_in = hd + motion + 1;
+    let offset_in = hd + 1;
     let z = (2 * model.radius + 1).pow(2);
-    assert_eq!(weights.gru[0].q.shape[1], gru_in, "GRU input width");
+    assert_eq!(weights.gru[0].q.rest.shape[1], gru_in, "GRU input width");
 
-    // hidden = tanh(first half), context = ReLU(second half), channels-last,
-    // the context in its slots of the GRU's and the offset head's inputs.
+    // hidden = tanh(first half), context = ReLU(second half), channels-last;
+    // h also in its slot of the GRU input.
     let reference = read_flex(reference_output.clone());
     let planes = f32s(&reference);
     let mut hidden = vec![0f32; pixels * hd];
+    let mut context = vec![0f32; pixels * cx];
     let mut gru = vec![0f32; pixels * gru_in];
-    let mut offset_input = vec![0f32; pixels * offset_in];
-    for (q, ((hidden, gru), offset_input)) in
-        hidden.chunks_exact_mut(hd).zip(gru.chunks_exact_mut(gru_in)).zip(offset_input.chunks_exact_mut(offset_in)).enumerate()
-    {
+    for (q, ((hidden, context), gru)) in hidden.chunks_exact_mut(hd).zip(context.chunks_exact_mut(cx)).zip(gru.chunks_exact_mut(gru_in)).enumerate() {
         let (n, p) = (q / hw, q % hw);
         let channel = |c: usize| planes[(n * out_channels + c) * hw + p];
         for c in 0..hd {
@@ -84,10 +91,17 @@ pub(crate) fn refine(
             gru[c] = hidden[c];
         }
         for c in 0..cx {
-            gru[hd + c] = channel(hd + c).max(0.0);
-            offset_input[c] = gru[hd + c];
+            context[c] = channel(hd + c).max(0.0);
         }
     }
+    let mut offset_input = vec![0f32; pixels * offset_in];
+
+    // The context's share of each convolution that reads it, once.
+    let gru_context = weights.gru.iter().map(|g| g.context_response(&context, grid)).collect::<Option<Vec<_>>>()?;
+    let offset_context = match &weights.offsets {
+        Some(o) => Some(o.conv.context.respond(&context, grid)?),
+        None => None,
+    };
 
     let mut maps = Maps::new(&weights, pixels, z);
     let mut depth = vec![0f32; pixels];
@@ -97,15 +111,15 @@ pub(crate) fn refine(
         let coords = read_flex(project(Tensor::from_data(TensorData::new(depth.clone(), [b, 1, h, w]), &device), &geometry[i]));
 
         // Θ(context ‖ hidden ‖ D), written NCHW for the lookup.
-        let offsets = match &weights.offsets {
-            Some([conv, out]) => {
-                set_channels(&mut offset_input, offset_in, cx, &hidden, hd);
-                set_channels(&mut offset_input, offset_in, cx + hd, &depth, 1);
-                conv.run(&offset_input, grid, Layout::Nhwc, Activation::Relu, Layout::Nhwc, &mut maps.offset_hidden)?;
+        let offsets = match (&weights.offsets, &offset_context) {
+            (Some(OffsetWeights { conv, out }), Some(offset_context)) => {
+                set_channels(&mut offset_input, offset_in, 0, &hidden, hd);
+                set_channels(&mut offset_input, offset_in, hd, &depth, 1);
+                conv.run_after(&offset_input, grid, Activation::Relu, offset_context, &mut maps.offset_hidden)?;
                 out.run(&maps.offset_hidden, grid, Layout::Nhwc, Activation::Identity, Layout::Nchw, &mut maps.offsets)?;
                 Some(&maps.offsets[..])
             }
-            None => None,
+            _ => None,
         };
         let volume = read_flex(volumes[i].volume.clone());
         let corr = Window::new(grid, model.radius, f32s(&coords), offsets).read(f32s(&volume));
@@ -123,12 +137,12 @@ pub(crate) fn refine(
         set_channels(&mut maps.motion_input, c1 + d1, 0, &maps.corr1, c1);
         set_channels(&mut maps.motion_input, c1 + d1, c1, &maps.depth1, d1);
         weights.motion.run(&maps.motion_input, grid, Layout::Nhwc, Activation::Relu, Layout::Nhwc, &mut maps.motion)?;
-        set_channels(&mut gru, gru_in, hd + cx, &maps.motion, motion);
-        set_channels(&mut gru, gru_in, hd + cx + motion, &depth, 1);
+        set_channels(&mut gru, gru_in, hd, &maps.motion, motion);
+        set_channels(&mut gru, gru_in, hd + motion, &depth, 1);
 
         // Each GRU step leaves the new h in its input's h slot too.
-        for step in &weights.gru {
-            step.run(&mut gru, gru_in, &mut hidden, grid, &mut maps)?;
+        for (step, context) in weights.gru.iter().zip(&gru_context) {
+            step.run(&mut gru, gru_in, &mut hidden, grid, context, &mut maps)?;
         }
 
         let [head0, head1] = &weights.head;
@@ -152,6 +166,33 @@ fn set_channels(dst: &mut [f32], channels: usize, at: usize, src: &[f32], width:
             dst[at..at + width].copy_from_slice(src);
         }
     });
+}
+
+/// Copies `src` into `dst` (of the same length) in parallel.
+fn copy(dst: &mut [f32], src: &[f32]) {
+    const CHUNK: usize = 1 << 15;
+    dst.par_chunks_mut(CHUNK).zip(src.par_chunks(CHUNK)).for_each(|(d, s)| d.copy_from_slice(s));
+}
+
+/// A convolution that reads the context, split by input channels: the
+/// context's part (with the bias), run once per forward, and the rest
+/// (without), run every iteration on top of it.
+struct SplitConv {
+    context: ConvWeights,
+    rest: ConvWeights,
+}
+
+impl SplitConv {
+    fn new(conv: ConvWeights, context: std::ops::Range<usize>) -> Self {
+        let (context, rest) = conv.split(context);
+        Self { context, rest }
+    }
+
+    /// `activation`(rest(x) + `context_response`) into `out`.
+    fn run_after(&self, x: &[f32], grid: [usize; 3], activation: Activation, context_response: &[f32], out: &mut [f32]) -> Option<()> {
+        copy(out, context_response);
+        self.rest.run_accumulating(x, grid, activation, out)
+    }
 }
 
 /// One stride-1 convolution's f32 weights, read once per forward.
@@ -197,6 +238,40 @@ impl ConvWeights {
         self.shape[0]
     }
 
+    /// (the input channels `part` with the bias, the others without it).
+    fn split(&self, part: std::ops::Range<usize>) -> (Self, Self) {
+        let [cout, cin, kh, kw] = self.shape;
+        let k = kh * kw;
+        let pick = |inside: bool| -> Vec<f32> {
+            let mut picked = Vec::new();
+            for o in 0..cout {
+                for c in (0..cin).filter(|c| part.contains(c) == inside) {
+                    picked.extend_from_slice(&self.weight[(o * cin + c) * k..][..k]);
+                }
+            }
+            picked
+        };
+        let with = |weight: Vec<f32>, bias: Vec<f32>| {
+            let channels = weight.len() / (cout * k);
+            Self { weight, shape: [cout, channels, kh, kw], bias, padding: self.padding }
+        };
+        (with(pick(true), self.bias.clone()), with(pick(false), vec![0.0; cout]))
+    }
+
+    /// The convolution of the channels-last `x`, without activation, into a
+    /// fresh channels-last map.
+    fn respond(&self, x: &[f32], [b, h, w]: [usize; 3]) -> Option<Vec<f32>> {
+        let mut out = vec![0f32; b * h * w * self.cout()];
+        self.run(x, [b, h, w], Layout::Nhwc, Activation::Identity, Layout::Nhwc, &mut out)?;
+        Some(out)
+    }
+
+    /// `activation`(conv(x) + out), all channels-last.
+    fn run_accumulating(&self, x: &[f32], [b, h, w]: [usize; 3], activation: Activation, out: &mut [f32]) -> Option<()> {
+        let g = Geometry { input: [b, self.shape[1], h, w], weight: self.shape, stride: [1, 1], padding: self.padding, dilation: [1, 1] };
+        onednn::forward_accumulate_into(&g, x, Layout::Nhwc, &self.weight, &self.bias, activation, Layout::Nhwc, out)
+    }
+
     /// The convolution of `x` (`[B, C_in, h, w]` in layout `input`) into
     /// `out` (in layout `output`), `activation` applied in oneDNN's kernel.
     fn run(&self, x: &[f32], [b, h, w]: [usize; 3], input: Layout, activation: Activation, output: Layout, out: &mut [f32]) -> Option<()> {
@@ -205,23 +280,38 @@ impl ConvWeights {
     }
 }
 
-/// A ConvGRU's convolutions: z and r stacked, and q.
+/// A ConvGRU's convolutions: z and r stacked, and q, each split into the
+/// context's part and the rest (h or r·h, m, D).
 struct GruWeights {
-    zr: ConvWeights,
-    q: ConvWeights,
+    zr: SplitConv,
+    q: SplitConv,
+}
+
+/// A GRU's z‖r and q responses to the context.
+struct GruContext {
+    zr: Vec<f32>,
+    q: Vec<f32>,
 }
 
 impl GruWeights {
-    fn of(gru: &ConvGru) -> Self {
-        Self { zr: ConvWeights::stacked(&[&gru.convz, &gru.convr]), q: ConvWeights::of(&gru.convq, None) }
+    /// `context`: the context's input channels (after h).
+    fn of(gru: &ConvGru, context: std::ops::Range<usize>) -> Self {
+        Self {
+            zr: SplitConv::new(ConvWeights::stacked(&[&gru.convz, &gru.convr]), context.clone()),
+            q: SplitConv::new(ConvWeights::of(&gru.convq, None), context),
+        }
     }
 
-    /// One GRU step on `input` (`[P, gru_in]`, its first `hidden` channels
-    /// holding h on entry): h ← h + z·(q − h), into `hidden` and into
-    /// `input`'s h slot for the next step.
-    fn run(&self, input: &mut [f32], gru_in: usize, hidden: &mut [f32], grid: [usize; 3], maps: &mut Maps) -> Option<()> {
-        let hd = self.q.cout();
-        self.zr.run(input, grid, Layout::Nhwc, Activation::Sigmoid, Layout::Nhwc, &mut maps.zr)?;
+    fn context_response(&self, context: &[f32], grid: [usize; 3]) -> Option<GruContext> {
+        Some(GruContext { zr: self.zr.context.respond(context, grid)?, q: self.q.context.respond(context, grid)? })
+    }
+
+    /// One GRU step on `input` (`[P, gru_in]`, h ‖ m ‖ D, its first `hidden`
+    /// channels holding h on entry): h ← h + z·(q − h), into `hidden` and
+    /// into `input`'s h slot for the next step.
+    fn run(&self, input: &mut [f32], gru_in: usize, hidden: &mut [f32], grid: [usize; 3], context: &GruContext, maps: &mut Maps) -> Option<()> {
+        let hd = self.q.rest.cout();
+        self.zr.run_after(input, grid, Activation::Sigmoid, &context.zr, &mut maps.zr)?;
         // The h slot ← r·h, the candidate's input.
         input.par_chunks_mut(gru_in * PIXEL_CHUNK).zip(maps.zr.par_chunks(2 * hd * PIXEL_CHUNK)).zip(hidden.par_chunks(hd * PIXEL_CHUNK)).for_each(
             |((x, zr), h)| {
@@ -232,7 +322,7 @@ impl GruWeights {
                 }
             },
         );
-        self.q.run(input, grid, Layout::Nhwc, Activation::Tanh, Layout::Nhwc, &mut maps.q)?;
+        self.q.run_after(input, grid, Activation::Tanh, &context.q, &mut maps.q)?;
         input
             .par_chunks_mut(gru_in * PIXEL_CHUNK)
             .zip(hidden.par_chunks_mut(hd * PIXEL_CHUNK))
@@ -249,9 +339,15 @@ impl GruWeights {
     }
 }
 
+/// The offset head's convolutions, the first split at the context.
+struct OffsetWeights {
+    conv: SplitConv,
+    out: ConvWeights,
+}
+
 /// The update's weights, read once per forward.
 struct Weights {
-    offsets: Option<[ConvWeights; 2]>,
+    offsets: Option<OffsetWeights>,
     corr: [ConvWeights; 2],
     depth: [ConvWeights; 2],
     motion: ConvWeights,
@@ -263,12 +359,18 @@ impl Weights {
     fn of(model: &RamDepth) -> Self {
         let u = &model.update;
         let plain = |c: &Conv2d| ConvWeights::of(c, None);
+        let (hd, cx) = (model.hidden_dim, u.gru_h.convq.weight.dims()[1] - model.hidden_dim - u.motion.weight.dims()[0] - 1);
         Self {
-            offsets: model.offsets.as_ref().map(|o| [ConvWeights::of(&o.conv.conv, Some(&o.conv.bn)), plain(&o.out)]),
+            // Input context ‖ hidden ‖ D.
+            offsets: model.offsets.as_ref().map(|o| OffsetWeights {
+                conv: SplitConv::new(ConvWeights::of(&o.conv.conv, Some(&o.conv.bn)), 0..cx),
+                out: plain(&o.out),
+            }),
             corr: [plain(&u.corr0), plain(&u.corr1)],
             depth: [plain(&u.depth0), plain(&u.depth1)],
             motion: plain(&u.motion),
-            gru: [GruWeights::of(&u.gru_h), GruWeights::of(&u.gru_v)],
+            // Input h ‖ context ‖ m ‖ D.
+            gru: [GruWeights::of(&u.gru_h, hd..hd + cx), GruWeights::of(&u.gru_v, hd..hd + cx)],
             head: [plain(&u.head0), plain(&u.head1)],
         }
     }
@@ -294,9 +396,9 @@ struct Maps {
 impl Maps {
     fn new(w: &Weights, pixels: usize, z: usize) -> Self {
         let map = |c: usize| vec![0f32; pixels * c];
-        let hd = w.gru[0].q.cout();
+        let hd = w.gru[0].q.rest.cout();
         Self {
-            offset_hidden: map(w.offsets.as_ref().map_or(0, |[c, _]| c.cout())),
+            offset_hidden: map(w.offsets.as_ref().map_or(0, |o| o.conv.rest.cout())),
             offsets: map(w.offsets.as_ref().map_or(0, |_| 2 * z)),
             corr0: map(w.corr[0].cout()),
             corr1: map(w.corr[1].cout()),

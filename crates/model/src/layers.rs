@@ -1,5 +1,7 @@
 //! Small building blocks shared by the model's parts.
 
+use std::ops::Range;
+
 use burn::module::Param;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::PaddingConfig2d;
@@ -178,36 +180,75 @@ pub fn add_relu(x: Tensor<4>, y: Tensor<4>) -> Tensor<4> {
 /// padding; biased) run as one, their output channels concatenated in order:
 /// one im2col and one larger GEMM instead of one each.
 pub fn fused_conv_forward(convs: &[&Conv2d], x: Tensor<4>) -> Tensor<4> {
+    let (weight, bias, first) = stacked(convs);
+    conv_tensors(x, weight, bias, first.stride, explicit_padding(first), first.dilation)
+}
+
+/// The convolutions `convs` (of one geometry, stacked as in
+/// [`fused_conv_forward`]) over the input channels `part` of their input,
+/// with their biases: `x` holds only those channels. With [`conv_rest`] it
+/// splits a convolution over a concatenation whose part `part` is the same
+/// in every iteration (the context, the reference-encoder output), so that
+/// its share is computed once per forward.
+pub fn conv_part(convs: &[&Conv2d], part: Range<usize>, x: Tensor<4>) -> Tensor<4> {
+    let (weight, bias, first) = stacked(convs);
+    let padding = explicit_padding(first);
+    conv_tensors(x, weight.slice_dim(1, part), bias, first.stride, padding, first.dilation)
+}
+
+/// The same convolutions over the other input channels (`x`, in their
+/// order), without biases, plus `part_response` from [`conv_part`]: equal
+/// to the convolutions of the whole concatenation.
+pub fn conv_rest(convs: &[&Conv2d], part: Range<usize>, x: Tensor<4>, part_response: Tensor<4>) -> Tensor<4> {
+    let (weight, bias, first) = stacked(convs);
+    let cin = weight.dims()[1];
+    let pieces: Vec<Tensor<4>> =
+        [0..part.start, part.end..cin].into_iter().filter(|r| !r.is_empty()).map(|r| weight.clone().slice_dim(1, r)).collect();
+    let weight = if pieces.len() == 1 { pieces.into_iter().next().expect("one piece") } else { Tensor::cat(pieces, 1) };
+    let padding = explicit_padding(first);
+    conv_tensors(x, weight, bias.zeros_like(), first.stride, padding, first.dilation) + part_response
+}
+
+/// The weights and biases of `convs` stacked by output channel, and the first
+/// (whose geometry they all share).
+fn stacked<'a>(convs: &[&'a Conv2d]) -> (Tensor<4>, Tensor<1>, &'a Conv2d) {
     let first = convs[0];
-    let PaddingConfig2d::Explicit(top, left, bottom, right) = first.padding else {
-        panic!("fused convolutions need explicit padding");
-    };
     for c in convs {
         assert!(
-            c.kernel_size == first.kernel_size
-                && c.stride == first.stride
-                && c.dilation == first.dilation
-                && c.groups == 1
-                && c.padding == first.padding
-                && c.bias.is_some(),
-            "fused convolutions must share their geometry"
+            c.kernel_size == first.kernel_size && c.stride == first.stride && c.dilation == first.dilation && c.groups == 1 && c.padding == first.padding,
+            "stacked convolutions must share their geometry"
         );
     }
+    let bias = |c: &Conv2d| c.bias.as_ref().expect("a biased convolution").val();
+    if convs.len() == 1 {
+        return (first.weight.val(), bias(first), first);
+    }
     let weight = Tensor::cat(convs.iter().map(|c| c.weight.val()).collect(), 0);
-    let bias = Tensor::cat(convs.iter().map(|c| c.bias.as_ref().expect("biased").val()).collect(), 0);
-    let padding = [(top, bottom), (left, right)];
+    (weight, Tensor::cat(convs.iter().map(|c| bias(c)).collect(), 0), first)
+}
+
+/// A convolution of `x` by the given weight and bias tensors (one group),
+/// on the fastest path that takes it, as [`conv_forward`] does for a layer.
+pub fn conv_tensors(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Tensor<1>,
+    stride: [usize; 2],
+    padding: [(usize, usize); 2],
+    dilation: [usize; 2],
+) -> Tensor<4> {
     if onednn_conv::applies(&x, &weight, 1) {
-        if let Some(y) = onednn_conv::conv2d(x.clone(), weight.clone(), Some(bias.clone()), first.stride, padding, first.dilation) {
+        if let Some(y) = onednn_conv::conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation) {
             return y;
         }
     }
-    if shifted_conv::applies(&x, &weight, first.stride, first.dilation, 1) {
+    if shifted_conv::applies(&x, &weight, stride, dilation, 1) {
         return conv2d_shifted(x, weight, Some(bias), padding);
     }
-    if shifted_conv_grad::applies(&x, &weight, first.stride, first.dilation, 1, padding) {
+    if shifted_conv_grad::applies(&x, &weight, stride, dilation, 1, padding) {
         return conv2d_shifted_autodiff(x, weight, bias, padding);
     }
-    let options = ConvOptions::new_with_padding(first.stride, [(top, bottom), (left, right)], first.dilation, 1);
+    let options = ConvOptions::new_with_padding(stride, padding, dilation, 1);
     if needs_wide_weight_gradient(&weight, &x) {
         return conv2d_wide(x, weight, Some(bias), options);
     }

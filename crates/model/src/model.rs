@@ -165,9 +165,12 @@ impl RamDepth {
             .collect();
 
         let reference_output = encoded.reference_output;
+        // The upsampler's response to the reference output, once: no
+        // iteration changes it (`ConvexUpsampler::reference_response`).
+        let upsample_reference = self.upsample.as_ref().map(|u| u.reference_response(reference_output.clone()));
         if upsampling == Upsampling::LastOnly && channels_last::applies(&reference_output) {
             if let Some(r) = channels_last::refine(self, &reference_output, &volumes, &geometry, iterations) {
-                let depths = vec![self.upsample_depth(r.depth.clone(), r.hidden, reference_output).cast(FloatDType::F32)];
+                let depths = vec![self.upsample_depth(r.depth.clone(), r.hidden, &upsample_reference).cast(FloatDType::F32)];
                 return Prediction { depths, depth_low: r.depth, scores: collect_scores(r.scores, b, &device) };
             }
         }
@@ -193,7 +196,7 @@ impl RamDepth {
             hidden = h_new;
             depth = depth + delta.cast(FloatDType::F32);
             if upsampling == Upsampling::EveryIteration || s + 1 == iterations {
-                let up = self.upsample_depth(depth.clone().cast(work), hidden.clone(), reference_output.clone());
+                let up = self.upsample_depth(depth.clone().cast(work), hidden.clone(), &upsample_reference);
                 depths.push(up.cast(FloatDType::F32));
             }
         }
@@ -201,10 +204,11 @@ impl RamDepth {
         Prediction { depths, depth_low: depth, scores: collect_scores(scores, b, &device) }
     }
 
-    fn upsample_depth(&self, depth: Tensor<4>, hidden: Tensor<4>, reference_output: Tensor<4>) -> Tensor<4> {
-        match &self.upsample {
-            Some(up) => up.forward(depth, hidden, reference_output),
-            None => bilinear_upsample(depth),
+    /// `reference_response`: the upsampler's [`ConvexUpsampler::reference_response`].
+    fn upsample_depth(&self, depth: Tensor<4>, hidden: Tensor<4>, reference_response: &Option<Tensor<4>>) -> Tensor<4> {
+        match (&self.upsample, reference_response) {
+            (Some(up), Some(r)) => up.forward_with(depth, hidden, r.clone()),
+            _ => bilinear_upsample(depth),
         }
     }
 }

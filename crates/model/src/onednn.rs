@@ -135,6 +135,7 @@ api! {
     dnnl_post_ops_create: fn(*mut Handle) -> Status;
     dnnl_post_ops_destroy: fn(Handle) -> Status;
     dnnl_post_ops_append_eltwise: fn(Handle, f32, c_int, f32, f32) -> Status;
+    dnnl_post_ops_append_sum: fn(Handle, f32) -> Status;
     dnnl_primitive_desc_query_md: fn(Handle, c_int, c_int) -> *const MemoryDesc;
     dnnl_primitive_desc_destroy: fn(Handle) -> Status;
     dnnl_primitive_create: fn(*mut Handle, Handle) -> Status;
@@ -249,11 +250,13 @@ impl Layout {
 }
 
 /// What a plan serves: training (forward and both backwards, NCHW, no
-/// post-op) or inference with a post-op, between the given layouts.
+/// post-op) or inference with a post-op, between the given layouts; with
+/// `true` the convolution adds to what its output buffer holds before the
+/// post-op ([`forward_accumulate_into`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 enum Mode {
     Training,
-    Inference(Activation, [Layout; 2]),
+    Inference(Activation, [Layout; 2], bool),
 }
 
 /// One argument of a primitive: its layout in burn's tensor and in oneDNN's
@@ -409,17 +412,21 @@ impl Runtime {
     }
 
     /// The primitive descriptor of `desc` (None if oneDNN has no kernel for
-    /// it), with `activation` as its post-op.
-    fn primitive_desc(&self, desc: &OpDesc, hint: Handle, activation: Activation) -> Option<Handle> {
+    /// it), with `activation` as its post-op, after a sum with the output
+    /// buffer's contents if `accumulate`.
+    fn primitive_desc(&self, desc: &OpDesc, hint: Handle, activation: Activation, accumulate: bool) -> Option<Handle> {
         let api = &self.api;
         let mut pd = std::ptr::null_mut();
         unsafe {
             let mut attr = std::ptr::null_mut();
-            if let Some(algorithm) = activation.algorithm() {
+            if activation.algorithm().is_some() || accumulate {
                 check((api.dnnl_primitive_attr_create)(&mut attr))?;
                 let mut ops = std::ptr::null_mut();
                 let made = check((api.dnnl_post_ops_create)(&mut ops)).and_then(|()| {
-                    let set = check((api.dnnl_post_ops_append_eltwise)(ops, 1.0, algorithm, 0.0, 0.0))
+                    let sum = if accumulate { check((api.dnnl_post_ops_append_sum)(ops, 1.0)) } else { Some(()) };
+                    let eltwise = |algorithm| check((api.dnnl_post_ops_append_eltwise)(ops, 1.0, algorithm, 0.0, 0.0));
+                    let set = sum
+                        .and_then(|()| activation.algorithm().map_or(Some(()), eltwise))
                         .and_then(|()| check((api.dnnl_primitive_attr_set_post_ops)(attr, ops)));
                     (api.dnnl_post_ops_destroy)(ops);
                     set
@@ -484,18 +491,18 @@ impl Runtime {
 
     /// The primitive descriptor initialised by `init` (a `*_desc_init` call
     /// on the descriptor it is given), with `hint` as its forward.
-    fn described(&self, init: impl FnOnce(*mut OpDesc) -> Status, hint: Handle, activation: Activation) -> Option<Handle> {
+    fn described(&self, init: impl FnOnce(*mut OpDesc) -> Status, hint: Handle, activation: Activation, accumulate: bool) -> Option<Handle> {
         let mut desc = Box::new(OpDesc([0; OP_DESC_BYTES]));
         check(init(&mut *desc))?;
-        self.primitive_desc(&desc, hint, activation)
+        self.primitive_desc(&desc, hint, activation, accumulate)
     }
 
     /// The primitives of `g` (training: with the two backward ones), or
     /// None where oneDNN lacks a kernel.
     fn plan(&self, g: &Geometry, mode: Mode) -> Option<Plan> {
-        let (training, activation, [input, output]) = match mode {
-            Mode::Training => (true, Activation::Identity, [Layout::Nchw; 2]),
-            Mode::Inference(a, layouts) => (false, a, layouts),
+        let (training, activation, [input, output], accumulate) = match mode {
+            Mode::Training => (true, Activation::Identity, [Layout::Nchw; 2], false),
+            Mode::Inference(a, layouts, accumulate) => (false, a, layouts, accumulate),
         };
         let any = |shape: &[usize]| self.plain(shape, TAG_ANY).map(|(md, _)| md);
         let [x, w, y] = [(g.input, input.tag()), (g.weight, TAG_ABCD), (g.output(), output.tag())].map(|(s, tag)| self.plain(&s, tag).map(|(md, _)| md));
@@ -513,14 +520,19 @@ impl Runtime {
             |d| unsafe { (api.dnnl_dilated_convolution_forward_desc_init)(d, prop, CONVOLUTION_DIRECT, &xa, &wa, &b, &ya, st, di, l, r) },
             std::ptr::null_mut(),
             activation,
+            accumulate,
         )?;
         let result = (|| {
             let forward = self.step(fpd, &[(QUERY_SRC, ARG_SRC, x), (QUERY_WEIGHTS, ARG_WEIGHTS, w), (0, ARG_BIAS, b)], &[(QUERY_DST, ARG_DST, y)])?;
+            // The sum reads the kernel's own output buffer: it must be the caller's.
+            if accumulate && forward.outputs[0].reorder.is_some() {
+                return None;
+            }
             if !training {
                 return Some(Plan { forward, backward_data: None, backward_weights: None });
             }
             let backward = |init: &dyn Fn(*mut OpDesc) -> Status, inputs: &[_], outputs: &[_]| {
-                let pd = self.described(init, fpd, Activation::Identity)?;
+                let pd = self.described(init, fpd, Activation::Identity, false)?;
                 let step = self.step(pd, inputs, outputs);
                 unsafe { (api.dnnl_primitive_desc_destroy)(pd) };
                 step
@@ -661,14 +673,14 @@ fn check_len(what: &str, data: &[f32], shape: [usize; 4]) {
 /// `training` plans the backward too (oneDNN's training forward may keep
 /// other layouts). None where oneDNN is not loaded or lacks a kernel.
 pub fn forward(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, training: bool) -> Option<Vec<f32>> {
-    let mode = if training { Mode::Training } else { Mode::Inference(Activation::Identity, [Layout::Nchw; 2]) };
+    let mode = if training { Mode::Training } else { Mode::Inference(Activation::Identity, [Layout::Nchw; 2], false) };
     forward_in(g, x, weight, bias, mode)
 }
 
 /// The inference forward followed by `activation`, which oneDNN applies
 /// inside its kernel. None where oneDNN is not loaded or lacks a kernel.
 pub fn forward_activated(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, activation: Activation) -> Option<Vec<f32>> {
-    forward_in(g, x, weight, bias, Mode::Inference(activation, [Layout::Nchw; 2]))
+    forward_in(g, x, weight, bias, Mode::Inference(activation, [Layout::Nchw; 2], false))
 }
 
 /// [`forward_activated`] with the input and the output in the given
@@ -682,7 +694,7 @@ pub fn forward_in_layouts(
     activation: Activation,
     output: Layout,
 ) -> Option<Vec<f32>> {
-    forward_in(g, x, weight, bias, Mode::Inference(activation, [input, output]))
+    forward_in(g, x, weight, bias, Mode::Inference(activation, [input, output], false))
 }
 
 /// [`forward_in_layouts`] into the caller's buffer `out` (of the output's
@@ -699,11 +711,33 @@ pub fn forward_into(
     output: Layout,
     out: &mut [f32],
 ) -> Option<()> {
+    forward_into_mode(g, x, weight, bias, out, Mode::Inference(activation, [input, output], false))
+}
+
+/// [`forward_into`] that adds the convolution to what `out` holds (in
+/// layout `output`), then applies `activation`: a convolution over a
+/// channel concatenation whose other part's response is already in `out`.
+/// None where oneDNN does not take it, or would need a layout of its own
+/// for the output.
+pub fn forward_accumulate_into(
+    g: &Geometry,
+    x: &[f32],
+    input: Layout,
+    weight: &[f32],
+    bias: &[f32],
+    activation: Activation,
+    output: Layout,
+    out: &mut [f32],
+) -> Option<()> {
+    forward_into_mode(g, x, weight, bias, out, Mode::Inference(activation, [input, output], true))
+}
+
+fn forward_into_mode(g: &Geometry, x: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32], mode: Mode) -> Option<()> {
     check_len("input", x, g.input);
     check_len("weight", weight, g.weight);
     check_len("output", out, g.output());
     assert_eq!(bias.len(), g.weight[0], "oneDNN convolution: bias length");
-    with_plan(g, Mode::Inference(activation, [input, output]), |rt, key| unsafe {
+    with_plan(g, mode, |rt, key| unsafe {
         rt.execute(|p| &p.forward, key, &[x.as_ptr(), weight.as_ptr(), bias.as_ptr()], &[out.as_mut_ptr()]);
     })
 }
