@@ -6,6 +6,7 @@ pub mod batch_norm;
 pub mod batch_norm_grad;
 mod channels_last;
 pub mod config;
+pub mod convex_grad;
 pub mod correlation;
 pub mod device;
 pub mod encoder;

@@ -8,6 +8,7 @@ use burn::tensor::ops::{InterpolateMode, InterpolateOptions, PadMode};
 use burn::tensor::{Device, Tensor};
 
 use crate::config::RamDepthConfig;
+use crate::convex_grad::{self, convex_combination};
 use crate::geometry::SCALE;
 use crate::layers::{conv_forward, conv_k, conv_part, conv_rest};
 
@@ -53,20 +54,32 @@ impl ConvexUpsampler {
     /// [`Self::forward`] with the reference's part of conv0 given
     /// ([`Self::reference_response`]).
     pub fn forward_with(&self, depth: Tensor<4>, hidden: Tensor<4>, reference_response: Tensor<4>) -> Tensor<4> {
-        let [b, _, h, w] = depth.dims();
-        let s = SCALE;
-        let mask = conv_forward(&self.conv1, relu(self.conv0_response(hidden, reference_response))).mul_scalar(0.25);
-        // channel k·64 + 8a + b → [B, k, a·8+b, h, w], softmax over k
-        let mask = softmax(mask.reshape([b, 9, s * s, h, w]), 1);
-        let padded = depth.pad([(1, 1), (1, 1)], PadMode::Constant(0.0));
-        let neighbours: Vec<Tensor<4>> = (0..9)
-            .map(|k| padded.clone().slice_dim(2, k / 3..k / 3 + h).slice_dim(3, k % 3..k % 3 + w))
-            .collect();
-        let neighbours = Tensor::cat(neighbours, 1).reshape([b, 9, 1, h, w]);
-        let up: Tensor<5> = (mask * neighbours).sum_dim(1).reshape([b, s, s, h, w]);
-        // [B, a, b, y, x] → [B, y, a, x, b] → [B, 1, 8h, 8w]
-        up.permute([0, 3, 1, 4, 2]).reshape([b, 1, h * s, w * s])
+        let mask = conv_forward(&self.conv1, relu(self.conv0_response(hidden, reference_response)));
+        if convex_grad::applies(&mask, &depth) {
+            return convex_combination(mask, depth, MASK_SCALE);
+        }
+        convex_combination_composed(mask.mul_scalar(MASK_SCALE), depth)
     }
+}
+
+/// The mask's logits are 0.25 · conv1(·) (SPEC).
+const MASK_SCALE: f32 = 0.25;
+
+/// The combination of burn's operations, for every backend:
+/// `mask` (the logits) `[B, 9·64, h, w]`, `depth` `[B, 1, h, w]` → `[B, 1, 8h, 8w]`.
+pub fn convex_combination_composed(mask: Tensor<4>, depth: Tensor<4>) -> Tensor<4> {
+    let [b, _, h, w] = depth.dims();
+    let s = SCALE;
+    // channel k·64 + 8a + b → [B, k, a·8+b, h, w], softmax over k
+    let mask = softmax(mask.reshape([b, 9, s * s, h, w]), 1);
+    let padded = depth.pad([(1, 1), (1, 1)], PadMode::Constant(0.0));
+    let neighbours: Vec<Tensor<4>> = (0..9)
+        .map(|k| padded.clone().slice_dim(2, k / 3..k / 3 + h).slice_dim(3, k % 3..k % 3 + w))
+        .collect();
+    let neighbours = Tensor::cat(neighbours, 1).reshape([b, 9, 1, h, w]);
+    let up: Tensor<5> = (mask * neighbours).sum_dim(1).reshape([b, s, s, h, w]);
+    // [B, a, b, y, x] → [B, y, a, x, b] → [B, 1, 8h, 8w]
+    up.permute([0, 3, 1, 4, 2]).reshape([b, 1, h * s, w * s])
 }
 
 /// The `convex_upsampling = false` ablation: bilinear ×8 (align corners).
@@ -84,6 +97,38 @@ mod tests {
 
     use super::*;
     use crate::test_util::relative_l2;
+
+    /// The one-loop combination (flex) against burn's composition on the
+    /// same device, with logits spread over ±10 and depths of both signs,
+    /// on two images with edges: the depth within 1e-5 of max(1, |v|), and
+    /// under autodiff the gradients of the mask and the depth within 1e-5
+    /// relative L2.
+    #[test]
+    fn one_loop_combination_matches_the_composed_one() {
+        for device in [Device::flex(), Device::flex().autodiff()] {
+            let (h, w) = (5, 7);
+            let leaf = |shape: [usize; 4], std: f64| {
+                let t = Tensor::<4>::random(shape, Distribution::Normal(0.0, std), &device);
+                if device.is_autodiff() { t.require_grad() } else { t }
+            };
+            let mask = leaf([2, 9 * SCALE * SCALE, h, w], 10.0);
+            let depth = leaf([2, 1, h, w], 2.0);
+            assert!(convex_grad::applies(&mask, &depth));
+            let ours = convex_combination(mask.clone(), depth.clone(), MASK_SCALE);
+            let composed = convex_combination_composed(mask.clone().mul_scalar(MASK_SCALE), depth.clone());
+            assert_eq!(ours.dims(), [2, 1, SCALE * h, SCALE * w]);
+            let err = ((ours.clone() - composed.clone()).abs() / composed.clone().abs().clamp_min(1.0)).max().into_scalar::<f32>();
+            assert!(err < 1e-5, "{device:?}: the combinations differ by {err}");
+            if device.is_autodiff() {
+                let g = Tensor::<4>::random(ours.dims(), Distribution::Normal(0.0, 1.0), &device);
+                let (go, gc) = ((ours * g.clone()).sum().backward(), (composed * g).sum().backward());
+                for (what, t) in [("mask", mask), ("depth", depth)] {
+                    let err = relative_l2(t.grad(&go).expect("a gradient"), t.grad(&gc).expect("a gradient"));
+                    assert!(err < 1e-5, "gradient of the {what} differs by {err}");
+                }
+            }
+        }
+    }
 
     /// conv0 split into its hidden and reference parts equals conv0 of the
     /// concatenation (SPEC), on flex and ndarray, within 1e-5 of max(1, |v|);

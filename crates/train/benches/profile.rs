@@ -3,7 +3,7 @@
 //! matmuls and the fused GRU gates. Run one at a time (they time the
 //! machine):
 //!
-//! `cargo bench --workspace --profile dev --bench profile -- stage|conv|matmul|conv_backward|gru_fusion|weight_grad|lookup_backward`
+//! `cargo bench --workspace --profile dev --bench profile -- stage|conv|matmul|conv_backward|gru_fusion|weight_grad|lookup_backward|upsample_train`
 //!
 //! `stage` takes its size and iterations from `RAMDEPTH_PROFILE`
 //! (`HxW,iterations`, default `384x512,8`). flex is eager, but each timer
@@ -403,6 +403,56 @@ fn lookup_backward_profile() {
     );
 }
 
+/// The convex upsampler in a training step's iteration (32×40 grid,
+/// forward and backward): all of it against its convolutions alone, the
+/// rest being the softmax-weighted combination of the neighbours.
+fn upsample_train_profile() {
+    use ramdepth_model::layers::conv_rest;
+    let device = Device::flex().autodiff();
+    let model = RamDepthConfig::paper().init(&device);
+    let up = model.upsample.as_ref().unwrap();
+    let (h, w) = (32, 40);
+    let random = |c: usize| Tensor::<4>::random([1, c, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device).require_grad();
+    let (hidden, reference, depth) = (random(128), random(256), random(1));
+    // The reference's share (once per step in training) is recomputed in
+    // both: a backward consumes its graph.
+    let shared = || up.reference_response(reference.clone().detach());
+    let whole = || up.forward_with(depth.clone(), hidden.clone(), shared());
+    let convs = || conv_forward(&up.conv1, relu(conv_rest(&[&up.conv0], 128..384, hidden.clone(), shared()))).mul_scalar(0.25);
+    let run = |f: &dyn Fn() -> Tensor<4>| {
+        let start = Instant::now();
+        let y = f();
+        let grads = (y.clone() * y).sum().backward();
+        let _ = hidden.grad(&grads).unwrap().into_data();
+        start.elapsed().as_secs_f64()
+    };
+    let mask = Tensor::<4>::random([1, 576, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device).require_grad();
+    let alone = |composed: bool| {
+        let start = Instant::now();
+        let y = if composed {
+            ramdepth_model::upsample::convex_combination_composed(mask.clone().mul_scalar(0.25), depth.clone())
+        } else {
+            ramdepth_model::convex_grad::convex_combination(mask.clone(), depth.clone(), 0.25)
+        };
+        let grads = (y.clone() * y).sum().backward();
+        let _ = mask.grad(&grads).unwrap().into_data();
+        start.elapsed().as_secs_f64()
+    };
+    let reps = 10;
+    let mut t = [0.0; 4];
+    for _ in 0..reps {
+        t[0] += run(&whole);
+        t[1] += run(&convs);
+        t[2] += alone(false);
+        t[3] += alone(true);
+    }
+    let ms = |v: f64| 1e3 * v / reps as f64;
+    println!(
+        "upsampler per training iteration (32x40, forward + backward, mean of {reps}): all {:.2} ms, its convolutions {:.2} ms; the combination alone {:.2} ms (burn's operations: {:.2} ms)",
+        ms(t[0]), ms(t[1]), ms(t[2]), ms(t[3])
+    );
+}
+
 fn main() {
     let which = std::env::args().skip(1).find(|a| !a.starts_with('-')).unwrap_or_else(|| "stage".into());
     match which.as_str() {
@@ -413,8 +463,9 @@ fn main() {
         "gru_fusion" => gru_fusion_profile(),
         "weight_grad" => weight_grad_profile(),
         "lookup_backward" => lookup_backward_profile(),
+        "upsample_train" => upsample_train_profile(),
         other => eprintln!(
-            "unknown profile `{other}`: expected stage, conv, matmul, conv_backward, gru_fusion, weight_grad or lookup_backward"
+            "unknown profile `{other}`: expected stage, conv, matmul, conv_backward, gru_fusion, weight_grad, lookup_backward or upsample_train"
         ),
     }
 }
