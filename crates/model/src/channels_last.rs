@@ -269,14 +269,14 @@ impl ConvWeights {
     /// `activation`(conv(x) + out), all channels-last.
     fn run_accumulating(&self, x: &[f32], [b, h, w]: [usize; 3], activation: Activation, out: &mut [f32]) -> Option<()> {
         let g = Geometry { input: [b, self.shape[1], h, w], weight: self.shape, stride: [1, 1], padding: self.padding, dilation: [1, 1] };
-        onednn::forward_accumulate_into(&g, x, Layout::Nhwc, &self.weight, &self.bias, activation, Layout::Nhwc, out)
+        onednn::forward_into(&g, x, Layout::Nhwc, &self.weight, &self.bias, activation, Layout::Nhwc, out, true)
     }
 
     /// The convolution of `x` (`[B, C_in, h, w]` in layout `input`) into
     /// `out` (in layout `output`), `activation` applied in oneDNN's kernel.
     fn run(&self, x: &[f32], [b, h, w]: [usize; 3], input: Layout, activation: Activation, output: Layout, out: &mut [f32]) -> Option<()> {
         let g = Geometry { input: [b, self.shape[1], h, w], weight: self.shape, stride: [1, 1], padding: self.padding, dilation: [1, 1] };
-        onednn::forward_into(&g, x, input, &self.weight, &self.bias, activation, output, out)
+        onednn::forward_into(&g, x, input, &self.weight, &self.bias, activation, output, out, false)
     }
 }
 

@@ -78,24 +78,24 @@ struct Combination<'a> {
 }
 
 impl Combination<'_> {
+    /// (pixel, its neighbour k) as flat indices into an `h`×`w` plane, for
+    /// the pixels whose neighbour k lies inside it: (y + k/3 − 1, x + k%3 − 1).
+    fn neighbour_pairs(&self, k: usize) -> impl Iterator<Item = (usize, usize)> {
+        let (h, w) = (self.h, self.w);
+        let (dy, dx) = (k / 3, k % 3);
+        (0..h)
+            .filter(move |y| (1..=h).contains(&(y + dy)))
+            .flat_map(move |y| (0..w).filter(move |x| (1..=w).contains(&(x + dx))).map(move |x| (y * w + x, (y + dy - 1) * w + x + dx - 1)))
+    }
+
     /// The depths of neighbour k of every pixel of image n, `[9, h·w]`,
     /// zero outside the grid.
     fn neighbours(&self, n: usize) -> Vec<f32> {
-        let (h, w) = (self.h, self.w);
-        let mut out = vec![0f32; K * h * w];
+        let hw = self.h * self.w;
+        let mut out = vec![0f32; K * hw];
         for k in 0..K {
-            let (dy, dx) = (k / 3, k % 3);
-            for y in 0..h {
-                let yy = y + dy;
-                if yy < 1 || yy > h {
-                    continue;
-                }
-                for x in 0..w {
-                    let xx = x + dx;
-                    if xx >= 1 && xx <= w {
-                        out[k * h * w + y * w + x] = self.depth[(n * h + yy - 1) * w + xx - 1];
-                    }
-                }
+            for (i, j) in self.neighbour_pairs(k) {
+                out[k * hw + i] = self.depth[n * hw + j];
             }
         }
         out
@@ -182,23 +182,13 @@ impl Combination<'_> {
             let (k, s) = (channel / SUB, channel % SUB);
             dst.copy_from_slice(&parts[n * SUB + s].0[k * hw..][..hw]);
         });
-        // Neighbour k of (y, x) is (y + k/3 − 1, x + k%3 − 1).
+        // Each pixel's weight of neighbour k goes to that neighbour.
         let mut d_depth = vec![0f32; b * hw];
         d_depth.par_chunks_exact_mut(hw).enumerate().for_each(|(n, dst)| {
             for part in &parts[n * SUB..][..SUB] {
                 for k in 0..K {
-                    let (dy, dx) = (k / 3, k % 3);
-                    for y in 0..h {
-                        let yy = y + dy;
-                        if yy < 1 || yy > h {
-                            continue;
-                        }
-                        for x in 0..w {
-                            let xx = x + dx;
-                            if xx >= 1 && xx <= w {
-                                dst[(yy - 1) * w + xx - 1] += part.1[k * hw + y * w + x];
-                            }
-                        }
+                    for (i, j) in self.neighbour_pairs(k) {
+                        dst[j] += part.1[k * hw + i];
                     }
                 }
             }

@@ -252,7 +252,7 @@ impl Layout {
 /// What a plan serves: training (forward and both backwards, NCHW, no
 /// post-op) or inference with a post-op, between the given layouts; with
 /// `true` the convolution adds to what its output buffer holds before the
-/// post-op ([`forward_accumulate_into`]).
+/// post-op ([`forward_into`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 enum Mode {
     Training,
@@ -699,8 +699,11 @@ pub fn forward_in_layouts(
 
 /// [`forward_in_layouts`] into the caller's buffer `out` (of the output's
 /// size), so that a loop of convolutions reuses its maps instead of
-/// touching fresh memory on every call. None (and `out` untouched) where
-/// oneDNN does not take it.
+/// touching fresh memory on every call. With `accumulate` the convolution
+/// adds to what `out` holds before `activation` (oneDNN's sum post-op): a
+/// convolution over a channel concatenation whose other part's response is
+/// already there. None (and `out` untouched) where oneDNN does not take it,
+/// or, accumulating, would need a layout of its own for the output.
 pub fn forward_into(
     g: &Geometry,
     x: &[f32],
@@ -710,26 +713,9 @@ pub fn forward_into(
     activation: Activation,
     output: Layout,
     out: &mut [f32],
+    accumulate: bool,
 ) -> Option<()> {
-    forward_into_mode(g, x, weight, bias, out, Mode::Inference(activation, [input, output], false))
-}
-
-/// [`forward_into`] that adds the convolution to what `out` holds (in
-/// layout `output`), then applies `activation`: a convolution over a
-/// channel concatenation whose other part's response is already in `out`.
-/// None where oneDNN does not take it, or would need a layout of its own
-/// for the output.
-pub fn forward_accumulate_into(
-    g: &Geometry,
-    x: &[f32],
-    input: Layout,
-    weight: &[f32],
-    bias: &[f32],
-    activation: Activation,
-    output: Layout,
-    out: &mut [f32],
-) -> Option<()> {
-    forward_into_mode(g, x, weight, bias, out, Mode::Inference(activation, [input, output], true))
+    forward_into_mode(g, x, weight, bias, out, Mode::Inference(activation, [input, output], accumulate))
 }
 
 fn forward_into_mode(g: &Geometry, x: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32], mode: Mode) -> Option<()> {
