@@ -6,10 +6,11 @@
 //!
 //! Why: burn composes it of a softmax (max, subtract, exp, sum, divide),
 //! nine shifted slices, a broadcast product and a sum, each a pass over the
-//! 576-channel mask into a fresh map, and as many backward steps. A
-//! training step upsamples every iteration, and at 256×320 that took 23 ms
-//! of the upsampler's 87 ms per iteration, about 0.9 s of a 40-iteration
-//! step (BENCHMARKS.md, "Tenth session").
+//! 576-channel mask into a fresh map, and as many backward steps, each
+//! keeping its intermediates. A training step upsamples every iteration:
+//! at 256×320 that took 16–18 ms per iteration alone (19–23 ms of the
+//! upsampler's 87 ms), against 9–10 ms here, and the step's peak memory
+//! falls by 0.24 GiB (BENCHMARKS.md, "Tenth session").
 //!
 //! With p_k the softmax weights and N_k the neighbours' depths of one
 //! output pixel, out = Σ_k p_k N_k; given its gradient g,
