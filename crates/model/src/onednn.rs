@@ -728,9 +728,8 @@ fn forward_into_mode(g: &Geometry, x: &[f32], weight: &[f32], bias: &[f32], out:
     })
 }
 
+/// The forward into a fresh buffer, with zeros where `bias` is None.
 fn forward_in(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, mode: Mode) -> Option<Vec<f32>> {
-    check_len("input", x, g.input);
-    check_len("weight", weight, g.weight);
     let zeros;
     let bias = match bias {
         Some(b) => b,
@@ -739,11 +738,8 @@ fn forward_in(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, mod
             &zeros
         }
     };
-    assert_eq!(bias.len(), g.weight[0], "oneDNN convolution: bias length");
     let mut out = vec![0f32; g.output().iter().product()];
-    with_plan(g, mode, |rt, key| unsafe {
-        rt.execute(|p| &p.forward, key, &[x.as_ptr(), weight.as_ptr(), bias.as_ptr()], &[out.as_mut_ptr()]);
-    })?;
+    forward_into_mode(g, x, weight, bias, &mut out, mode)?;
     Some(out)
 }
 
