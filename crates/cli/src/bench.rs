@@ -19,7 +19,7 @@ pub struct Args {
     /// Timed repeats per measurement (the median is reported).
     #[arg(long, default_value_t = 3)]
     repeats: usize,
-    /// Inference sizes as HxW.
+    /// Inference sizes as HxW ("none" to skip).
     #[arg(long, value_delimiter = ',', default_value = "384x512,576x768")]
     inference: Vec<String>,
     /// Training-step size as HxW ("none" to skip).
@@ -52,7 +52,7 @@ pub fn run(args: Args) -> Result<(), String> {
     );
     println!("| measurement | time | achieved | peak RSS |");
     println!("|---|---|---|---|");
-    for s in &args.inference {
+    for s in args.inference.iter().filter(|s| *s != "none") {
         print(&bench_inference(&config, &device, args.sources, args.iterations, size(s)?, args.repeats));
     }
     if args.train != "none" {

@@ -7,7 +7,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::PaddingConfig2d;
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
-use burn::tensor::activation::relu;
+use burn::tensor::activation::{relu, sigmoid, tanh};
 use burn::tensor::{DType, Device, Slice, Tensor};
 use burn_flex::Flex;
 use rayon::prelude::*;
@@ -107,17 +107,13 @@ pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     out.reshape([b, cout, h, w])
 }
 
-/// ReLU(conv(x)): in inference on flex with oneDNN the ReLU is a post-op
-/// of its kernel, without a pass of its own.
+/// ReLU(conv(x)): on flex with oneDNN the ReLU is a post-op of its kernel,
+/// without a pass of its own (in training too, [`onednn_conv::conv2d_then`]).
 pub fn conv_relu_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    if !x.device().is_autodiff() && onednn_conv::applies(&x, &conv.weight.val(), conv.groups) {
-        let (weight, shape) = (read_flex(conv.weight.val()), conv.weight.dims());
-        let bias = match &conv.bias {
-            Some(b) => f32s(&read_flex(b.val())).to_vec(),
-            None => vec![0.0; shape[0]],
-        };
+    if onednn_conv::applies(&x, &conv.weight.val(), conv.groups) {
+        let bias = conv.bias.as_ref().map(|b| b.val());
         let padding = explicit_padding(conv);
-        if let Some(y) = onednn_conv::conv2d_activated(x.clone(), f32s(&weight), shape, &bias, conv.stride, padding, conv.dilation, Activation::Relu) {
+        if let Some(y) = onednn_conv::conv2d_then(x.clone(), conv.weight.val(), bias, conv.stride, padding, conv.dilation, Activation::Relu) {
             return y;
         }
     }
@@ -180,8 +176,39 @@ pub fn add_relu(x: Tensor<4>, y: Tensor<4>) -> Tensor<4> {
 /// padding; biased) run as one, their output channels concatenated in order:
 /// one im2col and one larger GEMM instead of one each.
 pub fn fused_conv_forward(convs: &[&Conv2d], x: Tensor<4>) -> Tensor<4> {
+    fused_conv_then(convs, x, Activation::Identity)
+}
+
+/// [`fused_conv_forward`] followed by `activation` (inside oneDNN's kernel
+/// where it takes the convolution, see [`conv_tensors_then`]).
+pub fn fused_conv_then(convs: &[&Conv2d], x: Tensor<4>, activation: Activation) -> Tensor<4> {
     let (weight, bias, first) = stacked(convs);
-    conv_tensors(x, weight, bias, first.stride, explicit_padding(first), first.dilation)
+    conv_tensors_then(x, weight, bias, first.stride, explicit_padding(first), first.dilation, activation)
+}
+
+/// [`conv_tensors`] followed by `activation`: on flex with oneDNN a post-op
+/// of its kernel, with or without autodiff; elsewhere burn's activation.
+pub fn conv_tensors_then(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Tensor<1>,
+    stride: [usize; 2],
+    padding: [(usize, usize); 2],
+    dilation: [usize; 2],
+    activation: Activation,
+) -> Tensor<4> {
+    if activation != Activation::Identity && onednn_conv::applies(&x, &weight, 1) {
+        if let Some(y) = onednn_conv::conv2d_then(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, activation) {
+            return y;
+        }
+    }
+    let y = conv_tensors(x, weight, bias, stride, padding, dilation);
+    match activation {
+        Activation::Identity => y,
+        Activation::Relu => relu(y),
+        Activation::Sigmoid => sigmoid(y),
+        Activation::Tanh => tanh(y),
+    }
 }
 
 /// The convolutions `convs` (of one geometry, stacked as in

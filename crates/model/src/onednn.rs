@@ -249,13 +249,13 @@ impl Layout {
     }
 }
 
-/// What a plan serves: training (forward and both backwards, NCHW, no
-/// post-op) or inference with a post-op, between the given layouts; with
-/// `true` the convolution adds to what its output buffer holds before the
-/// post-op ([`forward_into`]).
+/// What a plan serves: training (forward with a post-op and both
+/// backwards, NCHW) or inference with a post-op, between the given layouts;
+/// with `true` the convolution adds to what its output buffer holds before
+/// the post-op ([`forward_into`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 enum Mode {
-    Training,
+    Training(Activation),
     Inference(Activation, [Layout; 2], bool),
 }
 
@@ -501,7 +501,7 @@ impl Runtime {
     /// None where oneDNN lacks a kernel.
     fn plan(&self, g: &Geometry, mode: Mode) -> Option<Plan> {
         let (training, activation, [input, output], accumulate) = match mode {
-            Mode::Training => (true, Activation::Identity, [Layout::Nchw; 2], false),
+            Mode::Training(a) => (true, a, [Layout::Nchw; 2], false),
             Mode::Inference(a, layouts, accumulate) => (false, a, layouts, accumulate),
         };
         let any = |shape: &[usize]| self.plain(shape, TAG_ANY).map(|(md, _)| md);
@@ -670,11 +670,16 @@ fn check_len(what: &str, data: &[f32], shape: [usize; 4]) {
 }
 
 /// The convolution of NCHW `x` with `weight` plus `bias` (zeros where None).
-/// `training` plans the backward too (oneDNN's training forward may keep
-/// other layouts). None where oneDNN is not loaded or lacks a kernel.
-pub fn forward(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, training: bool) -> Option<Vec<f32>> {
-    let mode = if training { Mode::Training } else { Mode::Inference(Activation::Identity, [Layout::Nchw; 2], false) };
-    forward_in(g, x, weight, bias, mode)
+/// None where oneDNN is not loaded or lacks a kernel.
+pub fn forward(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>) -> Option<Vec<f32>> {
+    forward_in(g, x, weight, bias, Mode::Inference(Activation::Identity, [Layout::Nchw; 2], false))
+}
+
+/// The training forward, followed by `activation` inside oneDNN's kernel;
+/// it plans the two backwards too ([`backward_data`], [`backward_weights`]
+/// with the same `activation`), which oneDNN may give other layouts.
+pub fn forward_training(g: &Geometry, x: &[f32], weight: &[f32], bias: &[f32], activation: Activation) -> Option<Vec<f32>> {
+    forward_in(g, x, weight, Some(bias), Mode::Training(activation))
 }
 
 /// The inference forward followed by `activation`, which oneDNN applies
@@ -743,24 +748,26 @@ fn forward_in(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, mod
     Some(out)
 }
 
-/// dX of the convolution from dY (`[B, C_out, H_out, W_out]`).
-pub fn backward_data(g: &Geometry, dy: &[f32], weight: &[f32]) -> Option<Vec<f32>> {
+/// dX of the convolution from dY (`[B, C_out, H_out, W_out]`, the gradient
+/// before the activation), with the plan of [`forward_training`] with
+/// `activation`.
+pub fn backward_data(g: &Geometry, activation: Activation, dy: &[f32], weight: &[f32]) -> Option<Vec<f32>> {
     check_len("output gradient", dy, g.output());
     check_len("weight", weight, g.weight);
     let mut dx = vec![0f32; g.input.iter().product()];
-    with_plan(g, Mode::Training, |rt, key| unsafe {
+    with_plan(g, Mode::Training(activation), |rt, key| unsafe {
         rt.execute(|p| p.backward_data.as_ref().expect("a training plan"), key, &[dy.as_ptr(), weight.as_ptr()], &[dx.as_mut_ptr()]);
     })?;
     Some(dx)
 }
 
-/// (dW, d bias) of the convolution from dY and its input.
-pub fn backward_weights(g: &Geometry, dy: &[f32], x: &[f32]) -> Option<(Vec<f32>, Vec<f32>)> {
+/// (dW, d bias) of the convolution from dY and its input, as [`backward_data`].
+pub fn backward_weights(g: &Geometry, activation: Activation, dy: &[f32], x: &[f32]) -> Option<(Vec<f32>, Vec<f32>)> {
     check_len("output gradient", dy, g.output());
     check_len("input", x, g.input);
     let mut dw = vec![0f32; g.weight.iter().product()];
     let mut db = vec![0f32; g.weight[0]];
-    with_plan(g, Mode::Training, |rt, key| unsafe {
+    with_plan(g, Mode::Training(activation), |rt, key| unsafe {
         rt.execute(
             |p| p.backward_weights.as_ref().expect("a training plan"),
             key,

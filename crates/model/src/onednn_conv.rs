@@ -3,7 +3,13 @@
 //! oneDNN's backward-data and backward-weights primitives.
 //!
 //! It keeps the input and the weight for the backward, as burn's own
-//! convolution does.
+//! convolution does. A following ReLU, σ or tanh can be part of the
+//! operation ([`conv2d_then`]): oneDNN applies it in its kernel, and the
+//! backward takes its derivative from the kept output (ReLU: y > 0,
+//! σ: y(1 − y), tanh: 1 − y²), which burn's activation would have kept
+//! anyway. That saves the activation's own passes, forward and backward,
+//! over maps that burn-flex runs on one thread (BENCHMARKS.md, "Eleventh
+//! session").
 
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use burn_autodiff::checkpoint::base::Checkpointer;
@@ -43,13 +49,27 @@ pub fn conv2d(
     padding: [(usize, usize); 2],
     dilation: [usize; 2],
 ) -> Option<Tensor<4>> {
+    conv2d_then(x, weight, bias, stride, padding, dilation, Activation::Identity)
+}
+
+/// [`conv2d`] followed by `activation`, applied inside oneDNN's kernel, with
+/// or without autodiff.
+pub fn conv2d_then(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Option<Tensor<1>>,
+    stride: [usize; 2],
+    padding: [(usize, usize); 2],
+    dilation: [usize; 2],
+    activation: Activation,
+) -> Option<Tensor<4>> {
     let g = Geometry { input: x.dims(), weight: weight.dims(), stride, padding, dilation };
     if x.device().is_autodiff() {
-        return conv2d_autodiff(x, weight, bias?, g);
+        return conv2d_autodiff(x, weight, bias?, g, activation);
     }
     let device = x.device();
     let (x, weight, bias) = (read_flex(x), read_flex(weight), bias.map(read_flex));
-    let out = onednn::forward(&g, f32s(&x), f32s(&weight), bias.as_ref().map(f32s), false)?;
+    let out = onednn::forward_activated(&g, f32s(&x), f32s(&weight), bias.as_ref().map(f32s), activation)?;
     Some(Tensor::from_data(TensorData::new(out, g.output()), &device))
 }
 
@@ -75,16 +95,19 @@ pub fn conv2d_activated(
     Some(Tensor::from_data(TensorData::new(out, g.output()), &device))
 }
 
-fn conv2d_autodiff(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, g: Geometry) -> Option<Tensor<4>> {
+fn conv2d_autodiff(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, g: Geometry, activation: Activation) -> Option<Tensor<4>> {
     let primitive = |t: Tensor<4>| t.try_into_primitive::<Backend>().expect("an autodiff flex tensor (checked by `applies`)");
     let (x, weight) = (primitive(x), primitive(weight));
     let bias = bias.try_into_primitive::<Backend>().expect("an autodiff flex tensor");
     let prep = OneDnnConvBackward.prepare::<NoCheckpointing>([x.node(), weight.node(), bias.node()]).compute_bound().stateful();
     let (x, weight, bias) = (contiguous(x.into_primitive()), contiguous(weight.into_primitive()), contiguous(bias.into_primitive()));
-    let out = onednn::forward(&g, f32s(&x), f32s(&weight), Some(f32s(&bias)), true)?;
+    let out = onednn::forward_training(&g, f32s(&x), f32s(&weight), f32s(&bias), activation)?;
     let out = FlexTensor::from_data(TensorData::new(out, g.output()));
     let out = match prep {
-        OpsKind::Tracked(prep) => prep.finish(Saved { x, weight, geometry: g }, out),
+        OpsKind::Tracked(prep) => {
+            let output = (activation != Activation::Identity).then(|| out.clone());
+            prep.finish(Saved { x, weight, geometry: g, activation, output }, out)
+        }
         OpsKind::UnTracked(prep) => prep.finish(out),
     };
     Some(Tensor::from_primitive::<Backend>(out))
@@ -98,6 +121,23 @@ struct Saved {
     x: FlexTensor,
     weight: FlexTensor,
     geometry: Geometry,
+    activation: Activation,
+    /// The activated output, for the activation's derivative.
+    output: Option<FlexTensor>,
+}
+
+/// dY ← dY · f′ where f′ is the activation's derivative written through its
+/// output y, in one parallel pass.
+fn through_activation(dy: &mut [f32], y: &[f32], activation: Activation) {
+    let derivative: fn(f32) -> f32 = match activation {
+        Activation::Identity => return,
+        Activation::Relu => |y| if y > 0.0 { 1.0 } else { 0.0 },
+        Activation::Sigmoid => |y| y * (1.0 - y),
+        Activation::Tanh => |y| 1.0 - y * y,
+    };
+    dy.par_chunks_mut(ELEMENTWISE_CHUNK).zip(y.par_chunks(ELEMENTWISE_CHUNK)).for_each(|(d, y)| {
+        d.iter_mut().zip(y).for_each(|(d, &y)| *d *= derivative(y));
+    });
 }
 
 impl Backward<Flex, 3> for OneDnnConvBackward {
@@ -105,16 +145,28 @@ impl Backward<Flex, 3> for OneDnnConvBackward {
 
     fn backward(self, ops: Ops<Saved, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
         let [node_x, node_weight, node_bias] = ops.parents;
-        let dy = contiguous(grads.consume::<Flex>(&ops.node));
-        let Saved { x, weight, geometry: g } = ops.state;
+        let Saved { x, weight, geometry: g, activation, output } = ops.state;
+        let mut dy = contiguous(grads.consume::<Flex>(&ops.node));
+        if let Some(y) = &output {
+            let (y, n) = (f32s(y), g.output().iter().product::<usize>());
+            match dy.try_storage_mut::<f32>() {
+                // Our own buffer (the usual case): in place.
+                Some(d) if d.len() == n => through_activation(d, y, activation),
+                _ => {
+                    let mut d = f32s(&dy).to_vec();
+                    through_activation(&mut d, y, activation);
+                    dy = FlexTensor::from_data(TensorData::new(d, g.output().to_vec()));
+                }
+            }
+        }
         let tensor = |data: Vec<f32>, shape: Vec<usize>| FlexTensor::from_data(TensorData::new(data, shape));
         // The plan exists: the forward made it, with its backward steps.
         if let Some(node) = node_x {
-            let dx = onednn::backward_data(&g, f32s(&dy), f32s(&weight)).expect("oneDNN backward-data plan");
+            let dx = onednn::backward_data(&g, activation, f32s(&dy), f32s(&weight)).expect("oneDNN backward-data plan");
             grads.register::<Flex>(node.id, tensor(dx, g.input.to_vec()));
         }
         if node_weight.is_some() || node_bias.is_some() {
-            let (dw, db) = onednn::backward_weights(&g, f32s(&dy), f32s(&x)).expect("oneDNN backward-weights plan");
+            let (dw, db) = onednn::backward_weights(&g, activation, f32s(&dy), f32s(&x)).expect("oneDNN backward-weights plan");
             if let Some(node) = node_weight {
                 grads.register::<Flex>(node.id, tensor(dw, g.weight.to_vec()));
             }
@@ -260,6 +312,50 @@ mod tests {
                 let terms = (0..b).flat_map(|n| g[(n * cout + c) * plane..][..plane].iter().map(|&v| v as f64));
                 let (sum, magnitude) = terms.fold((0.0, 0.0), |(s, m), v| (s + v, m + v.abs()));
                 assert!((db as f64 - sum).abs() <= 1e-5 * magnitude, "{what}: bias gradient {db} against {sum} (Σ|g| {magnitude})");
+            }
+        }
+    }
+
+    /// Training with the activation in the operation: output within 1e-5
+    /// and the input, weight and bias gradients within 1e-5 relative L2 of
+    /// burn's convolution followed by burn's activation, for each activation
+    /// and a strided, a 1-D and a large (multi-threaded) geometry.
+    #[test]
+    fn activated_training_matches_burn_with_gradients() {
+        if !loaded() {
+            return;
+        }
+        let device = Device::flex().autodiff();
+        let geometries: [Case; 3] = [
+            (2, 5, 12, 11, 14, [3, 3], [2, 2], [(1, 1), (1, 1)], [1, 1]),
+            (2, 40, 24, 7, 9, [1, 5], [1, 1], [(0, 0), (2, 2)], [1, 1]),
+            (1, 64, 64, 48, 64, [3, 3], [1, 1], [(1, 1), (1, 1)], [1, 1]),
+        ];
+        for (b, cin, cout, h, w, kernel, stride, padding, dilation) in geometries {
+            for activation in [Activation::Relu, Activation::Sigmoid, Activation::Tanh] {
+                let leaf = |shape: [usize; 4], std| Tensor::<4>::random(shape, Distribution::Normal(0.0, std), &device).require_grad();
+                let x = leaf([b, cin, h, w], 1.0);
+                let weight = leaf([cout, cin, kernel[0], kernel[1]], 0.1);
+                let bias = Tensor::<1>::random([cout], Distribution::Normal(0.0, 0.5), &device).require_grad();
+                let options = ConvOptions::new_with_padding(stride, padding, dilation, 1);
+                let conv = burn_conv2d(x.clone(), weight.clone(), Some(bias.clone()), options);
+                let reference = match activation {
+                    Activation::Relu => relu(conv),
+                    Activation::Sigmoid => sigmoid(conv),
+                    _ => tanh(conv),
+                };
+                let g = Tensor::<4>::random(reference.dims(), Distribution::Normal(0.0, 1.0), &device);
+                let grads_ref = (reference.clone() * g.clone()).sum().backward();
+                let ours = conv2d_then(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, activation).expect("a oneDNN kernel");
+                let grads_ours = (ours.clone() * g).sum().backward();
+                let what = format!("{activation:?} {cin}→{cout} {kernel:?} stride {stride:?}");
+                let err = (ours - reference).abs().max().into_scalar::<f32>();
+                assert!(err < 1e-5, "{what}: output error {err}");
+                let grad = |t: &Tensor<4>, grads| t.grad(grads).expect("a gradient");
+                let dx = rel(grad(&x, &grads_ours), grad(&x, &grads_ref));
+                let dw = rel(grad(&weight, &grads_ours), grad(&weight, &grads_ref));
+                let db = rel(bias.grad(&grads_ours).expect("a bias gradient"), bias.grad(&grads_ref).expect("a bias gradient"));
+                assert!(dx < 1e-5 && dw < 1e-5 && db < 1e-5, "{what}: gradient errors x {dx}, weight {dw}, bias {db}");
             }
         }
     }

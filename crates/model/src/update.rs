@@ -3,12 +3,11 @@
 
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
-use burn::tensor::activation::{sigmoid, tanh};
 use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 
 use crate::config::RamDepthConfig;
-use crate::layers::{constant_bias, conv, conv_forward, conv_k, conv_relu_forward, explicit_padding, fused_conv_forward};
+use crate::layers::{constant_bias, conv, conv_forward, conv_k, conv_relu_forward, explicit_padding, fused_conv_then};
 use crate::onednn_conv::{conv_parts_any, Activation, ELEMENTWISE_CHUNK};
 use crate::shifted_conv::{self, f32s, read_flex, Part};
 
@@ -40,10 +39,10 @@ impl ConvGru {
         let hidden = h.dims()[1];
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
         // convz and convr read the same input: one convolution computes both.
-        let zr = sigmoid(fused_conv_forward(&[&self.convz, &self.convr], hx));
+        let zr = fused_conv_then(&[&self.convz, &self.convr], hx, Activation::Sigmoid);
         let z = zr.clone().slice_dim(1, 0..hidden);
         let r = zr.slice_dim(1, hidden..2 * hidden);
-        let q = tanh(conv_forward(&self.convq, Tensor::cat(vec![r * h.clone(), x], 1)));
+        let q = fused_conv_then(&[&self.convq], Tensor::cat(vec![r * h.clone(), x], 1), Activation::Tanh);
         // h = (1 − z)·h + z·q
         h.clone() + z * (q - h)
     }
@@ -161,6 +160,7 @@ impl UpdateBlock {
 
 #[cfg(test)]
 mod tests {
+    use burn::tensor::activation::tanh;
     use burn::tensor::Distribution;
 
     use super::*;
