@@ -12,6 +12,7 @@ pub mod device;
 pub mod encoder;
 pub mod flops;
 pub mod geometry;
+pub mod gru_grad;
 pub mod layers;
 pub mod lookup_grad;
 pub mod model;

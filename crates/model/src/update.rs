@@ -7,6 +7,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 
 use crate::config::RamDepthConfig;
+use crate::gru_grad;
 use crate::layers::{constant_bias, conv, conv_forward, conv_k, conv_relu_forward, explicit_padding, fused_conv_then};
 use crate::onednn_conv::{conv_parts_any, Activation, ELEMENTWISE_CHUNK};
 use crate::shifted_conv::{self, f32s, read_flex, Part};
@@ -40,6 +41,10 @@ impl ConvGru {
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
         // convz and convr read the same input: one convolution computes both.
         let zr = fused_conv_then(&[&self.convz, &self.convr], hx, Activation::Sigmoid);
+        if gru_grad::applies(&[&zr, &h, &x]) {
+            let q = fused_conv_then(&[&self.convq], gru_grad::reset_concat(zr.clone(), h.clone(), x), Activation::Tanh);
+            return gru_grad::blend(zr, h, q);
+        }
         let z = zr.clone().slice_dim(1, 0..hidden);
         let r = zr.slice_dim(1, hidden..2 * hidden);
         let q = fused_conv_then(&[&self.convq], Tensor::cat(vec![r * h.clone(), x], 1), Activation::Tanh);
@@ -179,6 +184,47 @@ mod tests {
             assert_eq!(fused.dims(), [2, 24, 7, 9]);
             let err = (fused - generic).abs().max().into_scalar::<f32>();
             assert!(err < 1e-5, "{kernel:?}: fused and generic GRU steps differ by {err}");
+        }
+    }
+
+    /// Training on flex (oneDNN's activated convolutions and the gates as
+    /// `gru_grad` operations, where loaded) against the step composed of
+    /// burn's convolutions and operations on the same autodiff device: the
+    /// new state within 1e-5, the gradients of h, x and every weight
+    /// within 1e-5 relative L2, for both kernel shapes and a batch of two.
+    #[test]
+    fn training_gru_step_matches_burns_composition() {
+        use burn::tensor::activation::sigmoid;
+        use burn::tensor::module::conv2d;
+        use burn::tensor::ops::ConvOptions;
+        let device = Device::flex().autodiff();
+        for kernel in [[1, 5], [5, 1]] {
+            let gru = ConvGru::new(24, 40, kernel, &device);
+            let random = |c| Tensor::<4>::random([2, c, 7, 9], Distribution::Normal(0.0, 1.0), &device);
+            let (h, x, g) = (tanh(random(24)).detach().require_grad(), random(40).require_grad(), random(24));
+            let ours = gru.forward_generic(h.clone(), x.clone());
+            let grads = (ours.clone() * g.clone()).sum().backward();
+            let padding = [(kernel[0] / 2, kernel[0] / 2), (kernel[1] / 2, kernel[1] / 2)];
+            let conv = |c: &Conv2d, input: Tensor<4>| {
+                let options = ConvOptions::new_with_padding([1, 1], padding, [1, 1], 1);
+                conv2d(input, c.weight.val(), c.bias.as_ref().map(|b| b.val()), options)
+            };
+            let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
+            let (z, r) = (sigmoid(conv(&gru.convz, hx.clone())), sigmoid(conv(&gru.convr, hx)));
+            let q = tanh(conv(&gru.convq, Tensor::cat(vec![r * h.clone(), x.clone()], 1)));
+            let reference = (z.clone().neg() + 1.0) * h.clone() + z * q;
+            let grads_ref = (reference.clone() * g).sum().backward();
+            let err = (ours - reference).abs().max().into_scalar::<f32>();
+            assert!(err < 1e-5, "{kernel:?}: new state error {err}");
+            let rel = crate::test_util::relative_l2::<4>;
+            let grad = |t: &Tensor<4>, grads| t.grad(grads).expect("a gradient");
+            let (eh, ex) = (rel(grad(&h, &grads), grad(&h, &grads_ref)), rel(grad(&x, &grads), grad(&x, &grads_ref)));
+            assert!(eh < 1e-5 && ex < 1e-5, "{kernel:?}: gradient errors h {eh}, x {ex}");
+            for (name, c) in [("convz", &gru.convz), ("convr", &gru.convr), ("convq", &gru.convq)] {
+                let w = c.weight.val();
+                let e = rel(grad(&w, &grads), grad(&w, &grads_ref));
+                assert!(e < 1e-5, "{kernel:?}: {name} weight gradient error {e}");
+            }
         }
     }
 }
