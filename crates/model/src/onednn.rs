@@ -358,7 +358,19 @@ fn runtime() -> Option<&'static Mutex<Runtime>> {
     RUNTIME.get_or_init(|| if disabled() { None } else { load().map(Mutex::new) }).as_ref()
 }
 
+/// How long libgomp's idle workers spin before they sleep, unless the user
+/// set `GOMP_SPINCOUNT` or `OMP_WAIT_POLICY`. After each oneDNN call its
+/// worker spins (by default 300 000 pauses, milliseconds here) on the core
+/// that rayon's worker needs for the element-wise work between the
+/// convolutions; 10 000 made inference 8–15 % and the training step about
+/// 5 % faster (BENCHMARKS.md, "Eleventh session").
+const GOMP_SPINCOUNT: &str = "10000";
+
 fn load() -> Option<Runtime> {
+    if std::env::var_os("GOMP_SPINCOUNT").is_none() && std::env::var_os("OMP_WAIT_POLICY").is_none() {
+        // libgomp reads it once, when loading oneDNN below loads libgomp.
+        std::env::set_var("GOMP_SPINCOUNT", GOMP_SPINCOUNT);
+    }
     // SAFETY: loading runs the library's initialisers (oneDNN's and its
     // OpenMP runtime's), which have no preconditions.
     let library = unsafe { libloading::Library::new("libdnnl.so.2") }.ok()?;
