@@ -755,9 +755,24 @@ fn forward_in(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, mod
             &zeros
         }
     };
-    let mut out = vec![0f32; g.output().iter().product()];
-    forward_into_mode(g, x, weight, bias, &mut out, mode)?;
-    Some(out)
+    check_len("input", x, g.input);
+    check_len("weight", weight, g.weight);
+    assert_eq!(bias.len(), g.weight[0], "oneDNN convolution: bias length");
+    assert!(!matches!(mode, Mode::Inference(_, _, true)), "an accumulating forward reads its output buffer");
+    written(g.output().iter().product(), |out| {
+        with_plan(g, mode, |rt, key| unsafe { rt.execute(|p| &p.forward, key, &[x.as_ptr(), weight.as_ptr(), bias.as_ptr()], &[out]) })
+    })
+}
+
+/// A buffer of `n` values that `fill` writes in full (a primitive's whole
+/// output), or None with `fill`: not zeroed first, which for a reused heap
+/// block is a memset of its own (1–2 % of the training step).
+fn written(n: usize, fill: impl FnOnce(*mut f32) -> Option<()>) -> Option<Vec<f32>> {
+    let mut v = Vec::<f32>::with_capacity(n);
+    fill(v.spare_capacity_mut().as_mut_ptr().cast())?;
+    // SAFETY: `fill` initialised all n values.
+    unsafe { v.set_len(n) };
+    Some(v)
 }
 
 /// dX of the convolution from dY (`[B, C_out, H_out, W_out]`, the gradient
@@ -766,26 +781,22 @@ fn forward_in(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, mod
 pub fn backward_data(g: &Geometry, activation: Activation, dy: &[f32], weight: &[f32]) -> Option<Vec<f32>> {
     check_len("output gradient", dy, g.output());
     check_len("weight", weight, g.weight);
-    let mut dx = vec![0f32; g.input.iter().product()];
-    with_plan(g, Mode::Training(activation), |rt, key| unsafe {
-        rt.execute(|p| p.backward_data.as_ref().expect("a training plan"), key, &[dy.as_ptr(), weight.as_ptr()], &[dx.as_mut_ptr()]);
-    })?;
-    Some(dx)
+    written(g.input.iter().product(), |dx| {
+        with_plan(g, Mode::Training(activation), |rt, key| unsafe {
+            rt.execute(|p| p.backward_data.as_ref().expect("a training plan"), key, &[dy.as_ptr(), weight.as_ptr()], &[dx]);
+        })
+    })
 }
 
 /// (dW, d bias) of the convolution from dY and its input, as [`backward_data`].
 pub fn backward_weights(g: &Geometry, activation: Activation, dy: &[f32], x: &[f32]) -> Option<(Vec<f32>, Vec<f32>)> {
     check_len("output gradient", dy, g.output());
     check_len("input", x, g.input);
-    let mut dw = vec![0f32; g.weight.iter().product()];
     let mut db = vec![0f32; g.weight[0]];
-    with_plan(g, Mode::Training(activation), |rt, key| unsafe {
-        rt.execute(
-            |p| p.backward_weights.as_ref().expect("a training plan"),
-            key,
-            &[dy.as_ptr(), x.as_ptr()],
-            &[dw.as_mut_ptr(), db.as_mut_ptr()],
-        );
+    let dw = written(g.weight.iter().product(), |dw| {
+        with_plan(g, Mode::Training(activation), |rt, key| unsafe {
+            rt.execute(|p| p.backward_weights.as_ref().expect("a training plan"), key, &[dy.as_ptr(), x.as_ptr()], &[dw, db.as_mut_ptr()]);
+        })
     })?;
     Some((dw, db))
 }
