@@ -202,13 +202,7 @@ pub fn conv_tensors_then(
             return y;
         }
     }
-    let y = conv_tensors(x, weight, bias, stride, padding, dilation);
-    match activation {
-        Activation::Identity => y,
-        Activation::Relu => relu(y),
-        Activation::Sigmoid => sigmoid(y),
-        Activation::Tanh => tanh(y),
-    }
+    activate(conv_tensors(x, weight, bias, stride, padding, dilation), activation)
 }
 
 /// The convolutions `convs` (of one geometry, stacked as in
@@ -234,6 +228,62 @@ pub fn conv_rest(convs: &[&Conv2d], part: Range<usize>, x: Tensor<4>, part_respo
     let weight = if pieces.len() == 1 { pieces.into_iter().next().expect("one piece") } else { Tensor::cat(pieces, 1) };
     let padding = explicit_padding(first);
     conv_tensors(x, weight, bias.zeros_like(), first.stride, padding, first.dilation) + part_response
+}
+
+/// Convolutions over a channel concatenation of which the part `part` (the
+/// context, the reference-encoder output) is the same in every iteration,
+/// split by input channels: conv(x) = conv_rest(rest) + conv_part(part),
+/// the second (with the biases) computed once per forward, and the rest's
+/// weights sliced out once, so that under autodiff each iteration neither
+/// slices the weights again nor keeps more than the smaller convolution.
+#[derive(Clone, Debug)]
+pub struct InvariantSplit {
+    /// The weights over the other input channels, in their order.
+    rest_weight: Tensor<4>,
+    zero_bias: Tensor<1>,
+    /// conv_part(part) with the biases.
+    share: Tensor<4>,
+    stride: [usize; 2],
+    padding: [(usize, usize); 2],
+    dilation: [usize; 2],
+}
+
+impl InvariantSplit {
+    /// `convs` stacked as in [`fused_conv_forward`]; `x_part` holds the input
+    /// channels `part`.
+    pub fn new(convs: &[&Conv2d], part: Range<usize>, x_part: Tensor<4>) -> Self {
+        let (weight, bias, first) = stacked(convs);
+        let cin = weight.dims()[1];
+        let padding = explicit_padding(first);
+        let share = conv_tensors(x_part, weight.clone().slice_dim(1, part.clone()), bias.clone(), first.stride, padding, first.dilation);
+        let pieces: Vec<Tensor<4>> =
+            [0..part.start, part.end..cin].into_iter().filter(|r| !r.is_empty()).map(|r| weight.clone().slice_dim(1, r)).collect();
+        let rest_weight = if pieces.len() == 1 { pieces.into_iter().next().expect("one piece") } else { Tensor::cat(pieces, 1) };
+        Self { rest_weight, zero_bias: bias.zeros_like(), share, stride: first.stride, padding, dilation: first.dilation }
+    }
+
+    /// activation(conv(rest ‖ part)) from the other input channels `rest`
+    /// (in their order): on flex with oneDNN the share is added and the
+    /// activation applied inside its kernel, with or without autodiff.
+    pub fn forward(&self, rest: Tensor<4>, activation: Activation) -> Tensor<4> {
+        let (w, b) = (self.rest_weight.clone(), self.zero_bias.clone());
+        if onednn_conv::applies(&rest, &w, 1) {
+            let y = onednn_conv::conv2d_plus_then(rest.clone(), w.clone(), b.clone(), self.share.clone(), self.stride, self.padding, self.dilation, activation);
+            if let Some(y) = y {
+                return y;
+            }
+        }
+        activate(conv_tensors(rest, w, b, self.stride, self.padding, self.dilation) + self.share.clone(), activation)
+    }
+}
+
+fn activate(y: Tensor<4>, activation: Activation) -> Tensor<4> {
+    match activation {
+        Activation::Identity => y,
+        Activation::Relu => relu(y),
+        Activation::Sigmoid => sigmoid(y),
+        Activation::Tanh => tanh(y),
+    }
 }
 
 /// The weights and biases of `convs` stacked by output channel, and the first

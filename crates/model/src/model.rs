@@ -10,6 +10,7 @@ use crate::config::RamDepthConfig;
 use crate::correlation::CorrelationVolume;
 use crate::encoder::Encoder;
 use crate::geometry::{project, source_geometries, SCALE};
+use crate::layers::InvariantSplit;
 use crate::offsets::OffsetHead;
 use crate::update::UpdateBlock;
 use crate::upsample::{bilinear_upsample, ConvexUpsampler};
@@ -182,17 +183,27 @@ impl RamDepth {
         let mut depth = Tensor::<4>::zeros([b, 1, h, w], &device).cast(FloatDType::F32);
         let mut scores: Vec<Option<Tensor<1>>> = vec![None; n];
         let mut depths = Vec::new();
+        // In training the context's share of the offset head's and the GRUs'
+        // convolutions is computed once per forward: each iteration's
+        // convolutions, and what they keep for the backward, shrink by it.
+        let split = device.is_autodiff().then(|| (self.offsets.as_ref().map(|o| o.context_share(context.clone())), self.update.context_share(context.clone())));
 
         for s in 0..iterations {
             let i = s % n;
             depth = depth.detach();
             let coords = project(depth.clone(), &geometry[i]);
             let depth_in = depth.clone().cast(work);
-            let offsets = self.offsets.as_ref().map(|o| o.forward(context.clone(), hidden.clone(), depth_in.clone()));
+            let offsets = self.offsets.as_ref().map(|o| match &split {
+                Some((Some(share), _)) => o.forward_split(share, hidden.clone(), depth_in.clone()),
+                _ => o.forward(context.clone(), hidden.clone(), depth_in.clone()),
+            });
             let corr = volumes[i].lookup(coords, offsets, self.radius);
             let score = corr.clone().detach().cast(FloatDType::F32).reshape([b, corr.dims()[1] * h * w]).mean_dim(1).reshape([b]);
             scores[i] = Some(score);
-            let (h_new, delta) = self.update.forward(hidden, context.clone(), corr, depth_in);
+            let (h_new, delta) = match &split {
+                Some((_, share)) => self.update.forward_split(hidden, share, corr, depth_in),
+                None => self.update.forward(hidden, context.clone(), corr, depth_in),
+            };
             hidden = h_new;
             depth = depth + delta.cast(FloatDType::F32);
             if upsampling == Upsampling::EveryIteration || s + 1 == iterations {
@@ -205,9 +216,9 @@ impl RamDepth {
     }
 
     /// `reference_response`: the upsampler's [`ConvexUpsampler::reference_response`].
-    fn upsample_depth(&self, depth: Tensor<4>, hidden: Tensor<4>, reference_response: &Option<Tensor<4>>) -> Tensor<4> {
+    fn upsample_depth(&self, depth: Tensor<4>, hidden: Tensor<4>, reference_response: &Option<InvariantSplit>) -> Tensor<4> {
         match (&self.upsample, reference_response) {
-            (Some(up), Some(r)) => up.forward_with(depth, hidden, r.clone()),
+            (Some(up), Some(r)) => up.forward_with(depth, hidden, r),
             _ => bilinear_upsample(depth),
         }
     }

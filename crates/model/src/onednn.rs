@@ -255,7 +255,7 @@ impl Layout {
 /// the post-op ([`forward_into`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 enum Mode {
-    Training(Activation),
+    Training(Activation, bool),
     Inference(Activation, [Layout; 2], bool),
 }
 
@@ -276,6 +276,9 @@ struct Step {
     primitive: Handle,
     inputs: Vec<Argument>,
     outputs: Vec<Argument>,
+    /// For an accumulating forward whose kernel writes another layout: the
+    /// reorder of the caller's output buffer (the addend) into the kernel's.
+    prefill: Option<Handle>,
 }
 
 /// The primitives of one geometry: the forward, and for training the two
@@ -498,6 +501,7 @@ impl Runtime {
             primitive: self.primitive(pd)?,
             inputs: inputs.iter().map(|a| arg(a, true)).collect::<Option<_>>()?,
             outputs: outputs.iter().map(|a| arg(a, false)).collect::<Option<_>>()?,
+            prefill: None,
         })
     }
 
@@ -513,7 +517,7 @@ impl Runtime {
     /// None where oneDNN lacks a kernel.
     fn plan(&self, g: &Geometry, mode: Mode) -> Option<Plan> {
         let (training, activation, [input, output], accumulate) = match mode {
-            Mode::Training(a) => (true, a, [Layout::Nchw; 2], false),
+            Mode::Training(a, accumulate) => (true, a, [Layout::Nchw; 2], accumulate),
             Mode::Inference(a, layouts, accumulate) => (false, a, layouts, accumulate),
         };
         let any = |shape: &[usize]| self.plain(shape, TAG_ANY).map(|(md, _)| md);
@@ -535,10 +539,16 @@ impl Runtime {
             accumulate,
         )?;
         let result = (|| {
-            let forward = self.step(fpd, &[(QUERY_SRC, ARG_SRC, x), (QUERY_WEIGHTS, ARG_WEIGHTS, w), (0, ARG_BIAS, b)], &[(QUERY_DST, ARG_DST, y)])?;
-            // The sum reads the kernel's own output buffer: it must be the caller's.
+            let mut forward = self.step(fpd, &[(QUERY_SRC, ARG_SRC, x), (QUERY_WEIGHTS, ARG_WEIGHTS, w), (0, ARG_BIAS, b)], &[(QUERY_DST, ARG_DST, y)])?;
+            // The sum reads the kernel's own output buffer. Inference keeps
+            // it the caller's (its loop reuses that buffer); training fills
+            // the kernel's layout from the caller's buffer first.
             if accumulate && forward.outputs[0].reorder.is_some() {
-                return None;
+                forward.prefill = if training { self.argument(fpd, QUERY_DST, ARG_DST, y, true).and_then(|a| a.reorder) } else { None };
+                if forward.prefill.is_none() {
+                    unsafe { self.destroy_step(forward) };
+                    return None;
+                }
             }
             if !training {
                 return Some(Plan { forward, backward_data: None, backward_weights: None });
@@ -608,6 +618,11 @@ impl Runtime {
             if is_input {
                 unsafe { assert_eq!((api.dnnl_primitive_execute)(reorder, *stream, 2, pair.as_ptr()), SUCCESS, "oneDNN reorder") };
             } else {
+                if let Some(prefill) = step.prefill {
+                    // The addend, from the caller's buffer into the kernel's.
+                    let back = [ExecArg { arg: ARG_SRC, memory: user }, ExecArg { arg: ARG_DST, memory: inner }];
+                    unsafe { assert_eq!((api.dnnl_primitive_execute)(prefill, *stream, 2, back.as_ptr()), SUCCESS, "oneDNN reorder") };
+                }
                 after.push((reorder, pair));
             }
         }
@@ -661,18 +676,20 @@ fn with_plan<R>(g: &Geometry, mode: Mode, f: impl FnOnce(&mut Runtime, &(Geometr
 
 impl Runtime {
     fn clear_plans(&mut self) {
-        for (_, plan) in self.plans.drain() {
-            let Some(plan) = plan else { continue };
+        let plans: Vec<Plan> = self.plans.drain().filter_map(|(_, plan)| plan).collect();
+        for plan in plans {
             for step in [Some(plan.forward), plan.backward_data, plan.backward_weights].into_iter().flatten() {
-                unsafe {
-                    (self.api.dnnl_primitive_destroy)(step.primitive);
-                    for arg in step.inputs.iter().chain(&step.outputs) {
-                        if let Some(r) = arg.reorder {
-                            (self.api.dnnl_primitive_destroy)(r);
-                        }
-                    }
-                }
+                unsafe { self.destroy_step(step) };
             }
+        }
+    }
+
+    /// # Safety
+    /// `step`'s primitives must not be used again.
+    unsafe fn destroy_step(&self, step: Step) {
+        let reorders = step.inputs.iter().chain(&step.outputs).filter_map(|a| a.reorder).chain(step.prefill);
+        for p in reorders.chain([step.primitive]) {
+            unsafe { (self.api.dnnl_primitive_destroy)(p) };
         }
     }
 }
@@ -687,11 +704,30 @@ pub fn forward(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>) ->
     forward_in(g, x, weight, bias, Mode::Inference(Activation::Identity, [Layout::Nchw; 2], false))
 }
 
-/// The training forward, followed by `activation` inside oneDNN's kernel;
-/// it plans the two backwards too ([`backward_data`], [`backward_weights`]
-/// with the same `activation`), which oneDNN may give other layouts.
-pub fn forward_training(g: &Geometry, x: &[f32], weight: &[f32], bias: &[f32], activation: Activation) -> Option<Vec<f32>> {
-    forward_in(g, x, weight, Some(bias), Mode::Training(activation))
+/// How a training forward ends: `activation` inside oneDNN's kernel, after
+/// adding an addend of the output's shape if `accumulate` (oneDNN's sum
+/// post-op). The backward of a forward asks for its plan by the same value.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Epilogue {
+    pub activation: Activation,
+    pub accumulate: bool,
+}
+
+/// The training forward, followed by `addend` (where given) and
+/// `activation` inside oneDNN's kernel; it plans the two backwards too
+/// ([`backward_data`], [`backward_weights`] with the same [`Epilogue`]),
+/// which oneDNN may give other layouts.
+pub fn forward_training(g: &Geometry, x: &[f32], weight: &[f32], bias: &[f32], activation: Activation, addend: Option<&[f32]>) -> Option<Vec<f32>> {
+    let mode = Mode::Training(activation, addend.is_some());
+    match addend {
+        None => forward_in(g, x, weight, Some(bias), mode),
+        Some(a) => {
+            check_len("addend", a, g.output());
+            let mut out = a.to_vec();
+            forward_into_mode(g, x, weight, bias, &mut out, mode)?;
+            Some(out)
+        }
+    }
 }
 
 /// The inference forward followed by `activation`, which oneDNN applies
@@ -777,24 +813,24 @@ fn written(n: usize, fill: impl FnOnce(*mut f32) -> Option<()>) -> Option<Vec<f3
 
 /// dX of the convolution from dY (`[B, C_out, H_out, W_out]`, the gradient
 /// before the activation), with the plan of [`forward_training`] with
-/// `activation`.
-pub fn backward_data(g: &Geometry, activation: Activation, dy: &[f32], weight: &[f32]) -> Option<Vec<f32>> {
+/// `epilogue`.
+pub fn backward_data(g: &Geometry, epilogue: Epilogue, dy: &[f32], weight: &[f32]) -> Option<Vec<f32>> {
     check_len("output gradient", dy, g.output());
     check_len("weight", weight, g.weight);
     written(g.input.iter().product(), |dx| {
-        with_plan(g, Mode::Training(activation), |rt, key| unsafe {
+        with_plan(g, Mode::Training(epilogue.activation, epilogue.accumulate), |rt, key| unsafe {
             rt.execute(|p| p.backward_data.as_ref().expect("a training plan"), key, &[dy.as_ptr(), weight.as_ptr()], &[dx]);
         })
     })
 }
 
 /// (dW, d bias) of the convolution from dY and its input, as [`backward_data`].
-pub fn backward_weights(g: &Geometry, activation: Activation, dy: &[f32], x: &[f32]) -> Option<(Vec<f32>, Vec<f32>)> {
+pub fn backward_weights(g: &Geometry, epilogue: Epilogue, dy: &[f32], x: &[f32]) -> Option<(Vec<f32>, Vec<f32>)> {
     check_len("output gradient", dy, g.output());
     check_len("input", x, g.input);
     let mut db = vec![0f32; g.weight[0]];
     let dw = written(g.weight.iter().product(), |dw| {
-        with_plan(g, Mode::Training(activation), |rt, key| unsafe {
+        with_plan(g, Mode::Training(epilogue.activation, epilogue.accumulate), |rt, key| unsafe {
             rt.execute(|p| p.backward_weights.as_ref().expect("a training plan"), key, &[dy.as_ptr(), x.as_ptr()], &[dw, db.as_mut_ptr()]);
         })
     })?;

@@ -15,6 +15,7 @@ use burn::tensor::{DType, Device, Tensor, TensorData};
 use burn_autodiff::checkpoint::base::Checkpointer;
 use burn_autodiff::checkpoint::strategy::NoCheckpointing;
 use burn_autodiff::grads::Gradients;
+use burn_autodiff::NodeId;
 use burn_autodiff::ops::{Backward, Ops, OpsKind};
 use burn_autodiff::Autodiff;
 use burn_flex::{Flex, FlexTensor};
@@ -22,7 +23,7 @@ use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
 pub use crate::onednn::Activation;
-use crate::onednn::{self, Geometry};
+use crate::onednn::{self, Epilogue, Geometry, Layout};
 use crate::shifted_conv::{contiguous, conv_parts, f32s, read_flex, Part};
 
 type Backend = Autodiff<Flex, NoCheckpointing>;
@@ -65,11 +66,40 @@ pub fn conv2d_then(
 ) -> Option<Tensor<4>> {
     let g = Geometry { input: x.dims(), weight: weight.dims(), stride, padding, dilation };
     if x.device().is_autodiff() {
-        return conv2d_autodiff(x, weight, bias?, g, activation);
+        return conv2d_autodiff(x, weight, bias?, None, g, activation);
     }
     let device = x.device();
     let (x, weight, bias) = (read_flex(x), read_flex(weight), bias.map(read_flex));
     let out = onednn::forward_activated(&g, f32s(&x), f32s(&weight), bias.as_ref().map(f32s), activation)?;
+    Some(Tensor::from_data(TensorData::new(out, g.output()), &device))
+}
+
+/// activation(conv(x) + `addend`), `addend` of the output's shape, the sum
+/// and the activation inside oneDNN's kernel (its sum post-op), with or
+/// without autodiff; under autodiff `addend` gets the gradient before the
+/// activation. For a convolution over a concatenation whose other part's
+/// response is the same in every iteration ([`crate::layers::InvariantSplit`]).
+/// None where oneDNN does not take it.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_plus_then(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Tensor<1>,
+    addend: Tensor<4>,
+    stride: [usize; 2],
+    padding: [(usize, usize); 2],
+    dilation: [usize; 2],
+    activation: Activation,
+) -> Option<Tensor<4>> {
+    let g = Geometry { input: x.dims(), weight: weight.dims(), stride, padding, dilation };
+    assert_eq!(addend.dims(), g.output(), "an addend of another shape than the convolution's output");
+    if x.device().is_autodiff() {
+        return conv2d_autodiff(x, weight, bias, Some(addend), g, activation);
+    }
+    let device = x.device();
+    let (x, weight, bias, addend) = (read_flex(x), read_flex(weight), read_flex(bias), read_flex(addend));
+    let mut out = f32s(&addend).to_vec();
+    onednn::forward_into(&g, f32s(&x), Layout::Nchw, f32s(&weight), f32s(&bias), activation, Layout::Nchw, &mut out, true)?;
     Some(Tensor::from_data(TensorData::new(out, g.output()), &device))
 }
 
@@ -95,33 +125,49 @@ pub fn conv2d_activated(
     Some(Tensor::from_data(TensorData::new(out, g.output()), &device))
 }
 
-fn conv2d_autodiff(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, g: Geometry, activation: Activation) -> Option<Tensor<4>> {
+fn conv2d_autodiff(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, addend: Option<Tensor<4>>, g: Geometry, activation: Activation) -> Option<Tensor<4>> {
     let primitive = |t: Tensor<4>| t.try_into_primitive::<Backend>().expect("an autodiff flex tensor (checked by `applies`)");
     let (x, weight) = (primitive(x), primitive(weight));
     let bias = bias.try_into_primitive::<Backend>().expect("an autodiff flex tensor");
-    let prep = OneDnnConvBackward.prepare::<NoCheckpointing>([x.node(), weight.node(), bias.node()]).compute_bound().stateful();
+    let addend = addend.map(primitive);
+    let epilogue = Epilogue { activation, accumulate: addend.is_some() };
+    // Three parents, or four with the addend: two operations of one backward.
+    let prep = match &addend {
+        None => Prep::Three(OneDnnConvBackward.prepare::<NoCheckpointing>([x.node(), weight.node(), bias.node()]).compute_bound().stateful()),
+        Some(a) => Prep::Four(OneDnnConvPlusBackward.prepare::<NoCheckpointing>([x.node(), weight.node(), bias.node(), a.node()]).compute_bound().stateful()),
+    };
     let (x, weight, bias) = (contiguous(x.into_primitive()), contiguous(weight.into_primitive()), contiguous(bias.into_primitive()));
-    let out = onednn::forward_training(&g, f32s(&x), f32s(&weight), f32s(&bias), activation)?;
+    let addend = addend.map(|a| contiguous(a.into_primitive()));
+    let out = onednn::forward_training(&g, f32s(&x), f32s(&weight), f32s(&bias), activation, addend.as_ref().map(f32s))?;
     let out = FlexTensor::from_data(TensorData::new(out, g.output()));
+    let saved = |out: &FlexTensor| Saved { x, weight, geometry: g, epilogue, output: (activation != Activation::Identity).then(|| out.clone()) };
     let out = match prep {
-        OpsKind::Tracked(prep) => {
-            let output = (activation != Activation::Identity).then(|| out.clone());
-            prep.finish(Saved { x, weight, geometry: g, activation, output }, out)
-        }
-        OpsKind::UnTracked(prep) => prep.finish(out),
+        Prep::Three(OpsKind::Tracked(prep)) => prep.finish(saved(&out), out),
+        Prep::Four(OpsKind::Tracked(prep)) => prep.finish(saved(&out), out),
+        Prep::Three(OpsKind::UnTracked(prep)) => prep.finish(out),
+        Prep::Four(OpsKind::UnTracked(prep)) => prep.finish(out),
     };
     Some(Tensor::from_primitive::<Backend>(out))
 }
 
+enum Prep {
+    Three(OpsKind<OneDnnConvBackward, Flex, Saved, NoCheckpointing, 3>),
+    Four(OpsKind<OneDnnConvPlusBackward, Flex, Saved, NoCheckpointing, 4>),
+}
+
 #[derive(Debug)]
 struct OneDnnConvBackward;
+
+/// The same with the addend as a fourth parent.
+#[derive(Debug)]
+struct OneDnnConvPlusBackward;
 
 #[derive(Clone, Debug)]
 struct Saved {
     x: FlexTensor,
     weight: FlexTensor,
     geometry: Geometry,
-    activation: Activation,
+    epilogue: Epilogue,
     /// The activated output, for the activation's derivative.
     output: Option<FlexTensor>,
 }
@@ -144,9 +190,32 @@ impl Backward<Flex, 3> for OneDnnConvBackward {
     type State = Saved;
 
     fn backward(self, ops: Ops<Saved, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let [node_x, node_weight, node_bias] = ops.parents;
-        let Saved { x, weight, geometry: g, activation, output } = ops.state;
-        let mut dy = contiguous(grads.consume::<Flex>(&ops.node));
+        let dy = grads.consume::<Flex>(&ops.node);
+        convolution_backward(ops.state, dy, ops.parents.map(|n| n.map(|n| n.id)), grads);
+    }
+}
+
+impl Backward<Flex, 4> for OneDnnConvPlusBackward {
+    type State = Saved;
+
+    fn backward(self, ops: Ops<Saved, 4>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_x, node_weight, node_bias, node_addend] = ops.parents;
+        let dy = grads.consume::<Flex>(&ops.node);
+        let ids = [node_x, node_weight, node_bias].map(|n| n.map(|n| n.id));
+        let dy = convolution_backward(ops.state, dy, ids, grads);
+        if let Some(node) = node_addend {
+            grads.register::<Flex>(node.id, dy);
+        }
+    }
+}
+
+/// Registers the gradients of the input, weight and bias from the output's
+/// `dy`, and returns the gradient before the activation.
+fn convolution_backward(state: Saved, dy: FlexTensor, [id_x, id_weight, id_bias]: [Option<NodeId>; 3], grads: &mut Gradients) -> FlexTensor {
+    {
+        let Saved { x, weight, geometry: g, epilogue, output } = state;
+        let activation = epilogue.activation;
+        let mut dy = contiguous(dy);
         if let Some(y) = &output {
             let (y, n) = (f32s(y), g.output().iter().product::<usize>());
             match dy.try_storage_mut::<f32>() {
@@ -161,19 +230,20 @@ impl Backward<Flex, 3> for OneDnnConvBackward {
         }
         let tensor = |data: Vec<f32>, shape: Vec<usize>| FlexTensor::from_data(TensorData::new(data, shape));
         // The plan exists: the forward made it, with its backward steps.
-        if let Some(node) = node_x {
-            let dx = onednn::backward_data(&g, activation, f32s(&dy), f32s(&weight)).expect("oneDNN backward-data plan");
-            grads.register::<Flex>(node.id, tensor(dx, g.input.to_vec()));
+        if let Some(id) = id_x {
+            let dx = onednn::backward_data(&g, epilogue, f32s(&dy), f32s(&weight)).expect("oneDNN backward-data plan");
+            grads.register::<Flex>(id, tensor(dx, g.input.to_vec()));
         }
-        if node_weight.is_some() || node_bias.is_some() {
-            let (dw, db) = onednn::backward_weights(&g, activation, f32s(&dy), f32s(&x)).expect("oneDNN backward-weights plan");
-            if let Some(node) = node_weight {
-                grads.register::<Flex>(node.id, tensor(dw, g.weight.to_vec()));
+        if id_weight.is_some() || id_bias.is_some() {
+            let (dw, db) = onednn::backward_weights(&g, epilogue, f32s(&dy), f32s(&x)).expect("oneDNN backward-weights plan");
+            if let Some(id) = id_weight {
+                grads.register::<Flex>(id, tensor(dw, g.weight.to_vec()));
             }
-            if let Some(node) = node_bias {
-                grads.register::<Flex>(node.id, tensor(db, vec![g.weight[0]]));
+            if let Some(id) = id_bias {
+                grads.register::<Flex>(id, tensor(db, vec![g.weight[0]]));
             }
         }
+        dy
     }
 }
 

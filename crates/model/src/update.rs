@@ -8,7 +8,7 @@ use rayon::prelude::*;
 
 use crate::config::RamDepthConfig;
 use crate::gru_grad;
-use crate::layers::{constant_bias, conv, conv_forward, conv_k, conv_relu_forward, explicit_padding, fused_conv_then};
+use crate::layers::{constant_bias, conv, conv_forward, conv_k, conv_relu_forward, explicit_padding, fused_conv_then, InvariantSplit};
 use crate::onednn_conv::{conv_parts_any, Activation, ELEMENTWISE_CHUNK};
 use crate::shifted_conv::{self, f32s, read_flex, Part};
 
@@ -34,6 +34,31 @@ impl ConvGru {
             return self.forward_fused(h, x);
         }
         self.forward_generic(h, x)
+    }
+
+    /// The context's share of this GRU's convolutions, for
+    /// [`Self::forward_split`]: its input is `h ‖ context ‖ m ‖ D` (SPEC).
+    fn context_share(&self, context: Tensor<4>, hidden: usize) -> GruContext {
+        let part = hidden..hidden + context.dims()[1];
+        GruContext {
+            zr: InvariantSplit::new(&[&self.convz, &self.convr], part.clone(), context.clone()),
+            q: InvariantSplit::new(&[&self.convq], part, context),
+        }
+    }
+
+    /// The step with the context split out of its convolutions: `rest` is
+    /// `m ‖ D`, the GRU input without the context.
+    fn forward_split(&self, h: Tensor<4>, rest: Tensor<4>, share: &GruContext) -> Tensor<4> {
+        let zr = share.zr.forward(Tensor::cat(vec![h.clone(), rest.clone()], 1), Activation::Sigmoid);
+        if gru_grad::applies(&[&zr, &h, &rest]) {
+            let q = share.q.forward(gru_grad::reset_concat(zr.clone(), h.clone(), rest), Activation::Tanh);
+            return gru_grad::blend(zr, h, q);
+        }
+        let hidden = h.dims()[1];
+        let z = zr.clone().slice_dim(1, 0..hidden);
+        let r = zr.slice_dim(1, hidden..2 * hidden);
+        let q = share.q.forward(Tensor::cat(vec![r * h.clone(), rest], 1), Activation::Tanh);
+        h.clone() + z * (q - h)
     }
 
     fn forward_generic(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
@@ -114,6 +139,21 @@ impl ConvGru {
     }
 }
 
+/// The context's share of one GRU's z‖r and q convolutions.
+#[derive(Clone, Debug)]
+struct GruContext {
+    zr: InvariantSplit,
+    q: InvariantSplit,
+}
+
+/// The context's share of the update's convolutions (both GRUs), computed
+/// once per forward ([`UpdateBlock::context_share`]).
+#[derive(Clone, Debug)]
+pub struct UpdateContext {
+    gru_h: GruContext,
+    gru_v: GruContext,
+}
+
 #[derive(Module, Debug)]
 pub struct UpdateBlock {
     pub corr0: Conv2d,
@@ -153,13 +193,39 @@ impl UpdateBlock {
         corr: Tensor<4>,
         depth: Tensor<4>,
     ) -> (Tensor<4>, Tensor<4>) {
-        let c = conv_relu_forward(&self.corr1, conv_relu_forward(&self.corr0, corr));
-        let d = conv_relu_forward(&self.depth1, conv_relu_forward(&self.depth0, depth.clone()));
-        let m = conv_relu_forward(&self.motion, Tensor::cat(vec![c, d], 1));
-        let x = Tensor::cat(vec![context, m, depth], 1);
+        let x = Tensor::cat(vec![context, self.motion(corr, depth.clone()), depth], 1);
         let h = self.gru_v.forward(self.gru_h.forward(hidden, x.clone()), x);
-        let delta = conv_forward(&self.head1, conv_relu_forward(&self.head0, h.clone()));
+        let delta = self.depth_step(h.clone());
         (h, delta)
+    }
+
+    /// The context's share of both GRUs' convolutions, for
+    /// [`Self::forward_split`]: in training, where each iteration's
+    /// convolutions keep their inputs for the backward, a third of the GRUs'
+    /// work and memory is the context, the same in every iteration.
+    pub fn context_share(&self, context: Tensor<4>) -> UpdateContext {
+        let hidden = self.head0.weight.dims()[1];
+        UpdateContext { gru_h: self.gru_h.context_share(context.clone(), hidden), gru_v: self.gru_v.context_share(context, hidden) }
+    }
+
+    /// [`Self::forward`] with the context's share given.
+    pub fn forward_split(&self, hidden: Tensor<4>, context: &UpdateContext, corr: Tensor<4>, depth: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
+        let rest = Tensor::cat(vec![self.motion(corr, depth.clone()), depth], 1);
+        let h = self.gru_v.forward_split(self.gru_h.forward_split(hidden, rest.clone(), &context.gru_h), rest, &context.gru_v);
+        let delta = self.depth_step(h.clone());
+        (h, delta)
+    }
+
+    /// The motion features m from the correlation and the depth.
+    fn motion(&self, corr: Tensor<4>, depth: Tensor<4>) -> Tensor<4> {
+        let c = conv_relu_forward(&self.corr1, conv_relu_forward(&self.corr0, corr));
+        let d = conv_relu_forward(&self.depth1, conv_relu_forward(&self.depth0, depth));
+        conv_relu_forward(&self.motion, Tensor::cat(vec![c, d], 1))
+    }
+
+    /// ΔD from the new hidden state.
+    fn depth_step(&self, h: Tensor<4>) -> Tensor<4> {
+        conv_forward(&self.head1, conv_relu_forward(&self.head0, h))
     }
 }
 

@@ -2,7 +2,7 @@
 
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
-use burn::tensor::activation::{relu, softmax};
+use burn::tensor::activation::softmax;
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions, PadMode};
 use burn::tensor::{Device, Tensor};
@@ -10,7 +10,8 @@ use burn::tensor::{Device, Tensor};
 use crate::config::RamDepthConfig;
 use crate::convex_grad::{self, convex_combination};
 use crate::geometry::SCALE;
-use crate::layers::{conv_forward, conv_k, conv_part, conv_rest};
+use crate::layers::{conv_forward, conv_k, InvariantSplit};
+use crate::onednn::Activation;
 
 /// Convex upsampling: each full-resolution pixel is a softmax-weighted
 /// combination of the 3×3 low-resolution neighbourhood.
@@ -32,29 +33,23 @@ impl ConvexUpsampler {
     /// `depth` `[B, 1, h, w]`, `hidden` the GRU state, `reference` the raw
     /// reference-encoder output → `[B, 1, 8h, 8w]`.
     pub fn forward(&self, depth: Tensor<4>, hidden: Tensor<4>, reference: Tensor<4>) -> Tensor<4> {
-        self.forward_with(depth, hidden, self.reference_response(reference))
+        self.forward_with(depth, hidden, &self.reference_response(reference))
     }
 
-    /// conv0's response to the reference-encoder output, with its bias:
-    /// conv0(h ‖ ref) = conv0ₕ(h) + conv0ᵣ(ref), and no iteration changes
-    /// ref, so a forward that upsamples every iteration (training) computes
-    /// this part once instead of once per iteration: two thirds of conv0,
-    /// the largest convolution of an iteration, forward and backward.
-    pub fn reference_response(&self, reference: Tensor<4>) -> Tensor<4> {
+    /// conv0 split by input channels (its response to the reference-encoder
+    /// output, with its bias, computed here): conv0(h ‖ ref) = conv0ₕ(h) +
+    /// conv0ᵣ(ref), and no iteration changes ref, so a forward that upsamples
+    /// every iteration (training) computes this part once instead of once
+    /// per iteration: two thirds of conv0, the largest convolution of an
+    /// iteration, forward and backward.
+    pub fn reference_response(&self, reference: Tensor<4>) -> InvariantSplit {
         let cin = self.conv0.weight.dims()[1];
-        conv_part(&[&self.conv0], cin - reference.dims()[1]..cin, reference)
+        InvariantSplit::new(&[&self.conv0], cin - reference.dims()[1]..cin, reference)
     }
 
-    /// conv0(h ‖ ref) from h and the reference's part.
-    fn conv0_response(&self, hidden: Tensor<4>, reference_response: Tensor<4>) -> Tensor<4> {
-        let cin = self.conv0.weight.dims()[1];
-        conv_rest(&[&self.conv0], hidden.dims()[1]..cin, hidden, reference_response)
-    }
-
-    /// [`Self::forward`] with the reference's part of conv0 given
-    /// ([`Self::reference_response`]).
-    pub fn forward_with(&self, depth: Tensor<4>, hidden: Tensor<4>, reference_response: Tensor<4>) -> Tensor<4> {
-        let mask = conv_forward(&self.conv1, relu(self.conv0_response(hidden, reference_response)));
+    /// [`Self::forward`] with conv0 split ([`Self::reference_response`]).
+    pub fn forward_with(&self, depth: Tensor<4>, hidden: Tensor<4>, reference: &InvariantSplit) -> Tensor<4> {
+        let mask = conv_forward(&self.conv1, reference.forward(hidden, Activation::Relu));
         if convex_grad::applies(&mask, &depth) {
             return convex_combination(mask, depth, MASK_SCALE);
         }
@@ -93,6 +88,7 @@ pub fn bilinear_upsample(depth: Tensor<4>) -> Tensor<4> {
 
 #[cfg(test)]
 mod tests {
+    use burn::tensor::activation::relu;
     use burn::tensor::Distribution;
 
     use super::*;
@@ -131,10 +127,11 @@ mod tests {
     }
 
     /// conv0 split into its hidden and reference parts equals conv0 of the
-    /// concatenation (SPEC), on flex and ndarray, within 1e-5 of max(1, |v|);
-    /// under autodiff, with the reference part shared by three iterations as
-    /// in training, the gradients of conv0's weight and bias and of both
-    /// inputs within 1e-5 relative L2.
+    /// concatenation (SPEC), with and without the ReLU after it (oneDNN's
+    /// sum and ReLU post-ops on flex where loaded), on flex and ndarray,
+    /// within 1e-5 of max(1, |v|); under autodiff, with the reference part
+    /// shared by three iterations as in training, the gradients of conv0's
+    /// weight and bias and of both inputs within 1e-5 relative L2.
     #[test]
     fn split_conv0_equals_the_concatenation() {
         #[allow(deprecated)]
@@ -148,30 +145,33 @@ mod tests {
             };
             let reference = random(cfg.reference_dim());
             let hidden: Vec<Tensor<4>> = (0..3).map(|_| random(cfg.hidden_dim)).collect();
-            let direct: Vec<Tensor<4>> = hidden.iter().map(|h| conv_forward(&up.conv0, Tensor::cat(vec![h.clone(), reference.clone()], 1))).collect();
-            let shared = up.reference_response(reference.clone());
-            let split: Vec<Tensor<4>> = hidden.iter().map(|h| up.conv0_response(h.clone(), shared.clone())).collect();
-            for (d, s) in direct.iter().zip(&split) {
-                let err = ((s.clone() - d.clone()).abs() / d.clone().abs().clamp_min(1.0)).max().into_scalar::<f32>();
-                assert!(err < 1e-5, "{device:?}: split conv0 differs by {err}");
-            }
-            if !device.is_autodiff() {
-                continue;
-            }
-            // A fixed random weighting of the outputs as the loss.
-            let g = Tensor::<4>::random(direct[0].dims(), Distribution::Normal(0.0, 1.0), &device);
-            let loss = |ys: Vec<Tensor<4>>| ys.into_iter().map(|y| (y * g.clone()).sum()).reduce(|a, b| a + b).unwrap();
-            let (gd, gs) = (loss(direct).backward(), loss(split).backward());
-            let weight = up.conv0.weight.val();
-            let bias = up.conv0.bias.as_ref().unwrap().val();
-            let pairs = [
-                ("weight", relative_l2(weight.grad(&gs).unwrap(), weight.grad(&gd).unwrap())),
-                ("bias", relative_l2(bias.grad(&gs).unwrap(), bias.grad(&gd).unwrap())),
-                ("reference", relative_l2(reference.grad(&gs).unwrap(), reference.grad(&gd).unwrap())),
-                ("hidden", relative_l2(hidden[1].grad(&gs).unwrap(), hidden[1].grad(&gd).unwrap())),
-            ];
-            for (what, err) in pairs {
-                assert!(err < 1e-5, "{device:?}: gradient of {what} differs by {err}");
+            for activation in [Activation::Identity, Activation::Relu] {
+                let direct: Vec<Tensor<4>> = hidden.iter().map(|h| conv_forward(&up.conv0, Tensor::cat(vec![h.clone(), reference.clone()], 1))).collect();
+                let direct: Vec<Tensor<4>> = direct.into_iter().map(|y| if activation == Activation::Relu { relu(y) } else { y }).collect();
+                let shared = up.reference_response(reference.clone());
+                let split: Vec<Tensor<4>> = hidden.iter().map(|h| shared.forward(h.clone(), activation)).collect();
+                for (d, s) in direct.iter().zip(&split) {
+                    let err = ((s.clone() - d.clone()).abs() / d.clone().abs().clamp_min(1.0)).max().into_scalar::<f32>();
+                    assert!(err < 1e-5, "{device:?} {activation:?}: split conv0 differs by {err}");
+                }
+                if !device.is_autodiff() {
+                    continue;
+                }
+                // A fixed random weighting of the outputs as the loss.
+                let g = Tensor::<4>::random(direct[0].dims(), Distribution::Normal(0.0, 1.0), &device);
+                let loss = |ys: Vec<Tensor<4>>| ys.into_iter().map(|y| (y * g.clone()).sum()).reduce(|a, b| a + b).unwrap();
+                let (gd, gs) = (loss(direct).backward(), loss(split).backward());
+                let weight = up.conv0.weight.val();
+                let bias = up.conv0.bias.as_ref().unwrap().val();
+                let pairs = [
+                    ("weight", relative_l2(weight.grad(&gs).unwrap(), weight.grad(&gd).unwrap())),
+                    ("bias", relative_l2(bias.grad(&gs).unwrap(), bias.grad(&gd).unwrap())),
+                    ("reference", relative_l2(reference.grad(&gs).unwrap(), reference.grad(&gd).unwrap())),
+                    ("hidden", relative_l2(hidden[1].grad(&gs).unwrap(), hidden[1].grad(&gd).unwrap())),
+                ];
+                for (what, err) in pairs {
+                    assert!(err < 1e-5, "{device:?} {activation:?}: gradient of {what} differs by {err}");
+                }
             }
         }
     }

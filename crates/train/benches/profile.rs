@@ -407,7 +407,6 @@ fn lookup_backward_profile() {
 /// forward and backward): all of it against its convolutions alone, the
 /// rest being the softmax-weighted combination of the neighbours.
 fn upsample_train_profile() {
-    use ramdepth_model::layers::conv_rest;
     let device = Device::flex().autodiff();
     let model = RamDepthConfig::paper().init(&device);
     let up = model.upsample.as_ref().unwrap();
@@ -417,8 +416,8 @@ fn upsample_train_profile() {
     // The reference's share (once per step in training) is recomputed in
     // both: a backward consumes its graph.
     let shared = || up.reference_response(reference.clone().detach());
-    let whole = || up.forward_with(depth.clone(), hidden.clone(), shared());
-    let convs = || conv_forward(&up.conv1, relu(conv_rest(&[&up.conv0], 128..384, hidden.clone(), shared()))).mul_scalar(0.25);
+    let whole = || up.forward_with(depth.clone(), hidden.clone(), &shared());
+    let convs = || conv_forward(&up.conv1, shared().forward(hidden.clone(), ramdepth_model::onednn::Activation::Relu)).mul_scalar(0.25);
     let run = |f: &dyn Fn() -> Tensor<4>| {
         let start = Instant::now();
         let y = f();
