@@ -212,39 +212,37 @@ impl Backward<Flex, 4> for OneDnnConvPlusBackward {
 /// Registers the gradients of the input, weight and bias from the output's
 /// `dy`, and returns the gradient before the activation.
 fn convolution_backward(state: Saved, dy: FlexTensor, [id_x, id_weight, id_bias]: [Option<NodeId>; 3], grads: &mut Gradients) -> FlexTensor {
-    {
-        let Saved { x, weight, geometry: g, epilogue, output } = state;
-        let activation = epilogue.activation;
-        let mut dy = contiguous(dy);
-        if let Some(y) = &output {
-            let (y, n) = (f32s(y), g.output().iter().product::<usize>());
-            match dy.try_storage_mut::<f32>() {
-                // Our own buffer (the usual case): in place.
-                Some(d) if d.len() == n => through_activation(d, y, activation),
-                _ => {
-                    let mut d = f32s(&dy).to_vec();
-                    through_activation(&mut d, y, activation);
-                    dy = FlexTensor::from_data(TensorData::new(d, g.output().to_vec()));
-                }
+    let Saved { x, weight, geometry: g, epilogue, output } = state;
+    let activation = epilogue.activation;
+    let mut dy = contiguous(dy);
+    if let Some(y) = &output {
+        let (y, n) = (f32s(y), g.output().iter().product::<usize>());
+        match dy.try_storage_mut::<f32>() {
+            // Our own buffer (the usual case): in place.
+            Some(d) if d.len() == n => through_activation(d, y, activation),
+            _ => {
+                let mut d = f32s(&dy).to_vec();
+                through_activation(&mut d, y, activation);
+                dy = FlexTensor::from_data(TensorData::new(d, g.output().to_vec()));
             }
         }
-        let tensor = |data: Vec<f32>, shape: Vec<usize>| FlexTensor::from_data(TensorData::new(data, shape));
-        // The plan exists: the forward made it, with its backward steps.
-        if let Some(id) = id_x {
-            let dx = onednn::backward_data(&g, epilogue, f32s(&dy), f32s(&weight)).expect("oneDNN backward-data plan");
-            grads.register::<Flex>(id, tensor(dx, g.input.to_vec()));
-        }
-        if id_weight.is_some() || id_bias.is_some() {
-            let (dw, db) = onednn::backward_weights(&g, epilogue, f32s(&dy), f32s(&x)).expect("oneDNN backward-weights plan");
-            if let Some(id) = id_weight {
-                grads.register::<Flex>(id, tensor(dw, g.weight.to_vec()));
-            }
-            if let Some(id) = id_bias {
-                grads.register::<Flex>(id, tensor(db, vec![g.weight[0]]));
-            }
-        }
-        dy
     }
+    let tensor = |data: Vec<f32>, shape: Vec<usize>| FlexTensor::from_data(TensorData::new(data, shape));
+    // The plan exists: the forward made it, with its backward steps.
+    if let Some(id) = id_x {
+        let dx = onednn::backward_data(&g, epilogue, f32s(&dy), f32s(&weight)).expect("oneDNN backward-data plan");
+        grads.register::<Flex>(id, tensor(dx, g.input.to_vec()));
+    }
+    if id_weight.is_some() || id_bias.is_some() {
+        let (dw, db) = onednn::backward_weights(&g, epilogue, f32s(&dy), f32s(&x)).expect("oneDNN backward-weights plan");
+        if let Some(id) = id_weight {
+            grads.register::<Flex>(id, tensor(dw, g.weight.to_vec()));
+        }
+        if let Some(id) = id_bias {
+            grads.register::<Flex>(id, tensor(db, vec![g.weight[0]]));
+        }
+    }
+    dy
 }
 
 /// The convolution of the channel-wise concatenation of `parts` (stride 1,
@@ -386,10 +384,12 @@ mod tests {
         }
     }
 
-    /// Training with the activation in the operation: output within 1e-5
-    /// and the input, weight and bias gradients within 1e-5 relative L2 of
-    /// burn's convolution followed by burn's activation, for each activation
-    /// and a strided, a 1-D and a large (multi-threaded) geometry.
+    /// Training with the activation in the operation, and with an addend
+    /// before it (oneDNN's sum post-op, [`conv2d_plus_then`]): output within
+    /// 1e-5 and the input, weight, bias and addend gradients within 1e-5
+    /// relative L2 of burn's convolution (plus the addend) followed by
+    /// burn's activation, for each activation and a strided, a 1-D and a
+    /// large (multi-threaded) geometry.
     #[test]
     fn activated_training_matches_burn_with_gradients() {
         if !loaded() {
@@ -402,30 +402,44 @@ mod tests {
             (1, 64, 64, 48, 64, [3, 3], [1, 1], [(1, 1), (1, 1)], [1, 1]),
         ];
         for (b, cin, cout, h, w, kernel, stride, padding, dilation) in geometries {
-            for activation in [Activation::Relu, Activation::Sigmoid, Activation::Tanh] {
-                let leaf = |shape: [usize; 4], std| Tensor::<4>::random(shape, Distribution::Normal(0.0, std), &device).require_grad();
-                let x = leaf([b, cin, h, w], 1.0);
-                let weight = leaf([cout, cin, kernel[0], kernel[1]], 0.1);
-                let bias = Tensor::<1>::random([cout], Distribution::Normal(0.0, 0.5), &device).require_grad();
-                let options = ConvOptions::new_with_padding(stride, padding, dilation, 1);
-                let conv = burn_conv2d(x.clone(), weight.clone(), Some(bias.clone()), options);
-                let reference = match activation {
-                    Activation::Relu => relu(conv),
-                    Activation::Sigmoid => sigmoid(conv),
-                    _ => tanh(conv),
-                };
-                let g = Tensor::<4>::random(reference.dims(), Distribution::Normal(0.0, 1.0), &device);
-                let grads_ref = (reference.clone() * g.clone()).sum().backward();
-                let ours = conv2d_then(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, activation).expect("a oneDNN kernel");
-                let grads_ours = (ours.clone() * g).sum().backward();
-                let what = format!("{activation:?} {cin}→{cout} {kernel:?} stride {stride:?}");
-                let err = (ours - reference).abs().max().into_scalar::<f32>();
-                assert!(err < 1e-5, "{what}: output error {err}");
-                let grad = |t: &Tensor<4>, grads| t.grad(grads).expect("a gradient");
-                let dx = rel(grad(&x, &grads_ours), grad(&x, &grads_ref));
-                let dw = rel(grad(&weight, &grads_ours), grad(&weight, &grads_ref));
-                let db = rel(bias.grad(&grads_ours).expect("a bias gradient"), bias.grad(&grads_ref).expect("a bias gradient"));
-                assert!(dx < 1e-5 && dw < 1e-5 && db < 1e-5, "{what}: gradient errors x {dx}, weight {dw}, bias {db}");
+            for activation in [Activation::Identity, Activation::Relu, Activation::Sigmoid, Activation::Tanh] {
+                for with_addend in [false, true] {
+                    let leaf = |shape: [usize; 4], std| Tensor::<4>::random(shape, Distribution::Normal(0.0, std), &device).require_grad();
+                    let x = leaf([b, cin, h, w], 1.0);
+                    let weight = leaf([cout, cin, kernel[0], kernel[1]], 0.1);
+                    let bias = Tensor::<1>::random([cout], Distribution::Normal(0.0, 0.5), &device).require_grad();
+                    let options = ConvOptions::new_with_padding(stride, padding, dilation, 1);
+                    let conv = burn_conv2d(x.clone(), weight.clone(), Some(bias.clone()), options);
+                    let addend = leaf(conv.dims(), 1.0);
+                    let pre = if with_addend { conv + addend.clone() } else { conv };
+                    let reference = match activation {
+                        Activation::Identity => pre,
+                        Activation::Relu => relu(pre),
+                        Activation::Sigmoid => sigmoid(pre),
+                        Activation::Tanh => tanh(pre),
+                    };
+                    let g = Tensor::<4>::random(reference.dims(), Distribution::Normal(0.0, 1.0), &device);
+                    let grads_ref = (reference.clone() * g.clone()).sum().backward();
+                    let ours = if with_addend {
+                        conv2d_plus_then(x.clone(), weight.clone(), bias.clone(), addend.clone(), stride, padding, dilation, activation)
+                    } else {
+                        conv2d_then(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, activation)
+                    };
+                    let ours = ours.expect("a oneDNN kernel");
+                    let grads_ours = (ours.clone() * g).sum().backward();
+                    let what = format!("{activation:?} (addend: {with_addend}) {cin}→{cout} {kernel:?} stride {stride:?}");
+                    let err = (ours - reference).abs().max().into_scalar::<f32>();
+                    assert!(err < 1e-5, "{what}: output error {err}");
+                    let grad = |t: &Tensor<4>, grads| t.grad(grads).expect("a gradient");
+                    let dx = rel(grad(&x, &grads_ours), grad(&x, &grads_ref));
+                    let dw = rel(grad(&weight, &grads_ours), grad(&weight, &grads_ref));
+                    let db = rel(bias.grad(&grads_ours).expect("a bias gradient"), bias.grad(&grads_ref).expect("a bias gradient"));
+                    assert!(dx < 1e-5 && dw < 1e-5 && db < 1e-5, "{what}: gradient errors x {dx}, weight {dw}, bias {db}");
+                    if with_addend {
+                        let da = rel(grad(&addend, &grads_ours), grad(&addend, &grads_ref));
+                        assert!(da < 1e-5, "{what}: addend gradient error {da}");
+                    }
+                }
             }
         }
     }
