@@ -235,7 +235,9 @@ fn a_blurred_source_moves_its_own_score() {
 /// (BENCHMARKS.md, "Sixth session": for training seeds 7, 1 and 2 ranked
 /// last in 18, at least 13 and 8 of 18 trials with gemm's AVX2 kernels, in
 /// 3, 7 and 8 of 18 with its AVX-512 ones, and after 600 steps in 3 and 9
-/// of 18 for seeds 7 and 2), so it cannot gate CI. Run it with
+/// of 18 for seeds 7 and 2; with the eleventh session's training
+/// operations 17 of 18, with oneDNN and without), so it cannot gate CI:
+/// another host's kernels round differently. Run it with
 /// `cargo test --test predict -- --ignored`.
 #[test]
 #[ignore = "depends on the training run; see the comment"]
