@@ -205,35 +205,11 @@ pub fn conv_tensors_then(
     activate(conv_tensors(x, weight, bias, stride, padding, dilation), activation)
 }
 
-/// The convolutions `convs` (of one geometry, stacked as in
-/// [`fused_conv_forward`]) over the input channels `part` of their input,
-/// with their biases: `x` holds only those channels. With [`conv_rest`] it
-/// splits a convolution over a concatenation whose part `part` is the same
-/// in every iteration (the context, the reference-encoder output), so that
-/// its share is computed once per forward.
-pub fn conv_part(convs: &[&Conv2d], part: Range<usize>, x: Tensor<4>) -> Tensor<4> {
-    let (weight, bias, first) = stacked(convs);
-    let padding = explicit_padding(first);
-    conv_tensors(x, weight.slice_dim(1, part), bias, first.stride, padding, first.dilation)
-}
-
-/// The same convolutions over the other input channels (`x`, in their
-/// order), without biases, plus `part_response` from [`conv_part`]: equal
-/// to the convolutions of the whole concatenation.
-pub fn conv_rest(convs: &[&Conv2d], part: Range<usize>, x: Tensor<4>, part_response: Tensor<4>) -> Tensor<4> {
-    let (weight, bias, first) = stacked(convs);
-    let cin = weight.dims()[1];
-    let pieces: Vec<Tensor<4>> =
-        [0..part.start, part.end..cin].into_iter().filter(|r| !r.is_empty()).map(|r| weight.clone().slice_dim(1, r)).collect();
-    let weight = if pieces.len() == 1 { pieces.into_iter().next().expect("one piece") } else { Tensor::cat(pieces, 1) };
-    let padding = explicit_padding(first);
-    conv_tensors(x, weight, bias.zeros_like(), first.stride, padding, first.dilation) + part_response
-}
-
 /// Convolutions over a channel concatenation of which the part `part` (the
 /// context, the reference-encoder output) is the same in every iteration,
-/// split by input channels: conv(x) = conv_rest(rest) + conv_part(part),
-/// the second (with the biases) computed once per forward, and the rest's
+/// split by input channels: conv(x) = conv(rest) + conv(part) with the
+/// weights split the same way, the second (with the biases) computed once
+/// per forward ([`InvariantSplit::new`]), and the rest's
 /// weights sliced out once, so that under autodiff each iteration neither
 /// slices the weights again nor keeps more than the smaller convolution.
 #[derive(Clone, Debug)]
@@ -241,7 +217,7 @@ pub struct InvariantSplit {
     /// The weights over the other input channels, in their order.
     rest_weight: Tensor<4>,
     zero_bias: Tensor<1>,
-    /// conv_part(part) with the biases.
+    /// The part's response, with the biases.
     share: Tensor<4>,
     stride: [usize; 2],
     padding: [(usize, usize); 2],
