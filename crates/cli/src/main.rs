@@ -44,6 +44,9 @@ enum Command {
 
 fn main() {
     let cli = Cli::parse();
+    // oneDNN, where installed, loads while this is the only thread: loading
+    // it sets libgomp's spin count in the environment (`onednn::load`).
+    let _ = ramdepth_model::onednn::available();
     // Before anything runs: the main thread then works in the CPU pool
     // instead of waiting on it.
     ramdepth_model::device::join_cpu_pool();

@@ -372,6 +372,9 @@ const GOMP_SPINCOUNT: &str = "10000";
 fn load() -> Option<Runtime> {
     if std::env::var_os("GOMP_SPINCOUNT").is_none() && std::env::var_os("OMP_WAIT_POLICY").is_none() {
         // libgomp reads it once, when loading oneDNN below loads libgomp.
+        // Setting the environment races with C code reading it on another
+        // thread: the `ramdepth` binary loads oneDNN (`available()`) before
+        // it starts any; a program of your own can do the same.
         std::env::set_var("GOMP_SPINCOUNT", GOMP_SPINCOUNT);
     }
     // SAFETY: loading runs the library's initialisers (oneDNN's and its
