@@ -64,7 +64,7 @@ pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let weight = conv.weight.val();
     if onednn_conv::applies(&x, &weight, conv.groups) {
         let bias = conv.bias.as_ref().map(|b| b.val());
-        if let Some(y) = onednn_conv::conv2d(x.clone(), weight.clone(), bias, conv.stride, explicit_padding(conv), conv.dilation) {
+        if let Some(y) = onednn_conv::conv2d(x.clone(), weight.clone(), bias, conv.stride, explicit_padding(conv), conv.dilation, Activation::Identity) {
             return y;
         }
     }
@@ -108,12 +108,12 @@ pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
 }
 
 /// ReLU(conv(x)): on flex with oneDNN the ReLU is a post-op of its kernel,
-/// without a pass of its own (in training too, [`onednn_conv::conv2d_then`]).
+/// without a pass of its own (in training too, [`onednn_conv::conv2d`]).
 pub fn conv_relu_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     if onednn_conv::applies(&x, &conv.weight.val(), conv.groups) {
         let bias = conv.bias.as_ref().map(|b| b.val());
         let padding = explicit_padding(conv);
-        if let Some(y) = onednn_conv::conv2d_then(x.clone(), conv.weight.val(), bias, conv.stride, padding, conv.dilation, Activation::Relu) {
+        if let Some(y) = onednn_conv::conv2d(x.clone(), conv.weight.val(), bias, conv.stride, padding, conv.dilation, Activation::Relu) {
             return y;
         }
     }
@@ -179,26 +179,14 @@ pub fn fused_conv_forward(convs: &[&Conv2d], x: Tensor<4>) -> Tensor<4> {
     fused_conv_then(convs, x, Activation::Identity)
 }
 
-/// [`fused_conv_forward`] followed by `activation` (inside oneDNN's kernel
-/// where it takes the convolution, see [`conv_tensors_then`]).
+/// [`fused_conv_forward`] followed by `activation`: on flex with oneDNN a
+/// post-op of its kernel, with or without autodiff; elsewhere burn's
+/// activation.
 pub fn fused_conv_then(convs: &[&Conv2d], x: Tensor<4>, activation: Activation) -> Tensor<4> {
     let (weight, bias, first) = stacked(convs);
-    conv_tensors_then(x, weight, bias, first.stride, explicit_padding(first), first.dilation, activation)
-}
-
-/// [`conv_tensors`] followed by `activation`: on flex with oneDNN a post-op
-/// of its kernel, with or without autodiff; elsewhere burn's activation.
-pub fn conv_tensors_then(
-    x: Tensor<4>,
-    weight: Tensor<4>,
-    bias: Tensor<1>,
-    stride: [usize; 2],
-    padding: [(usize, usize); 2],
-    dilation: [usize; 2],
-    activation: Activation,
-) -> Tensor<4> {
+    let (stride, padding, dilation) = (first.stride, explicit_padding(first), first.dilation);
     if activation != Activation::Identity && onednn_conv::applies(&x, &weight, 1) {
-        if let Some(y) = onednn_conv::conv2d_then(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, activation) {
+        if let Some(y) = onednn_conv::conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, activation) {
             return y;
         }
     }
@@ -291,7 +279,7 @@ pub fn conv_tensors(
     dilation: [usize; 2],
 ) -> Tensor<4> {
     if onednn_conv::applies(&x, &weight, 1) {
-        if let Some(y) = onednn_conv::conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation) {
+        if let Some(y) = onednn_conv::conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, Activation::Identity) {
             return y;
         }
     }

@@ -4,7 +4,7 @@
 //!
 //! It keeps the input and the weight for the backward, as burn's own
 //! convolution does. A following ReLU, σ or tanh can be part of the
-//! operation ([`conv2d_then`]): oneDNN applies it in its kernel, and the
+//! operation ([`conv2d`]): oneDNN applies it in its kernel, and the
 //! backward takes its derivative from the kept output (ReLU: y > 0,
 //! σ: y(1 − y), tanh: 1 − y²), which burn's activation would have kept
 //! anyway. That saves the activation's own passes, forward and backward,
@@ -39,23 +39,11 @@ pub fn applies(x: &Tensor<4>, weight: &Tensor<4>, groups: usize) -> bool {
         && onednn::available()
 }
 
-/// The convolution, or None where oneDNN has no kernel for its geometry.
-/// Under autodiff `bias` must be given (the model's convolutions all have
-/// one); without it, None.
+/// The convolution followed by `activation` (applied inside oneDNN's
+/// kernel), with or without autodiff, or None where oneDNN has no kernel
+/// for its geometry. Under autodiff `bias` must be given (the model's
+/// convolutions all have one); without it, None.
 pub fn conv2d(
-    x: Tensor<4>,
-    weight: Tensor<4>,
-    bias: Option<Tensor<1>>,
-    stride: [usize; 2],
-    padding: [(usize, usize); 2],
-    dilation: [usize; 2],
-) -> Option<Tensor<4>> {
-    conv2d_then(x, weight, bias, stride, padding, dilation, Activation::Identity)
-}
-
-/// [`conv2d`] followed by `activation`, applied inside oneDNN's kernel, with
-/// or without autodiff.
-pub fn conv2d_then(
     x: Tensor<4>,
     weight: Tensor<4>,
     bias: Option<Tensor<1>>,
@@ -332,7 +320,7 @@ mod tests {
             let weight = Tensor::<4>::random([cout, cin, kernel[0], kernel[1]], Distribution::Normal(0.0, 0.1), &device);
             let bias = Tensor::<1>::random([cout], Distribution::Normal(0.0, 1.0), &device);
             assert!(applies(&x, &weight, 1));
-            let ours = conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation).expect("a oneDNN kernel");
+            let ours = conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, Activation::Identity).expect("a oneDNN kernel");
             let reference = burn_conv2d(x, weight, Some(bias), ConvOptions::new_with_padding(stride, padding, dilation, 1));
             assert_eq!(ours.dims(), reference.dims(), "{kernel:?} stride {stride:?}: output shape");
             let scale = reference.clone().abs().clamp_min(1.0);
@@ -359,7 +347,7 @@ mod tests {
             // A fixed random output gradient: the loss is Σ g·y.
             let g = Tensor::<4>::random(reference.dims(), Distribution::Normal(0.0, 1.0), &device);
             let grads_ref = (reference.clone() * g.clone()).sum().backward();
-            let ours = conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation).expect("a oneDNN kernel");
+            let ours = conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, Activation::Identity).expect("a oneDNN kernel");
             let grads_ours = (ours.clone() * g.clone()).sum().backward();
             let what = format!("{cin}→{cout} {kernel:?} stride {stride:?} {padding:?} dilation {dilation:?}");
             let scale = reference.clone().abs().clamp_min(1.0);
@@ -423,7 +411,7 @@ mod tests {
                     let ours = if with_addend {
                         conv2d_plus_then(x.clone(), weight.clone(), bias.clone(), addend.clone(), stride, padding, dilation, activation)
                     } else {
-                        conv2d_then(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, activation)
+                        conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, activation)
                     };
                     let ours = ours.expect("a oneDNN kernel");
                     let grads_ours = (ours.clone() * g).sum().backward();
@@ -453,7 +441,7 @@ mod tests {
         let x = Tensor::<4>::random([1, 3, 8, 8], Distribution::Normal(0.0, 1.0), &device);
         let weight = Tensor::<4>::random([4, 3, 3, 3], Distribution::Normal(0.0, 0.1), &device).require_grad();
         let bias = Tensor::<1>::zeros([4], &device).require_grad();
-        let grads = conv2d(x.clone(), weight.clone(), Some(bias), [1, 1], [(1, 1), (1, 1)], [1, 1]).unwrap().sum().backward();
+        let grads = conv2d(x.clone(), weight.clone(), Some(bias), [1, 1], [(1, 1), (1, 1)], [1, 1], Activation::Identity).unwrap().sum().backward();
         assert!(x.grad(&grads).is_none());
         assert!(weight.grad(&grads).expect("a weight gradient").abs().sum().into_scalar::<f32>() > 0.0);
         assert!(!onednn::without(|| applies(&x, &weight, 1)), "suspended on this thread");
