@@ -17,6 +17,9 @@ pub struct Args {
     height: usize,
     #[arg(long, default_value_t = 160)]
     width: usize,
+    /// Seed of the random weights: the same seed prints the same numbers.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 /// A procedural texture on a fronto-parallel plane at depth 2, seen by
@@ -51,6 +54,7 @@ pub fn run(args: Args) -> Result<(), String> {
     let device = device_by_name(&args.device)?;
     ramdepth_model::model::check_input_size(args.height, args.width)?;
     let config = RamDepthConfig::preset(&args.model).ok_or(format!("unknown model preset `{}`", args.model))?;
+    device.seed(args.seed);
     let model = config.init(&device);
     let views = generated_views(&args, &device);
     let start = std::time::Instant::now();
@@ -67,6 +71,11 @@ pub fn run(args: Args) -> Result<(), String> {
     println!("keyframe ranking (best first):");
     for (rank, i) in prediction.ranking()[0].iter().enumerate() {
         println!("  {}. source {i}  score {:.5}", rank + 1, scores[*i]);
+    }
+    if max <= 0.0 && scores.iter().all(|&s| s == 0.0) {
+        // Points at a depth that is not positive project behind every
+        // source: their lookups read zero correlation (SPEC).
+        println!("(all zero: the untrained depth is not positive, so the lookups fell behind the sources)");
     }
     Ok(())
 }
