@@ -42,7 +42,7 @@ fn bf16_training_runs_in_bf16_and_learns() {
     assert!(err < 0.03, "bf16 inference differs from f32 by {err:.4} (relative L2)");
 
     // Once used, the device keeps its precision: asking for another is refused.
-    let e = ramdepth_model::device::device_with_precision("flex", "f32").unwrap_err();
+    let e = ramdepth_model::device::device_with_precision("flex", "f32").unwrap_err().to_string();
     assert!(e.contains("before anything runs"), "{e}");
-    assert!(ramdepth_model::device::device_with_precision("flex", "f64").unwrap_err().contains("unknown precision"));
+    assert!(ramdepth_model::device::device_with_precision("flex", "f64").unwrap_err().to_string().contains("unknown precision"));
 }

@@ -31,7 +31,7 @@ fn size(s: &str) -> Result<(usize, usize), String> {
     let (h, w) = s.split_once('x').ok_or(format!("size `{s}` is not HxW"))?;
     let p = |v: &str| v.parse::<usize>().map_err(|_| format!("size `{s}` is not HxW"));
     let (h, w) = (p(h)?, p(w)?);
-    ramdepth_model::model::check_input_size(h, w)?;
+    ramdepth_model::model::check_input_size(h, w).map_err(|e| e.to_string())?;
     Ok((h, w))
 }
 
@@ -40,7 +40,7 @@ fn print(r: &BenchResult) {
 }
 
 pub fn run(args: Args) -> Result<(), String> {
-    let device = ramdepth_model::device::device_with_precision(&args.device, &args.precision)?;
+    let device = ramdepth_model::device::device_with_precision(&args.device, &args.precision).map_err(|e| e.to_string())?;
     let config = RamDepthConfig::preset(&args.model).ok_or(format!("unknown model preset `{}`", args.model))?;
     println!(
         "model {}, device {} ({}), median of {} runs; convolutions: {}",

@@ -51,8 +51,8 @@ fn generated_views(args: &Args, device: &burn::tensor::Device) -> Views {
 }
 
 pub fn run(args: Args) -> Result<(), String> {
-    let device = device_by_name(&args.device)?;
-    ramdepth_model::model::check_input_size(args.height, args.width)?;
+    let device = device_by_name(&args.device).map_err(|e| e.to_string())?;
+    ramdepth_model::model::check_input_size(args.height, args.width).map_err(|e| e.to_string())?;
     let config = RamDepthConfig::preset(&args.model).ok_or(format!("unknown model preset `{}`", args.model))?;
     device.seed(args.seed);
     let model = config.init(&device);

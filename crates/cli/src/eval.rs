@@ -34,7 +34,7 @@ pub fn run(args: Args) -> Result<(), String> {
     if args.max_samples.is_some() {
         config.data.max_samples = args.max_samples;
     }
-    let device = ramdepth_model::device_by_name(&config.device)?;
+    let device = ramdepth_model::device_by_name(&config.device).map_err(|e| e.to_string())?;
     let expected = config.model.as_ref().map(|m| m.resolve()).transpose()?;
     let (model, _) = load_model(&args.checkpoint, expected.as_ref(), &device).map_err(|e| e.to_string())?;
     println!(

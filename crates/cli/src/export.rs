@@ -24,7 +24,7 @@ pub fn run(args: Args) -> Result<(), String> {
         .as_deref()
         .map(|m| ramdepth_model::RamDepthConfig::preset(m).ok_or(format!("--model: unknown preset `{m}` (expected tiny or paper)")))
         .transpose()?;
-    let device = ramdepth_model::device_by_name("flex")?;
+    let device = ramdepth_model::device_by_name("flex").map_err(|e| e.to_string())?;
     let (model, config) = load_model(&args.checkpoint, expected.as_ref(), &device).map_err(|e| e.to_string())?;
     for path in export(&model, &config, &args.out).map_err(|e| e.to_string())? {
         println!("written {}", path.display());

@@ -20,7 +20,7 @@ pub struct Weights {
 
 impl Weights {
     pub fn load(&self) -> Result<(RamDepth, RamDepthConfig, burn::tensor::Device), String> {
-        let device = ramdepth_model::device_by_name(&self.device)?;
+        let device = ramdepth_model::device_by_name(&self.device).map_err(|e| e.to_string())?;
         let expected = self
             .model
             .as_deref()
@@ -50,6 +50,6 @@ pub fn size(s: &str) -> Result<(usize, usize), String> {
     let (w, h) = s.split_once('x').ok_or(format!("size `{s}` is not WxH"))?;
     let p = |v: &str| v.parse::<usize>().map_err(|_| format!("size `{s}` is not WxH"));
     let (w, h) = (p(w)?, p(h)?);
-    ramdepth_model::model::check_input_size(h, w)?;
+    ramdepth_model::model::check_input_size(h, w).map_err(|e| e.to_string())?;
     Ok((w, h))
 }

@@ -2,12 +2,14 @@
 
 use burn::tensor::Device;
 
+use crate::error::ModelError;
+
 /// The backends a user can name: `flex` (default CPU), `ndarray`, `wgpu`
 /// (with the `wgpu` cargo feature).
 pub const DEVICE_NAMES: &[&str] = &["flex", "ndarray", "wgpu"];
 
 /// The device for a name; never guesses a GPU on its own.
-pub fn device_by_name(name: &str) -> Result<Device, String> {
+pub fn device_by_name(name: &str) -> Result<Device, ModelError> {
     match name {
         "flex" => Ok(Device::flex()),
         #[allow(deprecated)]
@@ -15,8 +17,8 @@ pub fn device_by_name(name: &str) -> Result<Device, String> {
         #[cfg(feature = "wgpu")]
         "wgpu" => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
         #[cfg(not(feature = "wgpu"))]
-        "wgpu" => Err("this build has no wgpu backend: rebuild with `--features wgpu`".into()),
-        other => Err(format!("unknown device `{other}`: expected one of {}", DEVICE_NAMES.join(", "))),
+        "wgpu" => Err(ModelError::BackendNotBuilt { backend: "wgpu".into() }),
+        other => Err(ModelError::UnknownDevice { name: other.into(), expected: DEVICE_NAMES.join(", ") }),
     }
 }
 
@@ -28,24 +30,22 @@ pub const PRECISIONS: &[&str] = &["f32", "bf16", "f16"];
 /// applies to every float tensor, weights and optimizer state included.
 /// Refused where the device cannot compute in that type, or once the
 /// device has already been used at another precision.
-pub fn device_with_precision(name: &str, precision: &str) -> Result<Device, String> {
+pub fn device_with_precision(name: &str, precision: &str) -> Result<Device, ModelError> {
     use burn::tensor::FloatDType;
     let mut device = device_by_name(name)?;
     let dtype = match precision {
         "f32" => FloatDType::F32,
         "bf16" => FloatDType::BF16,
         "f16" => FloatDType::F16,
-        other => return Err(format!("unknown precision `{other}`: expected one of {}", PRECISIONS.join(", "))),
+        other => return Err(ModelError::UnknownPrecision { name: other.into(), expected: PRECISIONS.join(", ") }),
     };
     if device.settings().float_dtype == dtype {
         return Ok(device);
     }
     if !device.supports_dtype(dtype) {
-        return Err(format!("the {name} device cannot compute in {precision}"));
+        return Err(ModelError::UnsupportedPrecision { device: name.into(), precision: precision.into() });
     }
-    device
-        .configure(dtype)
-        .map_err(|e| format!("cannot switch the {name} device to {precision} ({e}): set the precision before anything runs on it"))?;
+    device.configure(dtype).map_err(|e| ModelError::PrecisionLocked { device: name.into(), precision: precision.into(), reason: e.to_string() })?;
     Ok(device)
 }
 

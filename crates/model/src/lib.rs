@@ -10,6 +10,7 @@ pub mod convex_grad;
 pub mod correlation;
 pub mod device;
 pub mod encoder;
+pub mod error;
 pub mod flops;
 pub mod geometry;
 pub mod gru_grad;
@@ -30,5 +31,6 @@ pub mod weights;
 
 pub use config::RamDepthConfig;
 pub use device::{device_by_name, join_cpu_pool};
+pub use error::ModelError;
 pub use model::{rank_sources, Prediction, RamDepth, Upsampling, Views};
 pub use weights::{load_safetensors, save_safetensors, WeightsError};

@@ -234,9 +234,9 @@ fn collect_scores(scores: Vec<Option<Tensor<1>>>, b: usize, device: &Device) -> 
 }
 
 /// Input height and width must be multiples of the encoder stride.
-pub fn check_input_size(h: usize, w: usize) -> Result<(), String> {
+pub fn check_input_size(h: usize, w: usize) -> Result<(), crate::ModelError> {
     if h % SCALE != 0 || w % SCALE != 0 || h == 0 || w == 0 {
-        return Err(format!("image size {w}×{h} is not a positive multiple of {SCALE}"));
+        return Err(crate::ModelError::InputSize { width: w, height: h, multiple: SCALE });
     }
     Ok(())
 }

@@ -336,7 +336,7 @@ impl RunConfig {
 
     /// The (inner, non-autodiff) device at the configured precision.
     pub fn inner_device(&self) -> Result<burn::tensor::Device, TrainError> {
-        ramdepth_model::device::device_with_precision(&self.device, &self.precision).map_err(TrainError::Other)
+        ramdepth_model::device::device_with_precision(&self.device, &self.precision).map_err(|e| TrainError::Other(e.to_string()))
     }
 
     pub fn to_toml(&self) -> String {
