@@ -2,10 +2,10 @@
 //! geometry, parameter counts, range agnosticism at the interface.
 
 use burn::module::Module;
-use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use burn::tensor::{DType, Device, Distribution, Tensor, TensorData};
 use ramdepth_model::correlation::CorrelationVolume;
 use ramdepth_model::geometry::{project, source_geometries, INVALID_COORD};
-use ramdepth_model::{RamDepthConfig, Views};
+use ramdepth_model::{Ops, RamDepthConfig, Views};
 use ramdepth_tests::host;
 
 fn device() -> Device {
@@ -85,9 +85,11 @@ fn points_behind_the_source_are_invalid_and_read_zero_correlation() {
     let volume = CorrelationVolume::new(f0, f1);
     let coords = Tensor::from_data(TensorData::new(uv, [1, h, w, 2]), &d);
     let offsets = Tensor::<4>::random([1, 162, h, w], Distribution::Normal(0.0, 3.0), &d);
-    let corr = volume.lookup(coords, Some(offsets), 4);
-    assert_eq!(corr.dims(), [1, 81, h, w]);
-    assert!(host(&corr).iter().all(|&c| c == 0.0), "invalid points must read zero correlation");
+    for ops in Ops::available(&d, DType::F32) {
+        let corr = volume.lookup(coords.clone(), Some(offsets.clone()), 4, &ops);
+        assert_eq!(corr.dims(), [1, 81, h, w]);
+        assert!(host(&corr).iter().all(|&c| c == 0.0), "{:?}: invalid points must read zero correlation", ops.path());
+    }
 }
 
 #[test]
@@ -103,7 +105,8 @@ fn lookup_at_integer_coordinates_reads_the_volume() {
     let volume = CorrelationVolume::new(f0, f1);
     let uv = uv_after_projection(1.0, [0.0; 3], h, w);
     let coords = Tensor::from_data(TensorData::new(uv, [1, h, w, 2]), &d);
-    let corr = host(&volume.lookup(coords, None, 4));
+    for ops in Ops::available(&d, DType::F32) {
+    let corr = host(&volume.lookup(coords.clone(), None, 4, &ops));
     for (v, u) in [(0usize, 0usize), (3, 5), (7, 11)] {
         for z in 0..81 {
             let (qx, qy) = (u as i64 + (z % 9) as i64 - 4, v as i64 + (z / 9) as i64 - 4);
@@ -114,8 +117,9 @@ fn lookup_at_integer_coordinates_reads_the_volume() {
                 0.0
             };
             let got = corr[z * h * w + v * w + u];
-            assert!((got - expected).abs() < 1e-4, "pixel ({u},{v}) sample {z}: {got} vs {expected}");
+            assert!((got - expected).abs() < 1e-4, "{:?}: pixel ({u},{v}) sample {z}: {got} vs {expected}", ops.path());
         }
+    }
     }
 }
 

@@ -5,9 +5,9 @@
 //! absolute error of 1e-4 relative to max(1, |value|); the training loss
 //! within 1e-5 relative; each gradient within 1e-3 relative L2 error.
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{DType, Device, Tensor};
 use ramdepth_model::geometry::{project, source_geometries};
-use ramdepth_model::{RamDepth, Upsampling, Views};
+use ramdepth_model::{Ops, RamDepth, Upsampling, Views};
 use ramdepth_tests::{fixture_model, for_each_device, fixture_views, host, max_abs_error, relative_l2, Fixture};
 
 const EVAL_TOL: f32 = 1e-4;
@@ -31,7 +31,7 @@ fn check(name: &str, actual: &Tensor<4>, fx: &Fixture, key: &str) {
 #[test]
 fn projection_matches_fixture() {
     let fx = Fixture::load();
-    for_each_device(|name, device| {
+    for_each_device(|name, device, _| {
         let v = views(&fx, &device);
         let depth: Tensor<4> = fx.tensor("project.depth", &device);
         let [_, _, h, w] = depth.dims();
@@ -44,11 +44,12 @@ fn projection_matches_fixture() {
 fn inference_matches_fixture() {
     let fx = Fixture::load();
     let iterations = fx.int("input.iters") as usize;
-    for_each_device(|name, device| {
+    for_each_device(|name, device, path| {
+        let ops = Ops::new(&device, DType::F32, path).unwrap();
         let model = model(&fx, &device);
         let v = views(&fx, &device);
-        check(name, &model.encode(&v).reference_features, &fx, "eval.feature_reference");
-        let prediction = model.forward(&v, iterations, Upsampling::EveryIteration);
+        check(name, &model.encode(&v, &ops).reference_features, &fx, "eval.feature_reference");
+        let prediction = model.forward_with(&v, iterations, Upsampling::EveryIteration, &ops);
         assert_eq!(prediction.depths.len(), iterations);
         for (s, d) in prediction.depths.iter().enumerate() {
             check(name, d, &fx, &format!("eval.depth.{s}"));
@@ -56,10 +57,13 @@ fn inference_matches_fixture() {
         let (expected, shape) = fx.array("eval.scores");
         let err = max_abs_error(&prediction.scores, &expected, &shape);
         assert!(err <= EVAL_TOL, "{name}: eval.scores differs by {err:.3e}");
-        // Inference that upsamples only the last iteration gives the same depth.
-        let last = model.infer(&v, iterations);
+        // Inference that upsamples only the last iteration gives the same
+        // depth and scores.
+        let last = model.forward_with(&v, iterations, Upsampling::LastOnly, &ops);
         assert_eq!(last.depths.len(), 1);
         check(name, &last.depth(), &fx, &format!("eval.depth.{}", iterations - 1));
+        let err = max_abs_error(&last.scores, &expected, &shape);
+        assert!(err <= EVAL_TOL, "{name}: eval.scores (last only) differs by {err:.3e}");
     });
 }
 
@@ -67,11 +71,12 @@ fn inference_matches_fixture() {
 fn training_step_matches_fixture() {
     let fx = Fixture::load();
     let iterations = fx.int("input.iters") as usize;
-    for_each_device(|name, device| {
+    for_each_device(|name, device, path| {
         let device = device.autodiff();
+        let ops = Ops::new(&device, DType::F32, path).unwrap();
         let model = model(&fx, &device);
         let v = views(&fx, &device);
-        let prediction = model.forward(&v, iterations, Upsampling::EveryIteration);
+        let prediction = model.forward_with(&v, iterations, Upsampling::EveryIteration, &ops);
         let loss = ramdepth_train::sequence_loss(&prediction.depths, fx.tensor("train.gt", &device), 0.8);
         let (expected, _) = fx.array("train.loss");
         let got = host(&loss)[0];
@@ -97,7 +102,9 @@ fn training_step_matches_fixture() {
 /// flex tests above ran on it: it must have loaded.
 #[test]
 fn onednn_loads_where_required() {
-    if ramdepth_model::onednn::required() {
-        assert!(ramdepth_model::onednn::available(), "{}", ramdepth_model::onednn::status());
+    if ramdepth_model::ops::onednn_required() {
+        assert!(ramdepth_model::ops::onednn_enabled(), "{}", ramdepth_model::ops::onednn_status());
+        let paths = Ops::available(&Device::flex(), DType::F32);
+        assert!(paths.iter().any(|o| o.path() == ramdepth_model::Path::FlexOnednn), "the oneDNN path is among those tested");
     }
 }

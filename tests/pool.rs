@@ -18,10 +18,10 @@ fn the_calling_thread_joins_the_pool_and_results_do_not_change() {
     let model = RamDepthConfig::tiny().init(&device);
     let x = Tensor::<4>::random([2, 32, 24, 32], Distribution::Normal(0.0, 1.0), &device);
     let conv = &model.update.corr1;
-    let inside = ramdepth_model::layers::conv_forward(conv, x.clone().slice_dim(1, 0..conv.weight.dims()[1]));
-    let outside = std::thread::scope(|s| {
-        s.spawn(|| ramdepth_model::layers::conv_forward(conv, x.clone().slice_dim(1, 0..conv.weight.dims()[1])).into_data()).join().unwrap()
-    });
+    let ops = ramdepth_model::Ops::new(&device, burn::tensor::DType::F32, ramdepth_model::Path::Flex).unwrap();
+    let run = || ops.conv(conv, x.clone().slice_dim(1, 0..conv.weight.dims()[1]), ramdepth_model::ops::Activation::Identity);
+    let inside = run();
+    let outside = std::thread::scope(|s| s.spawn(|| run().into_data()).join().unwrap());
     let diff = (inside - Tensor::<4>::from_data(outside, &device)).abs().max().into_scalar::<f32>();
     assert_eq!(diff, 0.0);
     // And a whole inference runs.

@@ -101,14 +101,16 @@ pub fn devices() -> Vec<(&'static str, Device)> {
     names.into_iter().map(|n| (n, ramdepth_model::device_by_name(n).unwrap())).collect()
 }
 
-/// Runs `check` on every device of [`devices`], and on flex once more with
-/// the model's own convolutions where oneDNN is loaded (`onednn::without`),
-/// so that both convolution paths meet the same tolerances.
-pub fn for_each_device(mut check: impl FnMut(&str, Device)) {
+/// Runs `check` on every device of [`devices`] with every path the model's
+/// seam can choose there (`Ops::available`: burn's own operations
+/// everywhere; on flex also the flex kernels and, where oneDNN loads,
+/// oneDNN's), so that every path meets the same tolerances. `check` gets
+/// the device and the path; under autodiff it makes its `Ops` with
+/// `Ops::new(&device.autodiff(), ..)`.
+pub fn for_each_device(mut check: impl FnMut(&str, Device, ramdepth_model::Path)) {
     for (name, device) in devices() {
-        check(name, device.clone());
-        if name == "flex" && ramdepth_model::onednn::available() {
-            ramdepth_model::onednn::without(|| check("flex (own convolutions, without oneDNN)", device));
+        for ops in ramdepth_model::Ops::available(&device, burn::tensor::DType::F32) {
+            check(&format!("{name} ({})", ops.path().name()), device.clone(), ops.path());
         }
     }
 }

@@ -48,7 +48,7 @@ pub fn run(args: Args) -> Result<(), String> {
         args.device,
         args.precision,
         args.repeats,
-        ramdepth_model::onednn::status()
+        ramdepth_model::ops::onednn_status()
     );
     println!("| measurement | time | achieved | peak RSS |");
     println!("|---|---|---|---|");

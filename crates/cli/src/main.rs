@@ -43,10 +43,14 @@ enum Command {
 }
 
 fn main() {
+    // While this is the only thread: libgomp (oneDNN's OpenMP runtime)
+    // reads its spin count once, when oneDNN loads, and setting the
+    // environment later would race with C code reading it on another thread.
+    if std::env::var_os("GOMP_SPINCOUNT").is_none() && std::env::var_os("OMP_WAIT_POLICY").is_none() {
+        std::env::set_var("GOMP_SPINCOUNT", ramdepth_kernels::onednn::RECOMMENDED_GOMP_SPINCOUNT);
+    }
     let cli = Cli::parse();
-    // oneDNN, where installed, loads while this is the only thread: loading
-    // it sets libgomp's spin count in the environment (`onednn::load`).
-    let _ = ramdepth_model::onednn::available();
+    let _ = ramdepth_model::ops::onednn_enabled();
     // Before anything runs: the main thread then works in the CPU pool
     // instead of waiting on it.
     ramdepth_model::device::join_cpu_pool();

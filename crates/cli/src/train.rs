@@ -42,7 +42,7 @@ pub fn run(args: Args) -> Result<(), String> {
         config.run_dir().display()
     );
     if config.device == "flex" {
-        println!("convolutions: {}", ramdepth_model::onednn::status());
+        println!("convolutions: {}", ramdepth_model::ops::onednn_status());
     }
     // With --init the starting point is those weights, not an untrained model.
     let start = if args.init.is_some() { "at --init" } else { "untrained" };

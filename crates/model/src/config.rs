@@ -47,7 +47,7 @@ pub struct RamDepthConfig {
     /// untrained model's depth step in pose-normalised units; `None` keeps
     /// burn's random bias, with which a fresh model's first steps can be
     /// negative and its lookups land behind the cameras and read zero until
-    /// training fixes the sign (BENCHMARKS.md, "Matching"). Weights loaded
+    /// training fixes the sign (BENCHMARKS.md, "Learning experiments"). Weights loaded
     /// from a file replace it.
     pub initial_step: Option<f64>,
 }

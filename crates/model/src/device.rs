@@ -57,9 +57,9 @@ pub fn device_with_precision(name: &str, precision: &str) -> Result<Device, Mode
 ///
 /// Why: otherwise every parallel operation hands its work from the calling
 /// thread to the pool's workers and sleeps until they finish, and on a
-/// small model most operations are too short for that hand-off: the tiny
-/// model's training step took 0.40–0.47 s without and 0.27–0.36 s with
-/// (BENCHMARKS.md, "Seventh session"). Large ones do not change.
+/// small model most operations are too short for that hand-off, and the
+/// tiny model's training step is markedly faster with it (BENCHMARKS.md,
+/// "Kernels and profiles"). Large ones do not change.
 pub fn join_cpu_pool() -> bool {
     rayon::ThreadPoolBuilder::new().use_current_thread().build_global().is_ok()
 }

@@ -13,6 +13,8 @@ pub enum ModelError {
     UnsupportedPrecision { device: String, precision: String },
     #[error("cannot switch the {device} device to {precision} ({reason}): set the precision before anything runs on it")]
     PrecisionLocked { device: String, precision: String, reason: String },
+    #[error("the {path} path cannot run on {device} in {dtype}")]
+    PathUnavailable { path: String, device: String, dtype: String },
     #[error("image size {width}×{height} is not a positive multiple of {multiple}")]
     InputSize { width: usize, height: usize, multiple: usize },
 }

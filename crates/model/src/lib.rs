@@ -1,30 +1,27 @@
 //! The RAMDepth network (Conti et al., 3DV 2024) as burn modules, following
-//! `shared/SPEC.md`. The model knows nothing of files formats beyond its own
-//! weights, nor of datasets.
+//! the model contract (`docs/model.md`). The model knows nothing of file
+//! formats beyond its own weights, nor of datasets.
+//!
+//! One file per concept of the paper: [`encoder`], [`geometry`],
+//! [`correlation`], [`offsets`], [`update`], [`upsample`], and the loop in
+//! [`model`]. The modules take their operations from [`ops`], the one seam
+//! to the CPU kernels of `ramdepth-kernels`, chosen once per forward.
 
 pub mod batch_norm;
-pub mod batch_norm_grad;
-mod channels_last;
 pub mod config;
-pub mod convex_grad;
 pub mod correlation;
 pub mod device;
 pub mod encoder;
 pub mod error;
 pub mod flops;
 pub mod geometry;
-pub mod gru_grad;
 pub mod layers;
-pub mod lookup_grad;
 pub mod model;
 pub mod normalization;
-pub mod shifted_conv;
-pub mod shifted_conv_grad;
+pub mod offsets;
+pub mod ops;
 #[cfg(test)]
 mod test_util;
-pub mod offsets;
-pub mod onednn;
-pub mod onednn_conv;
 pub mod update;
 pub mod upsample;
 pub mod weights;
@@ -33,4 +30,5 @@ pub use config::RamDepthConfig;
 pub use device::{device_by_name, join_cpu_pool};
 pub use error::ModelError;
 pub use model::{rank_sources, Prediction, RamDepth, Upsampling, Views};
+pub use ops::{Ops, Path};
 pub use weights::{load_safetensors, save_safetensors, WeightsError};

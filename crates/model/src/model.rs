@@ -5,14 +5,13 @@ use burn::module::Module;
 use burn::tensor::activation::{relu, tanh};
 use burn::tensor::{Device, FloatDType, Tensor};
 
-use crate::channels_last;
 use crate::config::RamDepthConfig;
 use crate::correlation::CorrelationVolume;
 use crate::encoder::Encoder;
 use crate::geometry::{project, source_geometries, SCALE};
-use crate::layers::InvariantSplit;
 use crate::offsets::OffsetHead;
-use crate::update::UpdateBlock;
+use crate::ops::{Ops, Split};
+use crate::update::{UpdateBlock, UpdateContext};
 use crate::upsample::{bilinear_upsample, ConvexUpsampler};
 
 /// A reference view and its posed sources, as the network consumes them.
@@ -131,19 +130,15 @@ impl RamDepth {
 
     /// Runs both encoders. The feature encoder sees all N+1 views as one batch,
     /// so in training its BatchNorm statistics span every view.
-    pub fn encode(&self, views: &Views) -> Encoded {
+    pub fn encode(&self, views: &Views, ops: &Ops) -> Encoded {
         let [b, n, c, h, w] = views.sources.dims();
         let all = Tensor::cat(vec![views.reference.clone(), views.sources.clone().reshape([b * n, c, h, w])], 0);
-        let features = self.feature_encoder.forward(all);
+        let features = ops.encode(&self.feature_encoder, all);
         let [_, f, fh, fw] = features.dims();
         let reference_features = features.clone().slice_dim(0, 0..b);
         let sources = features.slice_dim(0, b..b * (n + 1)).reshape([b, n, f, fh, fw]);
         let source_features = (0..n).map(|i| sources.clone().slice_dim(1, i..i + 1).reshape([b, f, fh, fw])).collect();
-        Encoded {
-            reference_features,
-            source_features,
-            reference_output: self.reference_encoder.forward(views.reference.clone()),
-        }
+        Encoded { reference_features, source_features, reference_output: ops.encode(&self.reference_encoder, views.reference.clone()) }
     }
 
     /// Inference: `iterations` refinements, only the last one upsampled.
@@ -151,76 +146,104 @@ impl RamDepth {
         self.forward(views, iterations, Upsampling::LastOnly)
     }
 
+    /// The forward on the fastest operations for the views' device and
+    /// precision ([`Ops::choose`]).
     pub fn forward(&self, views: &Views, iterations: usize, upsampling: Upsampling) -> Prediction {
+        let ops = Ops::choose(&views.reference.device(), views.reference.dtype());
+        self.forward_with(views, iterations, upsampling, &ops)
+    }
+
+    /// The forward with the operations `ops` (e.g. burn's own,
+    /// [`Ops::new`] with [`crate::ops::Path::Burn`]).
+    pub fn forward_with(&self, views: &Views, iterations: usize, upsampling: Upsampling, ops: &Ops) -> Prediction {
         assert!(iterations > 0, "at least one iteration is needed");
         let n = views.num_sources();
         assert!(n > 0, "at least one source view is needed");
-        let encoded = self.encode(views);
+        let encoded = self.encode(views, ops);
         let [b, _, h, w] = encoded.reference_features.dims();
         let device = encoded.reference_features.device();
         let geometry = source_geometries(&views.intrinsics, &views.poses, h, w);
-        let volumes: Vec<CorrelationVolume> = encoded
-            .source_features
-            .iter()
-            .map(|fi| CorrelationVolume::new(encoded.reference_features.clone(), fi.clone()))
-            .collect();
+        let volumes: Vec<CorrelationVolume> =
+            encoded.source_features.iter().map(|fi| CorrelationVolume::new(encoded.reference_features.clone(), fi.clone())).collect();
+        // The upsampler's response to the reference output, once.
+        let upsample_reference = self.upsample.as_ref().map(|u| u.reference_response(encoded.reference_output.clone(), ops));
+        // Layers compute in the run's precision; the depth state is f32 at
+        // any precision (16-bit floats step by 1/8 at depth 16).
+        let work = encoded.reference_output.dtype();
+        let mut step = ops.refinement(self, encoded.reference_output);
 
-        let reference_output = encoded.reference_output;
-        // The upsampler's response to the reference output, once: no
-        // iteration changes it (`ConvexUpsampler::reference_response`).
-        let upsample_reference = self.upsample.as_ref().map(|u| u.reference_response(reference_output.clone()));
-        if upsampling == Upsampling::LastOnly && channels_last::applies(&reference_output) {
-            if let Some(r) = channels_last::refine(self, &reference_output, &volumes, &geometry, iterations) {
-                let depths = vec![self.upsample_depth(r.depth.clone(), r.hidden, &upsample_reference).cast(FloatDType::F32)];
-                return Prediction { depths, depth_low: r.depth, scores: collect_scores(r.scores, b, &device) };
-            }
-        }
-        let mut hidden = tanh(reference_output.clone().slice_dim(1, 0..self.hidden_dim));
-        let context = relu(reference_output.clone().slice_dim(1, self.hidden_dim..reference_output.dims()[1]));
-        // The depth state is f32 at any precision (16-bit floats step by
-        // 1/8 at depth 16); the layers see it in their own precision.
-        let work = hidden.dtype();
         let mut depth = Tensor::<4>::zeros([b, 1, h, w], &device).cast(FloatDType::F32);
         let mut scores: Vec<Option<Tensor<1>>> = vec![None; n];
         let mut depths = Vec::new();
-        // In training the context's share of the offset head's and the GRUs'
-        // convolutions is computed once per forward: each iteration's
-        // convolutions, and what they keep for the backward, shrink by it.
-        let split = device.is_autodiff().then(|| (self.offsets.as_ref().map(|o| o.context_share(context.clone())), self.update.context_share(context.clone())));
-
         for s in 0..iterations {
             let i = s % n;
             depth = depth.detach();
             let coords = project(depth.clone(), &geometry[i]);
-            let depth_in = depth.clone().cast(work);
-            let offsets = self.offsets.as_ref().map(|o| match &split {
-                Some((Some(share), _)) => o.forward_split(share, hidden.clone(), depth_in.clone()),
-                _ => o.forward(context.clone(), hidden.clone(), depth_in.clone()),
-            });
-            let corr = volumes[i].lookup(coords, offsets, self.radius);
-            let score = corr.clone().detach().cast(FloatDType::F32).reshape([b, corr.dims()[1] * h * w]).mean_dim(1).reshape([b]);
+            let (delta, score) = step.step(&volumes[i], coords, depth.clone().cast(work));
             scores[i] = Some(score);
-            let (h_new, delta) = match &split {
-                Some((_, share)) => self.update.forward_split(hidden, share, corr, depth_in),
-                None => self.update.forward(hidden, context.clone(), corr, depth_in),
-            };
-            hidden = h_new;
             depth = depth + delta.cast(FloatDType::F32);
             if upsampling == Upsampling::EveryIteration || s + 1 == iterations {
-                let up = self.upsample_depth(depth.clone().cast(work), hidden.clone(), &upsample_reference);
+                let up = match (&self.upsample, &upsample_reference) {
+                    (Some(up), Some(r)) => up.forward(depth.clone().cast(work), step.hidden(), r, ops),
+                    _ => bilinear_upsample(depth.clone().cast(work)),
+                };
                 depths.push(up.cast(FloatDType::F32));
             }
         }
-
         Prediction { depths, depth_low: depth, scores: collect_scores(scores, b, &device) }
     }
+}
 
-    /// `reference_response`: the upsampler's [`ConvexUpsampler::reference_response`].
-    fn upsample_depth(&self, depth: Tensor<4>, hidden: Tensor<4>, reference_response: &Option<InvariantSplit>) -> Tensor<4> {
-        match (&self.upsample, reference_response) {
-            (Some(up), Some(r)) => up.forward_with(depth, hidden, r),
-            _ => bilinear_upsample(depth),
-        }
+/// One refinement step against a source, as the loop of
+/// [`RamDepth::forward_with`] drives it: the paper's ([`PaperStep`]) or a
+/// kernel's that computes the same ([`Ops::refinement`] chooses).
+pub trait Refine {
+    /// ΔD `[B, 1, h, w]` and the keyframe score `[B]` (the lookup's mean,
+    /// detached) from the projection `coords` `[B, h, w, 2]` of the current
+    /// `depth` into the source of `volume`.
+    fn step(&mut self, volume: &CorrelationVolume, coords: Tensor<4>, depth: Tensor<4>) -> (Tensor<4>, Tensor<1>);
+    /// The hidden state `[B, hidden, h, w]`, for the upsampler.
+    fn hidden(&self) -> Tensor<4>;
+}
+
+/// The paper's iteration step in the model's modules (SPEC, steps 2–5):
+/// offsets Θ, the lookup around the projection, the update. The context's
+/// share of the convolutions that read it is computed once per forward.
+pub struct PaperStep<'a> {
+    model: &'a RamDepth,
+    ops: Ops,
+    hidden: Tensor<4>,
+    offsets: Option<Split>,
+    update: UpdateContext,
+}
+
+impl<'a> PaperStep<'a> {
+    /// hidden = tanh(first `hidden_dim` channels of the reference
+    /// output), context = ReLU(the rest).
+    pub fn new(model: &'a RamDepth, reference_output: Tensor<4>, ops: Ops) -> Self {
+        let channels = reference_output.dims()[1];
+        let hidden = tanh(reference_output.clone().slice_dim(1, 0..model.hidden_dim));
+        let context = relu(reference_output.slice_dim(1, model.hidden_dim..channels));
+        let offsets = model.offsets.as_ref().map(|o| o.context_share(context.clone(), &ops));
+        let update = model.update.context_share(context, &ops);
+        Self { model, ops, hidden, offsets, update }
+    }
+}
+
+impl Refine for PaperStep<'_> {
+    fn step(&mut self, volume: &CorrelationVolume, coords: Tensor<4>, depth: Tensor<4>) -> (Tensor<4>, Tensor<1>) {
+        let (m, ops) = (self.model, &self.ops);
+        let offsets = m.offsets.as_ref().zip(self.offsets.as_ref()).map(|(o, share)| o.forward(share, self.hidden.clone(), depth.clone(), ops));
+        let corr = volume.lookup(coords, offsets, m.radius, ops);
+        let [b, z, h, w] = corr.dims();
+        let score = corr.clone().detach().cast(FloatDType::F32).reshape([b, z * h * w]).mean_dim(1).reshape([b]);
+        let (hidden, delta) = m.update.forward(self.hidden.clone(), &self.update, corr, depth, ops);
+        self.hidden = hidden;
+        (delta, score)
+    }
+
+    fn hidden(&self) -> Tensor<4> {
+        self.hidden.clone()
     }
 }
 

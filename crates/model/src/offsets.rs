@@ -6,8 +6,8 @@ use burn::tensor::{Device, Tensor};
 
 use crate::config::RamDepthConfig;
 use crate::encoder::ConvBn;
-use crate::layers::{conv_forward, conv_k, InvariantSplit};
-use crate::onednn::Activation;
+use crate::layers::conv_k;
+use crate::ops::{Activation, Ops, Split};
 
 #[derive(Module, Debug)]
 pub struct OffsetHead {
@@ -26,21 +26,16 @@ impl OffsetHead {
         }
     }
 
-    pub fn forward(&self, context: Tensor<4>, hidden: Tensor<4>, depth: Tensor<4>) -> Tensor<4> {
-        let x = Tensor::cat(vec![context, hidden, depth], 1);
-        conv_forward(&self.out, self.conv.forward_relu(x))
-    }
-
     /// The context's share of the first convolution (its input is
-    /// `context ‖ hidden ‖ D`), for [`Self::forward_split`]: half of it.
-    pub fn context_share(&self, context: Tensor<4>) -> InvariantSplit {
+    /// `context ‖ hidden ‖ D`), once per forward.
+    pub fn context_share(&self, context: Tensor<4>, ops: &Ops) -> Split {
         let c = context.dims()[1];
-        InvariantSplit::new(&[&self.conv.conv], 0..c, context)
+        ops.split(&[&self.conv.conv], 0..c, context)
     }
 
-    /// [`Self::forward`] with the context's share given.
-    pub fn forward_split(&self, context: &InvariantSplit, hidden: Tensor<4>, depth: Tensor<4>) -> Tensor<4> {
-        let y = context.forward(Tensor::cat(vec![hidden, depth], 1), Activation::Identity);
-        conv_forward(&self.out, self.conv.bn.forward_relu(y))
+    /// Θ from the hidden state and the depth, the context's share given.
+    pub fn forward(&self, context: &Split, hidden: Tensor<4>, depth: Tensor<4>, ops: &Ops) -> Tensor<4> {
+        let y = ops.conv_split(context, Tensor::cat(vec![hidden, depth], 1), Activation::Identity);
+        ops.conv(&self.out, self.conv.bn.forward(y, true, ops), Activation::Identity)
     }
 }

@@ -1,4 +1,4 @@
-//! Helpers shared by the unit tests of the model's own operations.
+//! Helpers shared by the model's unit tests.
 
 use burn::tensor::Tensor;
 
@@ -11,11 +11,11 @@ pub(crate) fn relative_l2<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
 /// False (and a note) where oneDNN does not load and the run does not
 /// require it; a failure where it is required.
 pub(crate) fn onednn_loaded() -> bool {
-    if crate::onednn::available() {
+    if crate::ops::onednn_enabled() {
         return true;
     }
-    assert!(!crate::onednn::required(), "RAMDEPTH_REQUIRE_ONEDNN=1 but: {}", crate::onednn::status());
-    eprintln!("skipped: {}", crate::onednn::status());
+    assert!(!crate::ops::onednn_required(), "RAMDEPTH_REQUIRE_ONEDNN=1 but: {}", crate::ops::onednn_status());
+    eprintln!("skipped: {}", crate::ops::onednn_status());
     false
 }
 

@@ -3,18 +3,20 @@
 //! matmuls and the fused GRU gates. Run one at a time (they time the
 //! machine):
 //!
-//! `cargo bench --workspace --profile dev --bench profile -- stage|conv|matmul|conv_backward|gru_fusion|weight_grad|lookup_backward|upsample_train`
+//! `cargo bench --workspace --profile dev --bench profile -- stage|conv|matmul|conv_backward|weight_grad|lookup_backward|upsample_train`
 //!
 //! `stage` takes its size and iterations from `RAMDEPTH_PROFILE`
-//! (`HxW,iterations`, default `384x512,8`). flex is eager, but each timer
-//! still stops after reading a value back.
+//! (`HxW,iterations`, default `384x512,8`) and times the paper's modules on
+//! the operations the seam chooses (inference with oneDNN runs its
+//! refinement channels-last instead, which `ramdepth bench` times). flex is
+//! eager, but each timer still stops after reading a value back.
 use std::time::Instant;
 
 use burn::tensor::activation::{relu, tanh};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{DType, Device, Tensor};
 use ramdepth_model::correlation::CorrelationVolume;
 use ramdepth_model::geometry::{project, source_geometries};
-use ramdepth_model::layers::{conv_forward, conv_relu_forward, fused_conv_forward};
+use ramdepth_model::ops::{Activation, Ops, Path};
 use ramdepth_model::RamDepthConfig;
 
 use ramdepth_train::bench::random_views;
@@ -46,13 +48,14 @@ fn stage_profile() {
     let views = random_views(4, height, width, &device);
     let _ = model.infer(&views, 1).depth().into_data();
     let n = views.num_sources();
-    let mut t = [0f64; 12];
+    let mut t = [0f64; 9];
     let total = Instant::now();
     let [b, _, _, _] = views.reference.dims();
     let [_, _, c, hh, ww] = views.sources.dims();
     let all = Tensor::cat(vec![views.reference.clone(), views.sources.clone().reshape([b * n, c, hh, ww])], 0);
-    let features = timed(&mut t[0], || model.feature_encoder.forward(all));
-    let reference_output = timed(&mut t[1], || model.reference_encoder.forward(views.reference.clone()));
+    let ops = Ops::choose(&device, DType::F32);
+    let features = timed(&mut t[0], || ops.encode(&model.feature_encoder, all));
+    let reference_output = timed(&mut t[1], || ops.encode(&model.reference_encoder, views.reference.clone()));
     let [_, f, h, w] = features.dims();
     let f0 = features.clone().slice_dim(0, 0..b);
     let geometry = source_geometries(&views.intrinsics, &views.poses, h, w);
@@ -69,42 +72,39 @@ fn stage_profile() {
     let hd = config.hidden_dim;
     let mut hidden = tanh(reference_output.clone().slice_dim(1, 0..hd));
     let context = relu(reference_output.clone().slice_dim(1, hd..reference_output.dims()[1]));
+    let (offsets, update) = (model.offsets.as_ref().unwrap(), &model.update);
+    let start = Instant::now();
+    let offset_share = offsets.context_share(context.clone(), &ops);
+    let update_share = update.context_share(context, &ops);
+    t[3] += start.elapsed().as_secs_f64();
     let mut depth = Tensor::<4>::zeros([b, 1, h, w], &device);
-    let up = &model.update;
     for s in 0..iterations {
         let i = s % n;
-        let coords = timed(&mut t[3], || project(depth.clone(), &geometry[i]));
-        let offsets =
-            timed(&mut t[4], || model.offsets.as_ref().unwrap().forward(context.clone(), hidden.clone(), depth.clone()));
-        let corr = timed(&mut t[5], || volumes[i].lookup(coords, Some(offsets), model.radius));
-        let cf = timed(&mut t[6], || conv_relu_forward(&up.corr1, conv_relu_forward(&up.corr0, corr)));
-        let d = timed(&mut t[7], || conv_relu_forward(&up.depth1, conv_relu_forward(&up.depth0, depth.clone())));
-        let m = timed(&mut t[8], || conv_relu_forward(&up.motion, Tensor::cat(vec![cf, d], 1)));
-        let x = Tensor::cat(vec![context.clone(), m, depth.clone()], 1);
-        let hnew = timed(&mut t[9], || up.gru_v.forward(up.gru_h.forward(hidden.clone(), x.clone()), x));
+        let coords = timed(&mut t[4], || project(depth.clone(), &geometry[i]));
+        let offsets = timed(&mut t[5], || offsets.forward(&offset_share, hidden.clone(), depth.clone(), &ops));
+        let corr = timed(&mut t[6], || volumes[i].lookup(coords, Some(offsets), model.radius, &ops));
+        let start = Instant::now();
+        let (hnew, delta) = update.forward(hidden.clone(), &update_share, corr, depth.clone(), &ops);
+        sync(&delta);
+        t[7] += start.elapsed().as_secs_f64();
         hidden = hnew;
-        let delta = timed(&mut t[10], || conv_forward(&up.head1, conv_relu_forward(&up.head0, hidden.clone())));
         depth = depth + delta;
     }
-    let _ = timed(&mut t[11], || {
-        model.upsample.as_ref().unwrap().forward(depth.clone(), hidden.clone(), reference_output.clone())
-    });
+    let up = model.upsample.as_ref().unwrap();
+    let _ = timed(&mut t[8], || up.forward(depth.clone(), hidden.clone(), &up.reference_response(reference_output.clone(), &ops), &ops));
     let total = total.elapsed().as_secs_f64();
     let names = [
         "feature encoder (5 views)",
         "reference encoder",
         "correlation volumes (4)",
+        "the context's share (once)",
         "projection",
         "offset head",
         "lookup",
-        "corr0+corr1",
-        "depth0+depth1",
-        "motion",
-        "ConvGRU h+v",
-        "depth head",
+        "update (motion, ConvGRUs, depth head)",
         "convex upsampling (once)",
     ];
-    println!("{height}x{width}, {iterations} iterations: total {total:.3} s");
+    println!("{height}x{width}, {iterations} iterations on {}: total {total:.3} s", ops.path().name());
     for (name, v) in names.iter().zip(t) {
         println!("| {name} | {v:.3} s | {:.1} % |", 100.0 * v / total);
     }
@@ -146,7 +146,8 @@ fn conv_profile() {
         ("encoder stage 1 3x3 96→96", &stages[1][0].conv2, 5, 96, 128),
         ("encoder stage 2 3x3 128→128", &stages[2][0].conv2, 5, 48, 64),
     ]);
-    println!("| convolution | burn | | `conv_forward` | | max diff |");
+    let ops = Ops::choose(&device, DType::F32);
+    println!("| convolution | burn | | `Ops::conv` | | max diff |");
     println!("|---|---|---|---|---|---|");
     for (name, conv, b, h, w) in convs {
         let [cout, cin, kh, kw] = conv.weight.val().dims();
@@ -160,10 +161,10 @@ fn conv_profile() {
         let s = start.elapsed().as_secs_f64() / reps as f64;
         let start = Instant::now();
         for _ in 0..reps {
-            sync(&conv_forward(conv, x.clone()));
+            sync(&ops.conv(conv, x.clone(), Activation::Identity));
         }
         let s2 = start.elapsed().as_secs_f64() / reps as f64;
-        let diff = (conv.forward(x.clone()) - conv_forward(conv, x.clone())).abs().max().into_scalar::<f32>();
+        let diff = (conv.forward(x.clone()) - ops.conv(conv, x.clone(), Activation::Identity)).abs().max().into_scalar::<f32>();
         let flops = 2.0 * (b * cin * cout * kh * kw * h * w) as f64;
         println!(
             "| {name} | {:.2} ms | {:.1} GFLOP/s | {:.2} ms | {:.1} GFLOP/s | {diff:.2e} |",
@@ -194,7 +195,7 @@ fn matmul_profile() {
 
 /// Forward + backward of single convolutions under autodiff, the update's
 /// at 1/8 of 256×320 and the feature encoder's stride-1 ones at their
-/// resolutions (5 views): burn's conv against [`conv_forward`].
+/// resolutions (5 views): burn's conv against the seam's (`Ops::conv`).
 fn conv_backward_profile() {
     let device = Device::flex().autodiff();
     let config = RamDepthConfig::paper();
@@ -224,7 +225,8 @@ fn conv_backward_profile() {
             x.grad(&grads).unwrap_or_else(|| gw.reshape([1, 1, 1, cout * cin * kh * kw]))
         };
         let burn_conv = |x: Tensor<4>| conv.forward(x);
-        let ours = |x: Tensor<4>| conv_forward(conv, x);
+        let ops = Ops::choose(&device, DType::F32);
+        let ours = |x: Tensor<4>| ops.conv(conv, x, Activation::Identity);
         let diff = (run(&burn_conv) - run(&ours)).abs().max().into_scalar::<f32>();
         let reps = 5;
         let start = Instant::now();
@@ -240,7 +242,7 @@ fn conv_backward_profile() {
         let passes = if cin > 3 { 6.0 } else { 4.0 };
         let flops = passes * (b * cin * cout * kh * kw * ho * wo) as f64;
         println!(
-            "| {name} | burn fwd+bwd {:.2} ms | {:.1} GFLOP/s | `conv_forward` {:.2} ms | {:.1} GFLOP/s | dx diff {diff:.2e} |",
+            "| {name} | burn fwd+bwd {:.2} ms | {:.1} GFLOP/s | `Ops::conv` {:.2} ms | {:.1} GFLOP/s | dx diff {diff:.2e} |",
             1e3 * s,
             flops / s / 1e9,
             1e3 * s2,
@@ -303,60 +305,6 @@ fn weight_grad_profile() {
     }
 }
 
-/// The GRU's z and r convolutions: two calls against one fused call.
-fn gru_fusion_profile() {
-    for (autodiff, (h, w)) in [(false, (48, 64)), (true, (32, 40))] {
-        let device = if autodiff { Device::flex().autodiff() } else { Device::flex() };
-        let model = RamDepthConfig::paper().init(&device);
-        let g = &model.update.gru_h;
-        let x = Tensor::<4>::random([1, 384, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
-        let x = if autodiff { x.require_grad() } else { x };
-        let sep = |x: Tensor<4>| Tensor::cat(vec![g.convz.forward(x.clone()), g.convr.forward(x)], 1);
-        let fused = |x: Tensor<4>| fused_conv_forward(&[&g.convz, &g.convr], x);
-        let run = |f: &dyn Fn(Tensor<4>) -> Tensor<4>| {
-            let y = f(x.clone());
-            if autodiff {
-                let grads = y.clone().sum().backward();
-                let _ = g.convz.weight.grad(&grads).unwrap().into_data();
-            }
-            let _ = y.clone().into_data();
-            y
-        };
-        let diff = (run(&sep) - run(&fused)).abs().max().into_scalar::<f32>();
-        let reps = 5;
-        let mut t = [0.0; 2];
-        for _ in 0..reps {
-            for (k, f) in [&sep as &dyn Fn(Tensor<4>) -> Tensor<4>, &fused].into_iter().enumerate() {
-                let start = Instant::now();
-                run(f);
-                t[k] += start.elapsed().as_secs_f64() / reps as f64;
-            }
-        }
-        println!(
-            "| z,r autodiff={autodiff} {h}x{w} | separate {:.2} ms | fused {:.2} ms | diff {diff:.2e} |",
-            1e3 * t[0],
-            1e3 * t[1]
-        );
-        if !autodiff {
-            // The whole step against its two convolutions alone: the rest is
-            // the concatenations and the gates.
-            let hidden = Tensor::<4>::random([1, 128, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
-            let input = x.clone().slice_dim(1, 0..256);
-            let (mut step, mut convs) = (0.0, 0.0);
-            for _ in 0..reps {
-                let start = Instant::now();
-                sync(&g.forward(hidden.clone(), input.clone()));
-                step += start.elapsed().as_secs_f64() / reps as f64;
-                let start = Instant::now();
-                sync(&fused(x.clone()));
-                sync(&conv_forward(&g.convq, x.clone()));
-                convs += start.elapsed().as_secs_f64() / reps as f64;
-            }
-            println!("| GRU step {h}x{w} | whole {:.2} ms | its convolutions {:.2} ms |", 1e3 * step, 1e3 * convs);
-        }
-    }
-}
-
 /// The training lookup (four gathers, their backward a scatter-add) at
 /// 1/8 of 256×320, forward and backward into the volume, the coordinates'
 /// offsets and (through the volume) nothing else: one iteration's lookup.
@@ -377,7 +325,7 @@ fn lookup_backward_profile() {
         sync(&volume.volume);
         t[0] += start.elapsed().as_secs_f64() / reps as f64;
         let start = Instant::now();
-        let out = volume.lookup(coords.clone(), Some(offsets.clone()), r);
+        let out = volume.lookup(coords.clone(), Some(offsets.clone()), r, &Ops::choose(&device, DType::F32));
         sync(&out);
         t[1] += start.elapsed().as_secs_f64() / reps as f64;
         let start = Instant::now();
@@ -415,9 +363,10 @@ fn upsample_train_profile() {
     let (hidden, reference, depth) = (random(128), random(256), random(1));
     // The reference's share (once per step in training) is recomputed in
     // both: a backward consumes its graph.
-    let shared = || up.reference_response(reference.clone().detach());
-    let whole = || up.forward_with(depth.clone(), hidden.clone(), &shared());
-    let convs = || conv_forward(&up.conv1, shared().forward(hidden.clone(), ramdepth_model::onednn::Activation::Relu)).mul_scalar(0.25);
+    let ops = Ops::choose(&device, DType::F32);
+    let shared = || up.reference_response(reference.clone().detach(), &ops);
+    let whole = || up.forward(depth.clone(), hidden.clone(), &shared(), &ops);
+    let convs = || ops.conv(&up.conv1, ops.conv_split(&shared(), hidden.clone(), Activation::Relu), Activation::Identity).mul_scalar(0.25);
     let run = |f: &dyn Fn() -> Tensor<4>| {
         let start = Instant::now();
         let y = f();
@@ -428,11 +377,8 @@ fn upsample_train_profile() {
     let mask = Tensor::<4>::random([1, 576, h, w], burn::tensor::Distribution::Normal(0.0, 1.0), &device).require_grad();
     let alone = |composed: bool| {
         let start = Instant::now();
-        let y = if composed {
-            ramdepth_model::upsample::convex_combination_composed(mask.clone().mul_scalar(0.25), depth.clone())
-        } else {
-            ramdepth_model::convex_grad::convex_combination(mask.clone(), depth.clone(), 0.25)
-        };
+        let path = if composed { Path::Burn } else { Path::Flex };
+        let y = Ops::new(&device, DType::F32, path).unwrap().convex_combination(mask.clone(), depth.clone(), 0.25);
         let grads = (y.clone() * y).sum().backward();
         let _ = mask.grad(&grads).unwrap().into_data();
         start.elapsed().as_secs_f64()
@@ -459,12 +405,11 @@ fn main() {
         "conv" => conv_profile(),
         "matmul" => matmul_profile(),
         "conv_backward" => conv_backward_profile(),
-        "gru_fusion" => gru_fusion_profile(),
         "weight_grad" => weight_grad_profile(),
         "lookup_backward" => lookup_backward_profile(),
         "upsample_train" => upsample_train_profile(),
         other => eprintln!(
-            "unknown profile `{other}`: expected stage, conv, matmul, conv_backward, gru_fusion, weight_grad, lookup_backward or upsample_train"
+            "unknown profile `{other}`: expected stage, conv, matmul, conv_backward, weight_grad, lookup_backward or upsample_train"
         ),
     }
 }

@@ -3,8 +3,8 @@
 //!
 //! Why: burn-flex convolves through an im2col matrix built tile by tile, and
 //! at this model's shapes the copies and the small per-tile GEMMs around it
-//! run at 45–105 GFLOP/s where gemm alone reaches 200–260 (BENCHMARKS.md,
-//! "Sixth session"). Here nothing is rearranged: with the padded image laid
+//! run at a fraction of what gemm alone reaches (BENCHMARKS.md, "Kernels
+//! and profiles"). Here nothing is rearranged: with the padded image laid
 //! out row after row (width W + pad), the input a kernel tap (i, j) reads for
 //! output pixel q sits at q + i·W_padded + j, so the tap is one GEMM of the
 //! weights' [C_out, C_in] slice with a strided view of the padded input. The
@@ -12,35 +12,30 @@
 //! wraps into the next row) are dropped when the result is copied out.
 //!
 //! Its autodiff version, with its own backward, is
-//! [`crate::shifted_conv_grad`]; other backends keep burn's convolution.
+//! [`crate::shifted_conv_grad`].
 
 use std::cell::RefCell;
 use std::ops::Range;
 
-use burn::tensor::{DType, Device, Tensor, TensorData};
-use burn_flex::{Flex, FlexTensor};
+use burn::tensor::{Tensor, TensorData};
+
+use crate::flex::{f32s, read_flex};
 use rayon::prelude::*;
 
 /// Input channels below which burn's convolution is faster: each tap's
 /// GEMM does only C_in multiply-adds per output element it reads and writes.
-pub(crate) const MIN_CHANNELS_IN: usize = 16;
+pub const MIN_CHANNELS_IN: usize = 16;
 
-/// Whether [`conv2d_shifted`] applies: f32 on flex without autodiff, stride
-/// and dilation 1, one group, enough input channels.
-pub fn applies(x: &Tensor<4>, weight: &Tensor<4>, stride: [usize; 2], dilation: [usize; 2], groups: usize) -> bool {
-    let device = x.device();
-    stride == [1, 1]
-        && dilation == [1, 1]
-        && groups == 1
-        && weight.dims()[1] >= MIN_CHANNELS_IN
-        && x.dtype() == DType::F32
-        && weight.dtype() == DType::F32
-        && !device.is_autodiff()
-        && device == Device::flex()
+/// Whether [`conv2d_shifted`] takes a convolution of this weight shape
+/// `[C_out, C_in, k_h, k_w]`: stride and dilation 1, one group, enough input
+/// channels. (It is for f32 inference on flex: the caller's choice.)
+pub fn takes(weight: [usize; 4], stride: [usize; 2], dilation: [usize; 2], groups: usize) -> bool {
+    stride == [1, 1] && dilation == [1, 1] && groups == 1 && weight[1] >= MIN_CHANNELS_IN
 }
 
 /// `[B, C_in, H, W]` ⊛ `[C_out, C_in, k_h, k_w]` + bias with padding
-/// `[(top, bottom), (left, right)]`, stride 1. Call only where [`applies`].
+/// `[(top, bottom), (left, right)]`, stride 1, f32 on flex without autodiff.
+/// Call only where it [`takes`] the weight.
 pub fn conv2d_shifted(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, padding: [(usize, usize); 2]) -> Tensor<4> {
     let device = x.device();
     let [b, cin, h, w] = x.dims();
@@ -58,20 +53,6 @@ pub fn conv2d_shifted(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, 
         padding,
     );
     Tensor::from_data(TensorData::new(out, shape), &device)
-}
-
-/// A flex tensor's contiguous storage, read in place where it already is.
-pub(crate) fn read_flex<const D: usize>(t: Tensor<D>) -> FlexTensor {
-    contiguous(t.try_into_primitive::<Flex>().expect("a flex tensor (checked by `applies`)"))
-}
-
-/// `t` itself where its f32 storage is already contiguous, else a copy.
-pub(crate) fn contiguous(t: FlexTensor) -> FlexTensor {
-    if t.as_slice::<f32>().is_some() { t } else { t.to_contiguous() }
-}
-
-pub(crate) fn f32s(t: &FlexTensor) -> &[f32] {
-    t.as_slice::<f32>().expect("f32 storage")
 }
 
 /// `channels` planes per image, images `image_stride` apart in `data`.
@@ -310,7 +291,7 @@ pub(crate) const TEST_GEOMETRIES: &[TestGeometry] = &[
 mod tests {
     use burn::tensor::module::conv2d;
     use burn::tensor::ops::ConvOptions;
-    use burn::tensor::{Distribution, Tensor};
+    use burn::tensor::{Device, Distribution, Tensor};
 
     use super::*;
 
@@ -321,7 +302,7 @@ mod tests {
         let x = Tensor::<4>::random([b, cin, h, w], Distribution::Normal(0.0, 1.0), &device);
         let weight = Tensor::<4>::random([cout, cin, kernel[0], kernel[1]], Distribution::Normal(0.0, 0.1), &device);
         let bias = Tensor::<1>::random([cout], Distribution::Normal(0.0, 1.0), &device);
-        assert!(applies(&x, &weight, [1, 1], [1, 1], 1), "{cin}→{cout} {kernel:?} {h}×{w} should take the shifted path");
+        assert!(takes(weight.dims(), [1, 1], [1, 1], 1), "{cin}→{cout} {kernel:?} {h}×{w} should take the shifted path");
         let burn_padding = [padding[0].0.max(padding[0].1), padding[1].0.max(padding[1].1)];
         // burn pads symmetrically: pad more, then crop, for asymmetric cases.
         let reference = conv2d(x.clone(), weight.clone(), Some(bias.clone()), ConvOptions::new([1, 1], burn_padding, [1, 1], 1));
@@ -358,20 +339,11 @@ mod tests {
     }
 
     #[test]
-    fn only_for_flex_inference_in_f32() {
-        let flex = Device::flex();
-        let x = Tensor::<4>::zeros([1, 32, 8, 8], &flex);
-        let weight = Tensor::<4>::zeros([8, 32, 3, 3], &flex);
-        assert!(applies(&x, &weight, [1, 1], [1, 1], 1));
-        assert!(!applies(&x, &weight, [2, 2], [1, 1], 1), "strided");
-        assert!(!applies(&x, &weight, [1, 1], [2, 2], 1), "dilated");
-        assert!(!applies(&x, &Tensor::<4>::zeros([8, 8, 3, 3], &flex), [1, 1], [1, 1], 1), "too few channels");
-        let autodiff = flex.clone().autodiff();
-        let xa = Tensor::<4>::zeros([1, 32, 8, 8], &autodiff);
-        assert!(!applies(&xa, &Tensor::<4>::zeros([8, 32, 3, 3], &autodiff), [1, 1], [1, 1], 1), "autodiff");
-        #[allow(deprecated)]
-        let ndarray = Device::ndarray();
-        let xn = Tensor::<4>::zeros([1, 32, 8, 8], &ndarray);
-        assert!(!applies(&xn, &Tensor::<4>::zeros([8, 32, 3, 3], &ndarray), [1, 1], [1, 1], 1), "ndarray");
+    fn takes_stride_one_convolutions_with_enough_channels() {
+        assert!(takes([8, 32, 3, 3], [1, 1], [1, 1], 1));
+        assert!(!takes([8, 32, 3, 3], [2, 2], [1, 1], 1), "strided");
+        assert!(!takes([8, 32, 3, 3], [1, 1], [2, 2], 1), "dilated");
+        assert!(!takes([8, 32, 3, 3], [1, 1], [1, 1], 2), "grouped");
+        assert!(!takes([8, 8, 3, 3], [1, 1], [1, 1], 1), "too few channels");
     }
 }

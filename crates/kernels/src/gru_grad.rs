@@ -11,12 +11,12 @@
 //! difference, a product and a sum, each a fresh map and a pass of its own,
 //! and each with its backward steps; burn-flex runs maps of the step's size
 //! (164 K values at 256×320) on one thread, and a slice's backward writes a
-//! zero map the size of z‖r (BENCHMARKS.md, "Eleventh session").
+//! zero map the size of z‖r (BENCHMARKS.md, "Kernels and profiles").
 //!
 //! Gradients, with g the output's: for `[r·h ‖ x]`, ∂r = g_rh·h, ∂h = g_rh·r,
 //! ∂x = g_x; for h + z(q − h), ∂z = g(q − h), ∂h = g(1 − z), ∂q = g·z.
 
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use burn_autodiff::checkpoint::base::Checkpointer;
 use burn_autodiff::checkpoint::strategy::NoCheckpointing;
 use burn_autodiff::grads::Gradients;
@@ -25,18 +25,9 @@ use burn_autodiff::Autodiff;
 use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
-use crate::onednn_conv::ELEMENTWISE_CHUNK;
-use crate::shifted_conv::{contiguous, f32s};
+use crate::flex::{contiguous, f32s, ELEMENTWISE_CHUNK};
 
 type Backend = Autodiff<Flex, NoCheckpointing>;
-
-/// Whether these operations apply: every tensor f32 on flex under autodiff.
-pub fn applies(tensors: &[&Tensor<4>]) -> bool {
-    tensors.iter().all(|t| {
-        let device = t.device();
-        device.is_autodiff() && device.inner() == Device::flex() && t.dtype() == DType::F32
-    })
-}
 
 /// The shapes of one GRU step: batch, hidden channels, grid.
 #[derive(Clone, Copy, Debug)]
@@ -91,14 +82,14 @@ fn tensor(data: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
 }
 
 /// `[r·h ‖ x]` `[B, H + C, h, w]`, r the second half of `zr` `[B, 2H, h, w]`,
-/// `h` `[B, H, h, w]`, `x` `[B, C, h, w]`. Call only where [`applies`].
+/// `h` `[B, H, h, w]`, `x` `[B, C, h, w]`. On flex with autodiff, in f32 (the caller's choice).
 pub fn reset_concat(zr: Tensor<4>, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
     let [b, hidden, height, width] = h.dims();
     let c = x.dims()[1];
     assert_eq!(zr.dims(), [b, 2 * hidden, height, width], "z‖r of another shape than the hidden state");
     assert_eq!(x.dims(), [b, c, height, width], "GRU input of another grid than the hidden state");
     let g = Gates { b, hidden, height, width };
-    let primitive = |t: Tensor<4>| t.try_into_primitive::<Backend>().expect("an autodiff flex tensor (checked by `applies`)");
+    let primitive = |t: Tensor<4>| t.try_into_primitive::<Backend>().expect("an autodiff flex tensor (the caller chose flex training)");
     let (zr, h, x) = (primitive(zr), primitive(h), primitive(x));
     let prep = ResetBackward.prepare::<NoCheckpointing>([zr.node(), h.node(), x.node()]).compute_bound().stateful();
     let (zr, h, x) = (contiguous(zr.into_primitive()), contiguous(h.into_primitive()), contiguous(x.into_primitive()));
@@ -162,13 +153,13 @@ impl Backward<Flex, 3> for ResetBackward {
 }
 
 /// h + z·(q − h) `[B, H, h, w]`, z the first half of `zr` `[B, 2H, h, w]`.
-/// Call only where [`applies`].
+/// On flex with autodiff, in f32 (the caller's choice).
 pub fn blend(zr: Tensor<4>, h: Tensor<4>, q: Tensor<4>) -> Tensor<4> {
     let [b, hidden, height, width] = h.dims();
     assert_eq!(zr.dims(), [b, 2 * hidden, height, width], "z‖r of another shape than the hidden state");
     assert_eq!(q.dims(), h.dims(), "candidate state of another shape than the hidden state");
     let g = Gates { b, hidden, height, width };
-    let primitive = |t: Tensor<4>| t.try_into_primitive::<Backend>().expect("an autodiff flex tensor (checked by `applies`)");
+    let primitive = |t: Tensor<4>| t.try_into_primitive::<Backend>().expect("an autodiff flex tensor (the caller chose flex training)");
     let (zr, h, q) = (primitive(zr), primitive(h), primitive(q));
     let prep = BlendBackward.prepare::<NoCheckpointing>([zr.node(), h.node(), q.node()]).compute_bound().stateful();
     let (zr, h, q) = (contiguous(zr.into_primitive()), contiguous(h.into_primitive()), contiguous(q.into_primitive()));

@@ -8,10 +8,10 @@
 //! backward takes its derivative from the kept output (ReLU: y > 0,
 //! σ: y(1 − y), tanh: 1 − y²), which burn's activation would have kept
 //! anyway. That saves the activation's own passes, forward and backward,
-//! over maps that burn-flex runs on one thread (BENCHMARKS.md, "Eleventh
-//! session").
+//! over maps that burn-flex runs on one thread (BENCHMARKS.md, "Kernels and
+//! profiles").
 
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use burn_autodiff::checkpoint::base::Checkpointer;
 use burn_autodiff::checkpoint::strategy::NoCheckpointing;
 use burn_autodiff::grads::Gradients;
@@ -24,25 +24,13 @@ use rayon::prelude::*;
 
 pub use crate::onednn::Activation;
 use crate::onednn::{self, Epilogue, Geometry, Layout};
-use crate::shifted_conv::{contiguous, conv_parts, f32s, read_flex, Part};
+use crate::flex::{contiguous, f32s, read_flex, ELEMENTWISE_CHUNK};
 
 type Backend = Autodiff<Flex, NoCheckpointing>;
 
-/// Whether oneDNN can take this convolution: f32 on flex (with or without
-/// autodiff), one group, oneDNN loaded.
-pub fn applies(x: &Tensor<4>, weight: &Tensor<4>, groups: usize) -> bool {
-    let device = x.device();
-    groups == 1
-        && x.dtype() == DType::F32
-        && weight.dtype() == DType::F32
-        && (device == Device::flex() || (device.is_autodiff() && device.inner() == Device::flex()))
-        && onednn::available()
-}
-
 /// The convolution followed by `activation` (applied inside oneDNN's
-/// kernel), with or without autodiff, or None where oneDNN has no kernel
-/// for its geometry. Under autodiff `bias` must be given (the model's
-/// convolutions all have one); without it, None.
+/// kernel), for inference (f32 on flex without autodiff), or None where
+/// oneDNN has no kernel for its geometry.
 pub fn conv2d(
     x: Tensor<4>,
     weight: Tensor<4>,
@@ -53,20 +41,31 @@ pub fn conv2d(
     activation: Activation,
 ) -> Option<Tensor<4>> {
     let g = Geometry { input: x.dims(), weight: weight.dims(), stride, padding, dilation };
-    if x.device().is_autodiff() {
-        return conv2d_autodiff(x, weight, bias?, None, g, activation);
-    }
     let device = x.device();
     let (x, weight, bias) = (read_flex(x), read_flex(weight), bias.map(read_flex));
     let out = onednn::forward_activated(&g, f32s(&x), f32s(&weight), bias.as_ref().map(f32s), activation)?;
     Some(Tensor::from_data(TensorData::new(out, g.output()), &device))
 }
 
+/// [`conv2d`] for training: f32 on flex with autodiff, differentiable in
+/// the input, the weight and the bias.
+pub fn conv2d_training(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Tensor<1>,
+    stride: [usize; 2],
+    padding: [(usize, usize); 2],
+    dilation: [usize; 2],
+    activation: Activation,
+) -> Option<Tensor<4>> {
+    let g = Geometry { input: x.dims(), weight: weight.dims(), stride, padding, dilation };
+    conv2d_autodiff(x, weight, bias, None, g, activation)
+}
+
 /// activation(conv(x) + `addend`), `addend` of the output's shape, the sum
-/// and the activation inside oneDNN's kernel (its sum post-op), with or
-/// without autodiff; under autodiff `addend` gets the gradient before the
-/// activation. For a convolution over a concatenation whose other part's
-/// response is the same in every iteration ([`crate::layers::InvariantSplit`]).
+/// and the activation inside oneDNN's kernel (its sum post-op), for
+/// inference. For a convolution over a concatenation whose other part's
+/// response is the same in every iteration (the model's context split).
 /// None where oneDNN does not take it.
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d_plus_then(
@@ -81,14 +80,29 @@ pub fn conv2d_plus_then(
 ) -> Option<Tensor<4>> {
     let g = Geometry { input: x.dims(), weight: weight.dims(), stride, padding, dilation };
     assert_eq!(addend.dims(), g.output(), "an addend of another shape than the convolution's output");
-    if x.device().is_autodiff() {
-        return conv2d_autodiff(x, weight, bias, Some(addend), g, activation);
-    }
     let device = x.device();
     let (x, weight, bias, addend) = (read_flex(x), read_flex(weight), read_flex(bias), read_flex(addend));
     let mut out = f32s(&addend).to_vec();
     onednn::forward_into(&g, f32s(&x), Layout::Nchw, f32s(&weight), f32s(&bias), activation, Layout::Nchw, &mut out, true)?;
     Some(Tensor::from_data(TensorData::new(out, g.output()), &device))
+}
+
+/// [`conv2d_plus_then`] for training (f32 on flex with autodiff): `addend`
+/// gets the gradient before the activation.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_plus_then_training(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Tensor<1>,
+    addend: Tensor<4>,
+    stride: [usize; 2],
+    padding: [(usize, usize); 2],
+    dilation: [usize; 2],
+    activation: Activation,
+) -> Option<Tensor<4>> {
+    let g = Geometry { input: x.dims(), weight: weight.dims(), stride, padding, dilation };
+    assert_eq!(addend.dims(), g.output(), "an addend of another shape than the convolution's output");
+    conv2d_autodiff(x, weight, bias, Some(addend), g, activation)
 }
 
 /// Inference only (not autodiff): the convolution followed by
@@ -105,7 +119,6 @@ pub fn conv2d_activated(
     dilation: [usize; 2],
     activation: Activation,
 ) -> Option<Tensor<4>> {
-    assert!(!x.device().is_autodiff(), "conv2d_activated is for inference");
     let g = Geometry { input: x.dims(), weight: weight_shape, stride, padding, dilation };
     let device = x.device();
     let x = read_flex(x);
@@ -114,7 +127,7 @@ pub fn conv2d_activated(
 }
 
 fn conv2d_autodiff(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, addend: Option<Tensor<4>>, g: Geometry, activation: Activation) -> Option<Tensor<4>> {
-    let primitive = |t: Tensor<4>| t.try_into_primitive::<Backend>().expect("an autodiff flex tensor (checked by `applies`)");
+    let primitive = |t: Tensor<4>| t.try_into_primitive::<Backend>().expect("an autodiff flex tensor (the caller chose flex training)");
     let (x, weight) = (primitive(x), primitive(weight));
     let bias = bias.try_into_primitive::<Backend>().expect("an autodiff flex tensor");
     let addend = addend.map(primitive);
@@ -233,45 +246,6 @@ fn convolution_backward(state: Saved, dy: FlexTensor, [id_x, id_weight, id_bias]
     dy
 }
 
-/// The convolution of the channel-wise concatenation of `parts` (stride 1,
-/// as [`conv_parts`]): by oneDNN where it is loaded, on one concatenated
-/// copy of the input (a small cost next to the convolution), else by
-/// [`conv_parts`] without the copy.
-pub(crate) fn conv_parts_any(
-    parts: &[Part],
-    [b, h, w]: [usize; 3],
-    weight: &[f32],
-    weight_shape: &[usize; 4],
-    bias: Option<&[f32]>,
-    padding: [(usize, usize); 2],
-    activation: Activation,
-) -> (Vec<f32>, [usize; 4]) {
-    if onednn::available() {
-        let cin = parts.iter().map(|p| p.channels).sum();
-        let plane = h * w;
-        let mut x = Vec::with_capacity(b * cin * plane);
-        for n in 0..b {
-            for p in parts {
-                x.extend_from_slice(&p.data[n * p.image_stride..][..p.channels * plane]);
-            }
-        }
-        let g = Geometry { input: [b, cin, h, w], weight: *weight_shape, stride: [1, 1], padding, dilation: [1, 1] };
-        if let Some(out) = onednn::forward_activated(&g, &x, weight, bias, activation) {
-            return (out, g.output());
-        }
-    }
-    let (mut out, shape) = conv_parts(parts, [b, h, w], weight, weight_shape, bias, padding);
-    if activation != Activation::Identity {
-        out.par_chunks_mut(ELEMENTWISE_CHUNK).for_each(|c| c.iter_mut().for_each(|v| *v = activation.apply(*v)));
-    }
-    (out, shape)
-}
-
-/// Elements per task of the element-wise passes beside the convolutions:
-/// large enough to amortise a task, small enough to split a single image's
-/// map between the cores.
-pub(crate) const ELEMENTWISE_CHUNK: usize = 1 << 15;
-
 #[cfg(test)]
 mod tests {
     use burn::tensor::activation::{relu, sigmoid, tanh};
@@ -281,6 +255,7 @@ mod tests {
 
     use super::*;
     use crate::test_util::{onednn_loaded as loaded, relative_l2 as rel};
+    use burn::tensor::Device;
     use crate::shifted_conv::TEST_GEOMETRIES;
 
 
@@ -319,7 +294,6 @@ mod tests {
             let x = Tensor::<4>::random([b, cin, h, w], Distribution::Normal(0.0, 1.0), &device);
             let weight = Tensor::<4>::random([cout, cin, kernel[0], kernel[1]], Distribution::Normal(0.0, 0.1), &device);
             let bias = Tensor::<1>::random([cout], Distribution::Normal(0.0, 1.0), &device);
-            assert!(applies(&x, &weight, 1));
             let ours = conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, Activation::Identity).expect("a oneDNN kernel");
             let reference = burn_conv2d(x, weight, Some(bias), ConvOptions::new_with_padding(stride, padding, dilation, 1));
             assert_eq!(ours.dims(), reference.dims(), "{kernel:?} stride {stride:?}: output shape");
@@ -347,7 +321,7 @@ mod tests {
             // A fixed random output gradient: the loss is Σ g·y.
             let g = Tensor::<4>::random(reference.dims(), Distribution::Normal(0.0, 1.0), &device);
             let grads_ref = (reference.clone() * g.clone()).sum().backward();
-            let ours = conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, Activation::Identity).expect("a oneDNN kernel");
+            let ours = conv2d_training(x.clone(), weight.clone(), bias.clone(), stride, padding, dilation, Activation::Identity).expect("a oneDNN kernel");
             let grads_ours = (ours.clone() * g.clone()).sum().backward();
             let what = format!("{cin}→{cout} {kernel:?} stride {stride:?} {padding:?} dilation {dilation:?}");
             let scale = reference.clone().abs().clamp_min(1.0);
@@ -409,9 +383,9 @@ mod tests {
                     let g = Tensor::<4>::random(reference.dims(), Distribution::Normal(0.0, 1.0), &device);
                     let grads_ref = (reference.clone() * g.clone()).sum().backward();
                     let ours = if with_addend {
-                        conv2d_plus_then(x.clone(), weight.clone(), bias.clone(), addend.clone(), stride, padding, dilation, activation)
+                        conv2d_plus_then_training(x.clone(), weight.clone(), bias.clone(), addend.clone(), stride, padding, dilation, activation)
                     } else {
-                        conv2d(x.clone(), weight.clone(), Some(bias.clone()), stride, padding, dilation, activation)
+                        conv2d_training(x.clone(), weight.clone(), bias.clone(), stride, padding, dilation, activation)
                     };
                     let ours = ours.expect("a oneDNN kernel");
                     let grads_ours = (ours.clone() * g).sum().backward();
@@ -433,7 +407,7 @@ mod tests {
     }
 
     #[test]
-    fn a_frozen_input_gets_no_gradient_and_without_suspends_it() {
+    fn a_frozen_input_gets_no_gradient() {
         if !loaded() {
             return;
         }
@@ -441,48 +415,8 @@ mod tests {
         let x = Tensor::<4>::random([1, 3, 8, 8], Distribution::Normal(0.0, 1.0), &device);
         let weight = Tensor::<4>::random([4, 3, 3, 3], Distribution::Normal(0.0, 0.1), &device).require_grad();
         let bias = Tensor::<1>::zeros([4], &device).require_grad();
-        let grads = conv2d(x.clone(), weight.clone(), Some(bias), [1, 1], [(1, 1), (1, 1)], [1, 1], Activation::Identity).unwrap().sum().backward();
+        let grads = conv2d_training(x.clone(), weight.clone(), bias, [1, 1], [(1, 1), (1, 1)], [1, 1], Activation::Identity).unwrap().sum().backward();
         assert!(x.grad(&grads).is_none());
         assert!(weight.grad(&grads).expect("a weight gradient").abs().sum().into_scalar::<f32>() > 0.0);
-        assert!(!onednn::without(|| applies(&x, &weight, 1)), "suspended on this thread");
-        assert!(applies(&x, &weight, 1), "restored after `without`");
-        assert!(!applies(&x, &weight, 2), "grouped");
-        #[allow(deprecated)]
-        let ndarray = Device::ndarray();
-        assert!(!applies(&Tensor::<4>::zeros([1, 3, 8, 8], &ndarray), &weight, 1), "ndarray");
-    }
-
-    #[test]
-    fn the_concatenated_parts_match_the_whole_input() {
-        if !loaded() {
-            return;
-        }
-        let device = Device::flex();
-        let (h, w) = (6, 8);
-        let a = Tensor::<4>::random([2, 16, h, w], Distribution::Normal(0.0, 1.0), &device);
-        let c = Tensor::<4>::random([2, 24, h, w], Distribution::Normal(0.0, 1.0), &device);
-        let weight = Tensor::<4>::random([8, 40, 1, 5], Distribution::Normal(0.0, 0.1), &device);
-        let padding = [(0, 0), (2, 2)];
-        let whole = burn_conv2d(Tensor::cat(vec![a.clone(), c.clone()], 1), weight.clone(), None, ConvOptions::new_with_padding([1, 1], padding, [1, 1], 1));
-        let (a, c, wt) = (read_flex(a), read_flex(c), read_flex(weight));
-        let parts = [Part::whole(f32s(&a), 16, h * w), Part::whole(f32s(&c), 24, h * w)];
-        let (out, shape) = conv_parts_any(&parts, [2, h, w], f32s(&wt), &[8, 40, 1, 5], None, padding, Activation::Identity);
-        let ours = Tensor::<4>::from_data(TensorData::new(out, shape), &device);
-        let err = (ours - whole.clone()).abs().max().into_scalar::<f32>();
-        assert!(err < 1e-4, "error {err}");
-        // The post-ops, in oneDNN's kernel and (suspended) after our own convolution.
-        for (activation, expected) in [
-            (Activation::Relu, relu(whole.clone())),
-            (Activation::Sigmoid, sigmoid(whole.clone())),
-            (Activation::Tanh, tanh(whole.clone())),
-        ] {
-            for suspended in [false, true] {
-                let run = || conv_parts_any(&parts, [2, h, w], f32s(&wt), &[8, 40, 1, 5], None, padding, activation);
-                let (out, shape) = if suspended { onednn::without(run) } else { run() };
-                let ours = Tensor::<4>::from_data(TensorData::new(out, shape), &device);
-                let err = (ours - expected.clone()).abs().max().into_scalar::<f32>();
-                assert!(err < 1e-5, "{activation:?} (oneDNN suspended: {suspended}): error {err}");
-            }
-        }
     }
 }

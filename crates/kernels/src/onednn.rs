@@ -2,12 +2,11 @@
 //! installed (Debian/Ubuntu: `apt-get install libdnnl2`, or any oneDNN
 //! 2.x).
 //!
-//! Why: oneDNN is what PyTorch's CPU convolutions run on. Its JIT kernels
-//! reach 150–270 GFLOP/s on this machine's two AVX-512 cores where the
-//! GEMM-based convolutions of `shifted_conv` reach 90–150 (BENCHMARKS.md,
-//! "Eighth session"). Loading it with `dlopen` keeps it optional: without
-//! the library, or with `RAMDEPTH_ONEDNN=0`, the model runs on its own
-//! convolutions as before, and nothing extra is needed to build.
+//! Why: oneDNN is what PyTorch's CPU convolutions run on, and its JIT
+//! kernels are faster than the GEMM-based convolutions of `shifted_conv`
+//! (BENCHMARKS.md, "Kernels and profiles"). Loading it with `dlopen` keeps
+//! it optional: without the library the model runs on the crate's own
+//! convolutions, and nothing extra is needed to build.
 //!
 //! Each convolution geometry gets a plan, made once and cached: oneDNN's
 //! primitives (forward, and for training the backward-data and
@@ -318,65 +317,32 @@ pub fn status() -> String {
             let v = unsafe { &*(rt.api.dnnl_version)() };
             format!("oneDNN {}.{}.{}", v.major, v.minor, v.patch)
         }
-        None if disabled() => "oneDNN disabled (RAMDEPTH_ONEDNN=0)".into(),
         None => "oneDNN not found (libdnnl.so.2); the model's own convolutions".into(),
     }
 }
 
-/// Whether oneDNN is loaded and enabled (on this thread: see [`without`]).
+/// Whether oneDNN is installed and loaded (loading it on the first call).
+/// Whether the model uses it is the model's choice, not this crate's.
 pub fn available() -> bool {
-    !SUSPENDED.get() && runtime().is_some()
-}
-
-thread_local! {
-    static SUSPENDED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-/// Runs `f` with the model's own convolutions on this thread, oneDNN or
-/// not: to compare the two, and to test both in one process. (Backwards of
-/// convolutions already run by oneDNN still use it.)
-pub fn without<R>(f: impl FnOnce() -> R) -> R {
-    struct Restore(bool);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            SUSPENDED.set(self.0);
-        }
-    }
-    let _restore = Restore(SUSPENDED.replace(true));
-    f()
-}
-
-/// Whether a test run requires oneDNN (`RAMDEPTH_REQUIRE_ONEDNN=1`, set by
-/// `.ci/run`, which installs it): the oneDNN tests then fail instead of
-/// being skipped where the library does not load.
-pub fn required() -> bool {
-    std::env::var("RAMDEPTH_REQUIRE_ONEDNN").is_ok_and(|v| v == "1")
-}
-
-fn disabled() -> bool {
-    std::env::var("RAMDEPTH_ONEDNN").is_ok_and(|v| v == "0" || v.eq_ignore_ascii_case("off"))
+    runtime().is_some()
 }
 
 fn runtime() -> Option<&'static Mutex<Runtime>> {
-    RUNTIME.get_or_init(|| if disabled() { None } else { load().map(Mutex::new) }).as_ref()
+    RUNTIME.get_or_init(|| load().map(Mutex::new)).as_ref()
 }
 
-/// How long libgomp's idle workers spin before they sleep, unless the user
-/// set `GOMP_SPINCOUNT` or `OMP_WAIT_POLICY`. After each oneDNN call its
-/// worker spins (by default 300 000 pauses, milliseconds here) on the core
-/// that rayon's worker needs for the element-wise work between the
-/// convolutions; 10 000 made inference 8–15 % and the training step about
-/// 5 % faster (BENCHMARKS.md, "Eleventh session").
-const GOMP_SPINCOUNT: &str = "10000";
+/// The spin count that suits oneDNN's OpenMP runtime beside rayon's pool:
+/// set `GOMP_SPINCOUNT` to it (or choose your own, or `OMP_WAIT_POLICY`)
+/// before oneDNN is first loaded, and before any other thread starts,
+/// since libgomp reads the environment once when it loads and setting it
+/// races with C code reading it on another thread. By default each worker
+/// spins for 300 000 pauses after every call, on the core that rayon's
+/// worker needs for the element-wise work between the convolutions
+/// (BENCHMARKS.md, "Kernels and profiles"). This crate never sets it; the
+/// `ramdepth` binary does, first thing in `main`.
+pub const RECOMMENDED_GOMP_SPINCOUNT: &str = "10000";
 
 fn load() -> Option<Runtime> {
-    if std::env::var_os("GOMP_SPINCOUNT").is_none() && std::env::var_os("OMP_WAIT_POLICY").is_none() {
-        // libgomp reads it once, when loading oneDNN below loads libgomp.
-        // Setting the environment races with C code reading it on another
-        // thread: the `ramdepth` binary loads oneDNN (`available()`) before
-        // it starts any; a program of your own can do the same.
-        std::env::set_var("GOMP_SPINCOUNT", GOMP_SPINCOUNT);
-    }
     // SAFETY: loading runs the library's initialisers (oneDNN's and its
     // OpenMP runtime's), which have no preconditions.
     let library = unsafe { libloading::Library::new("libdnnl.so.2") }.ok()?;
@@ -643,9 +609,7 @@ impl Runtime {
 }
 
 /// Convolutions below this many FLOPs run on one thread (see `with_plan`).
-fn serial_below() -> f64 {
-    std::env::var("RAMDEPTH_ONEDNN_SERIAL").ok().and_then(|v| v.parse().ok()).unwrap_or(100e6)
-}
+const SERIAL_BELOW_FLOPS: f64 = 100e6;
 
 /// The plans kept: a model has a few dozen geometries per input size.
 const MAX_PLANS: usize = 512;
@@ -659,10 +623,10 @@ fn with_plan<R>(g: &Geometry, mode: Mode, f: impl FnOnce(&mut Runtime, &(Geometr
     let mut rt = runtime()?.lock().unwrap_or_else(|e| e.into_inner());
     // Small convolutions on one thread: OpenMP's fork and join, and its
     // worker spinning afterwards beside rayon's, cost more than the second
-    // core gains (the tiny model's training step: 0.19–0.21 → 0.16–0.17 s). The count
-    // is set before planning too, as oneDNN splits its work when planning.
+    // core gains (BENCHMARKS.md, "Kernels and profiles"). The count is set
+    // before planning too, as oneDNN splits its work when planning.
     if let Some(set) = rt.omp_set_num_threads {
-        let threads = if g.flops() < serial_below() { 1 } else { rt.max_threads };
+        let threads = if g.flops() < SERIAL_BELOW_FLOPS { 1 } else { rt.max_threads };
         unsafe { set(threads) };
     }
     let key = (*g, mode);
@@ -714,6 +678,13 @@ pub fn forward(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>) ->
 pub struct Epilogue {
     pub activation: Activation,
     pub accumulate: bool,
+}
+
+/// Whether oneDNN has an inference kernel for `g` with these layouts,
+/// activation and accumulation; the plan is made and kept for the calls
+/// to come. False where oneDNN is not loaded.
+pub fn plans_inference(g: &Geometry, input: Layout, activation: Activation, output: Layout, accumulate: bool) -> bool {
+    with_plan(g, Mode::Inference(activation, [input, output], accumulate), |_, _| ()).is_some()
 }
 
 /// The training forward, followed by `addend` (where given) and
@@ -805,7 +776,7 @@ fn forward_in(g: &Geometry, x: &[f32], weight: &[f32], bias: Option<&[f32]>, mod
 
 /// A buffer of `n` values that `fill` writes in full (a primitive's whole
 /// output), or None with `fill`: not zeroed first, which for a reused heap
-/// block is a memset of its own (1–2 % of the training step).
+/// block is a memset of its own.
 fn written(n: usize, fill: impl FnOnce(*mut f32) -> Option<()>) -> Option<Vec<f32>> {
     let mut v = Vec::<f32>::with_capacity(n);
     fill(v.spare_capacity_mut().as_mut_ptr().cast())?;

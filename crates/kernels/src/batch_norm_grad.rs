@@ -2,10 +2,9 @@
 //! operation with its own backward.
 //!
 //! Why: burn composes `batch_norm_train` and its backward of generic tensor
-//! operations, each a pass over the whole activation with a fresh output:
-//! about 190 ms forward and backward for one `[5, 64, 128, 160]` map, some
-//! 2 s of the paper config's training step (BENCHMARKS.md, "Eighth
-//! session"). Here the forward is two passes per channel (mean, then
+//! operations, each a pass over the whole activation with a fresh output,
+//! a large share of the paper config's training step (BENCHMARKS.md,
+//! "Kernels and profiles"). Here the forward is two passes per channel (mean, then
 //! variance, accumulated in f64) and one for the output, and the backward one
 //! for the two per-channel sums and one for the input gradient:
 //! - y = γ·x̂ + β with x̂ = (x − μ)/√(σ² + ε), σ² the biased batch variance;
@@ -14,7 +13,7 @@
 //!
 //! It keeps the input for the backward, as burn's does.
 
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use burn_autodiff::checkpoint::base::Checkpointer;
 use burn_autodiff::checkpoint::strategy::NoCheckpointing;
 use burn_autodiff::grads::Gradients;
@@ -23,23 +22,17 @@ use burn_autodiff::Autodiff;
 use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
-use crate::shifted_conv::{contiguous, f32s};
+use crate::flex::{contiguous, f32s};
 
 type Backend = Autodiff<Flex, NoCheckpointing>;
 
-/// Whether [`batch_norm_train`] applies: f32 on flex with autodiff.
-pub fn applies(x: &Tensor<4>) -> bool {
-    let device = x.device();
-    x.dtype() == DType::F32 && device.is_autodiff() && device.inner() == Device::flex()
-}
-
 /// The normalised output (differentiable in `x`, `gamma` and `beta`), and
-/// the batch mean and biased variance (`[C]`, not tracked). Call only where
-/// [`applies`].
+/// the batch mean and biased variance (`[C]`, not tracked). On flex with
+/// autodiff, in f32 (the caller's choice).
 pub fn batch_norm_train(x: Tensor<4>, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f64) -> (Tensor<4>, Tensor<1>, Tensor<1>) {
     let device = x.device();
     let [b, c, h, w] = x.dims();
-    let x = x.try_into_primitive::<Backend>().expect("an autodiff flex tensor (checked by `applies`)");
+    let x = x.try_into_primitive::<Backend>().expect("an autodiff flex tensor (the caller chose flex training)");
     let gamma = gamma.try_into_primitive::<Backend>().expect("an autodiff flex tensor");
     let beta = beta.try_into_primitive::<Backend>().expect("an autodiff flex tensor");
     let prep = BatchNormBackward.prepare::<NoCheckpointing>([x.node(), gamma.node(), beta.node()]).compute_bound().stateful();
@@ -147,7 +140,7 @@ impl Backward<Flex, 3> for BatchNormBackward {
 #[cfg(test)]
 mod tests {
     use burn::tensor::module::batch_norm_train as burn_batch_norm_train;
-    use burn::tensor::Distribution;
+    use burn::tensor::{Device, Distribution};
 
     use super::*;
     use crate::test_util::relative_l2 as rel;
@@ -182,14 +175,5 @@ mod tests {
             let dx_ok = if b * h * w == 1 { x.grad(&grads_ours).unwrap().abs().max().into_scalar::<f32>() < 1e-5 } else { dx < 1e-5 };
             assert!(dx_ok && dg < 1e-5 && db < 1e-5, "{what}: gradient errors x {dx}, gamma {dg}, beta {db}");
         }
-    }
-
-    #[test]
-    fn only_for_flex_autodiff_in_f32() {
-        assert!(applies(&Tensor::<4>::zeros([1, 2, 3, 3], &Device::flex().autodiff())));
-        assert!(!applies(&Tensor::<4>::zeros([1, 2, 3, 3], &Device::flex())), "inference uses running statistics");
-        #[allow(deprecated)]
-        let ndarray = Device::ndarray();
-        assert!(!applies(&Tensor::<4>::zeros([1, 2, 3, 3], &ndarray.autodiff())));
     }
 }

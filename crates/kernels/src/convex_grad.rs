@@ -7,16 +7,15 @@
 //! Why: burn composes it of a softmax (max, subtract, exp, sum, divide),
 //! nine shifted slices, a broadcast product and a sum, each a pass over the
 //! 576-channel mask into a fresh map, and as many backward steps, each
-//! keeping its intermediates. A training step upsamples every iteration:
-//! at 256×320 that took 16–18 ms per iteration alone (19–23 ms of the
-//! upsampler's 87 ms), against 9–10 ms here, and the step's peak memory
-//! falls by 0.24 GiB (BENCHMARKS.md, "Tenth session").
+//! keeping its intermediates. A training step upsamples every iteration,
+//! so this loop takes about half the time and lowers the step's peak
+//! memory (BENCHMARKS.md, "Kernels and profiles").
 //!
 //! With p_k the softmax weights and N_k the neighbours' depths of one
 //! output pixel, out = Σ_k p_k N_k; given its gradient g,
 //! ∂/∂logit_k = p_k (N_k − out) g and each neighbour's depth gets p_k g.
 
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use burn_autodiff::checkpoint::base::Checkpointer;
 use burn_autodiff::checkpoint::strategy::NoCheckpointing;
 use burn_autodiff::grads::Gradients;
@@ -25,38 +24,36 @@ use burn_autodiff::Autodiff;
 use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
-use crate::geometry::SCALE;
-use crate::shifted_conv::{contiguous, f32s, read_flex};
+use crate::flex::{contiguous, f32s, read_flex};
 
 type Backend = Autodiff<Flex, NoCheckpointing>;
+
+/// The upsampling factor: one low-resolution pixel is SCALE×SCALE full ones.
+pub const SCALE: usize = 8;
 
 /// Neighbours of the 3×3 window.
 const K: usize = 9;
 /// Sub-pixels per low-resolution pixel.
 const SUB: usize = SCALE * SCALE;
 
-/// Whether [`convex_combination`] applies: both f32 on flex, with or
-/// without autodiff.
-pub fn applies(mask: &Tensor<4>, depth: &Tensor<4>) -> bool {
-    let device = mask.device();
-    let flex = device == Device::flex() || (device.is_autodiff() && device.inner() == Device::flex());
-    flex && mask.dtype() == DType::F32 && depth.dtype() == DType::F32
-}
-
 /// `mask` `[B, 9·64, h, w]` (channel k·64 + 8a + c: neighbour k, sub-pixel
 /// row a and column c), its logits `scale · mask`, and `depth` `[B, 1, h, w]`
-/// → the full-resolution depth `[B, 1, 8h, 8w]`. Call only where [`applies`].
+/// → the full-resolution depth `[B, 1, 8h, 8w]`. f32 on flex, for inference.
 pub fn convex_combination(mask: Tensor<4>, depth: Tensor<4>, scale: f32) -> Tensor<4> {
     let [b, _, h, w] = depth.dims();
     assert_eq!(mask.dims(), [b, K * SUB, h, w], "a convex-upsampling mask for another grid");
     let device = mask.device();
-    if !device.is_autodiff() {
-        let (mask, depth) = (read_flex(mask), read_flex(depth));
-        let combination = Combination { mask: f32s(&mask), depth: f32s(&depth), scale, b, h, w };
-        let out = combination.forward();
-        return Tensor::from_data(TensorData::new(out, [b, 1, SCALE * h, SCALE * w]), &device);
-    }
-    let primitive = |t: Tensor<4>| t.try_into_primitive::<Backend>().expect("an autodiff flex tensor (checked by `applies`)");
+    let (mask, depth) = (read_flex(mask), read_flex(depth));
+    let out = Combination { mask: f32s(&mask), depth: f32s(&depth), scale, b, h, w }.forward();
+    Tensor::from_data(TensorData::new(out, [b, 1, SCALE * h, SCALE * w]), &device)
+}
+
+/// [`convex_combination`] for training: f32 on flex with autodiff,
+/// differentiable in the mask and the depth.
+pub fn convex_combination_autodiff(mask: Tensor<4>, depth: Tensor<4>, scale: f32) -> Tensor<4> {
+    let [b, _, h, w] = depth.dims();
+    assert_eq!(mask.dims(), [b, K * SUB, h, w], "a convex-upsampling mask for another grid");
+    let primitive = |t: Tensor<4>| t.try_into_primitive::<Backend>().expect("an autodiff flex tensor (the caller chose flex training)");
     let (mask, depth) = (primitive(mask), primitive(depth));
     let prep = ConvexBackward.prepare::<NoCheckpointing>([mask.node(), depth.node()]).compute_bound().stateful();
     let (mask, depth) = (contiguous(mask.into_primitive()), contiguous(depth.into_primitive()));

@@ -4,7 +4,7 @@
 //! Why: burn takes a convolution's input gradient through `conv_transpose`
 //! (a col2im scatter) and its weight gradient as a convolution with the
 //! output gradient as the kernel; with burn's forward that is most of a
-//! training step (BENCHMARKS.md, "Seventh session"). Here all three are
+//! training step (BENCHMARKS.md, "Kernels and profiles"). Here all three are
 //! GEMMs over shifted views, as in the forward:
 //! - the input gradient is the stride-1 convolution of the output gradient
 //!   with the weights transposed and flipped, padded k − 1 − p each side;
@@ -18,7 +18,7 @@
 
 use std::cell::RefCell;
 
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use burn_autodiff::checkpoint::base::Checkpointer;
 use burn_autodiff::checkpoint::strategy::NoCheckpointing;
 use burn_autodiff::grads::Gradients;
@@ -27,36 +27,26 @@ use burn_autodiff::Autodiff;
 use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
-use crate::shifted_conv::{contiguous, conv_parts, f32s, gemm_accumulate, pad_planes, Part, MIN_CHANNELS_IN};
+use crate::flex::{contiguous, f32s};
+use crate::shifted_conv::{conv_parts, gemm_accumulate, pad_planes, Part, MIN_CHANNELS_IN};
 
-/// Whether [`conv2d_shifted_autodiff`] applies: f32 on flex with autodiff
-/// (without gradient checkpointing), stride and dilation 1, one group, a
-/// kernel larger than 1×1 (those run as a matmul, see `layers`), padding
-/// below the kernel size, enough input channels.
-pub fn applies(x: &Tensor<4>, weight: &Tensor<4>, stride: [usize; 2], dilation: [usize; 2], groups: usize, padding: [(usize, usize); 2]) -> bool {
-    let device = x.device();
-    let [_, cin, kh, kw] = weight.dims();
+/// Whether [`conv2d_shifted_autodiff`] takes a convolution of this weight
+/// shape: stride and dilation 1, one group, a kernel larger than 1×1 (the
+/// seam runs those as a matmul), padding below the kernel size, enough input
+/// channels. (It is for f32 training on flex: the caller's choice.)
+pub fn takes(weight: [usize; 4], stride: [usize; 2], dilation: [usize; 2], groups: usize, padding: [(usize, usize); 2]) -> bool {
+    let [_, cin, kh, kw] = weight;
     let [(top, bottom), (left, right)] = padding;
-    stride == [1, 1]
-        && dilation == [1, 1]
-        && groups == 1
-        && cin >= MIN_CHANNELS_IN
-        && kh * kw > 1
-        && top.max(bottom) < kh
-        && left.max(right) < kw
-        && x.dtype() == DType::F32
-        && weight.dtype() == DType::F32
-        && device.is_autodiff()
-        && device.inner() == Device::flex()
+    stride == [1, 1] && dilation == [1, 1] && groups == 1 && cin >= MIN_CHANNELS_IN && kh * kw > 1 && top.max(bottom) < kh && left.max(right) < kw
 }
 
 type Backend = Autodiff<Flex, NoCheckpointing>;
 
 /// `[B, C_in, H, W]` ⊛ `[C_out, C_in, k_h, k_w]` + bias with padding
 /// `[(top, bottom), (left, right)]`, stride 1, differentiable in all three.
-/// Call only where [`applies`].
+/// Call only where it [`takes`] the weight, on flex with autodiff.
 pub fn conv2d_shifted_autodiff(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, padding: [(usize, usize); 2]) -> Tensor<4> {
-    let primitive = |t: Tensor<4>| t.try_into_primitive::<Backend>().expect("an autodiff flex tensor (checked by `applies`)");
+    let primitive = |t: Tensor<4>| t.try_into_primitive::<Backend>().expect("an autodiff flex tensor (the caller chose flex training)");
     let (x, weight) = (primitive(x), primitive(weight));
     let bias = bias.try_into_primitive::<Backend>().expect("an autodiff flex tensor");
     let prep = ShiftedConvBackward.prepare::<NoCheckpointing>([x.node(), weight.node(), bias.node()]).compute_bound().stateful();
@@ -138,7 +128,7 @@ fn input_grad(
 /// columns), so that each tap is a plain column-major GEMM; each thread sums
 /// its share of the pixels into its own `[taps, C_in, C_out]` buffer. The
 /// buffers are kept between calls: fresh ones cost as much in page faults
-/// as the GEMMs at the 1/8 grid (BENCHMARKS.md, "Seventh session").
+/// as the GEMMs at the 1/8 grid (BENCHMARKS.md, "Kernels and profiles").
 fn weight_grad(
     x: &[f32],
     [b, cin, h, w]: [usize; 4],
@@ -239,7 +229,7 @@ fn with_scratch<R>(f: impl FnOnce(&mut Scratch) -> R) -> R {
 mod tests {
     use burn::tensor::module::conv2d;
     use burn::tensor::ops::ConvOptions;
-    use burn::tensor::{Distribution, Tensor};
+    use burn::tensor::{Device, Distribution, Tensor};
 
     use super::*;
     use crate::test_util::relative_l2 as rel;
@@ -256,7 +246,7 @@ mod tests {
         let x = leaf([b, cin, h, w], 1.0);
         let weight = leaf([cout, cin, kernel[0], kernel[1]], 0.1);
         let bias = Tensor::<1>::random([cout], Distribution::Normal(0.0, 1.0), &device).require_grad();
-        assert!(applies(&x, &weight, [1, 1], [1, 1], 1, padding), "{cin}→{cout} {kernel:?} should take the shifted path");
+        assert!(takes(weight.dims(), [1, 1], [1, 1], 1, padding), "{cin}→{cout} {kernel:?} should take the shifted path");
         let (oh, ow) = (h + padding[0].0 + padding[0].1 - kernel[0] + 1, w + padding[1].0 + padding[1].1 - kernel[1] + 1);
         // A fixed random output gradient: the loss is Σ g·y.
         let g = Tensor::<4>::random([b, cout, oh, ow], Distribution::Normal(0.0, 1.0), &device);
@@ -279,7 +269,7 @@ mod tests {
 
     #[test]
     fn matches_burn_with_gradients_on_every_test_geometry() {
-        // 1×1 kernels stay with the matmul path (see `applies`).
+        // 1×1 kernels stay with the matmul path (see `takes`).
         for &(b, cin, cout, h, w, kernel, padding) in TEST_GEOMETRIES.iter().filter(|g| g.5 != [1, 1]) {
             check(b, cin, cout, h, w, kernel, padding);
         }
@@ -300,21 +290,12 @@ mod tests {
     }
 
     #[test]
-    fn only_for_flex_autodiff_in_f32() {
-        let autodiff = Device::flex().autodiff();
+    fn takes_stride_one_kernels_larger_than_one_by_one() {
         let same = [(1, 1), (1, 1)];
-        let x = Tensor::<4>::zeros([1, 32, 8, 8], &autodiff);
-        let weight = Tensor::<4>::zeros([8, 32, 3, 3], &autodiff);
-        assert!(applies(&x, &weight, [1, 1], [1, 1], 1, same));
-        assert!(!applies(&x, &weight, [2, 2], [1, 1], 1, same), "strided");
-        assert!(!applies(&x, &Tensor::<4>::zeros([8, 32, 1, 1], &autodiff), [1, 1], [1, 1], 1, [(0, 0), (0, 0)]), "1×1");
-        assert!(!applies(&x, &weight, [1, 1], [1, 1], 1, [(3, 3), (1, 1)]), "padding past the kernel");
-        assert!(!applies(&x, &Tensor::<4>::zeros([8, 8, 3, 3], &autodiff), [1, 1], [1, 1], 1, same), "too few channels");
-        let flex = Device::flex();
-        assert!(!applies(&Tensor::<4>::zeros([1, 32, 8, 8], &flex), &Tensor::<4>::zeros([8, 32, 3, 3], &flex), [1, 1], [1, 1], 1, same), "no autodiff");
-        #[allow(deprecated)]
-        let ndarray = Device::ndarray().autodiff();
-        let xn = Tensor::<4>::zeros([1, 32, 8, 8], &ndarray);
-        assert!(!applies(&xn, &Tensor::<4>::zeros([8, 32, 3, 3], &ndarray), [1, 1], [1, 1], 1, same), "ndarray");
+        assert!(takes([8, 32, 3, 3], [1, 1], [1, 1], 1, same));
+        assert!(!takes([8, 32, 3, 3], [2, 2], [1, 1], 1, same), "strided");
+        assert!(!takes([8, 32, 1, 1], [1, 1], [1, 1], 1, [(0, 0), (0, 0)]), "1×1");
+        assert!(!takes([8, 32, 3, 3], [1, 1], [1, 1], 1, [(3, 3), (1, 1)]), "padding past the kernel");
+        assert!(!takes([8, 8, 3, 3], [1, 1], [1, 1], 1, same), "too few channels");
     }
 }
