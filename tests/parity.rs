@@ -1,5 +1,6 @@
 //! Parity with the independent PyTorch implementation
-//! (`shared/fixtures/parity_tiny.safetensors`, SPEC.md's tiny config).
+//! (`tests/fixtures/parity_tiny.safetensors`, the tiny config of
+//! `docs/model.md`).
 //!
 //! Tolerances (from the issue, never loosened): inference outputs within an
 //! absolute error of 1e-4 relative to max(1, |value|); the training loss

@@ -8,13 +8,13 @@ use ramdepth_train::trainer::{train, StartOptions, TrainReport};
 use burn::tensor::{Device, Tensor, TensorData};
 use safetensors::SafeTensors;
 
-/// The parity fixture: `$RAMDEPTH_FIXTURE`, else `../shared/fixtures/`
-/// beside the checkout.
+/// The parity fixture: `$RAMDEPTH_FIXTURE`, else the repository's
+/// `tests/fixtures/parity_tiny.safetensors` (see `tests/fixtures/README.md`).
 pub fn fixture_path() -> PathBuf {
     if let Ok(p) = std::env::var("RAMDEPTH_FIXTURE") {
         return PathBuf::from(p);
     }
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/parity_tiny.safetensors")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/parity_tiny.safetensors")
 }
 
 /// The fixture's bytes; a missing fixture fails the test loudly.
