@@ -128,8 +128,8 @@ fn parameter_counts_match_the_spec() {
 
 #[test]
 fn flop_count_matches_the_published_work() {
-    // The issue quotes 0.95 TFLOP (384×512) and 2.2 TFLOP (576×768) for
-    // 4 sources and 40 iterations.
+    // docs/model.md ("Cost") gives 0.95 TFLOP (384×512) and 2.2 TFLOP
+    // (576×768) for 4 sources and 40 iterations.
     let paper = RamDepthConfig::paper();
     let small = ramdepth_model::flops::forward_flops(&paper, 384, 512, 4, 40, 1) as f64 / 1e12;
     let large = ramdepth_model::flops::forward_flops(&paper, 576, 768, 4, 40, 1) as f64 / 1e12;

@@ -2,7 +2,7 @@
 //! (`tests/fixtures/parity_tiny.safetensors`, the tiny config of
 //! `docs/model.md`).
 //!
-//! Tolerances (from the issue, never loosened): inference outputs within an
+//! Tolerances (`docs/model.md`, "Tolerances"; never loosened): inference outputs within an
 //! absolute error of 1e-4 relative to max(1, |value|); the training loss
 //! within 1e-5 relative; each gradient within 1e-3 relative L2 error.
 

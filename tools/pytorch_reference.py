@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""RAMDepth in PyTorch, written from ../shared/SPEC.md alone: the yardstick
+"""RAMDepth in PyTorch, written from docs/model.md alone: the yardstick
 for our speed figures on the same machine (BENCHMARKS.md, "Tenth session").
 
     python tools/pytorch_reference.py parity FIXTURE   # same network as the fixture?
@@ -8,7 +8,7 @@ for our speed figures on the same machine (BENCHMARKS.md, "Tenth session").
 `parity` loads the fixture's tiny weights and inputs and compares the
 upsampled depth of every iteration and the scores with the fixture (which an
 independent PyTorch implementation wrote), so the timings below are of the
-network the issue means. `bench` times the paper config as `ramdepth bench`
+network the contract describes. `bench` times the paper config as `ramdepth bench`
 does: inference with 4 sources and 40 iterations at 384x512 and 576x768
 (only the last iteration upsampled), and one training step at 256x320
 (forward with every iteration upsampled, the gamma-weighted L1 sequence loss,

@@ -1,5 +1,5 @@
 //! Data layer of ramdepth: the on-disk formats and layouts of BlendedMVS,
-//! DTU, TartanAir and UnrealStereo4K (`shared/DATASETS.md`), a common
+//! DTU, TartanAir and UnrealStereo4K (`docs/datasets.md`), a common
 //! multi-view sample, transforms, batching into burn tensors, seeded
 //! multi-threaded loading, and a synthetic writer of all four layouts; and
 //! for depth of a user's own photos, COLMAP text models, source selection by

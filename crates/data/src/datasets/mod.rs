@@ -1,5 +1,5 @@
 //! One loader per dataset, each reading the real on-disk layout (see
-//! `shared/DATASETS.md`), plus what they share: splits, the loader trait and
+//! `docs/datasets.md`), plus what they share: splits, the loader trait and
 //! a few checks.
 
 pub mod blendedmvs;
