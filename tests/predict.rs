@@ -190,14 +190,13 @@ fn blurred_trials() -> Vec<Trial> {
 /// its score far more than the others' (which change only through the
 /// shared depth state). Which way it moves is not asserted: for a model
 /// trained 300 steps on one scene that depends on the training run (see
-/// the ignored test below). Nor is it asserted for every trial: a source
-/// whose lookups read little texture hardly changes when blurred. With the
-/// sixth session's training every one of the 18 trials moved its own score
-/// more than 3× any other's; with this session's (the lookup's own
-/// backward changes the rounding) 17 did, at 6.7–2,267×, and one at 1.5×,
-/// where its own score moved by 0.27 % (BENCHMARKS.md, ranking section).
-/// So: in every trial more than any other's, and in at least 5 trials in 6
-/// by more than 3×.
+/// the ignored test below). Nor is the 3× margin asserted for every trial:
+/// a source whose lookups read little texture hardly changes when blurred,
+/// and how many trials clear it depends on how training rounds (all 18 with
+/// one build, 17 with another, the last by 1.5×: BENCHMARKS.md, "Learning
+/// experiments", "Keyframe scores of a briefly trained model"). So: in
+/// every trial more than any other's, and in at least 5 trials in 6 by more
+/// than 3×.
 #[test]
 fn a_blurred_source_moves_its_own_score() {
     let trials = blurred_trials();
@@ -231,13 +230,11 @@ fn a_blurred_source_moves_its_own_score() {
 }
 
 /// The paper's claim, that a heavily blurred source drops to the bottom of
-/// the ranking, holds for some 300-step models and not for others
-/// (BENCHMARKS.md, "Sixth session": for training seeds 7, 1 and 2 ranked
-/// last in 18, at least 13 and 8 of 18 trials with gemm's AVX2 kernels, in
-/// 3, 7 and 8 of 18 with its AVX-512 ones, and after 600 steps in 3 and 9
-/// of 18 for seeds 7 and 2; with the eleventh session's training
-/// operations 17 of 18, with oneDNN and without), so it cannot gate CI:
-/// another host's kernels round differently. Run it with
+/// the ranking, holds for some 300-step models and not for others: how
+/// often it holds changes with the training seed, the number of steps and
+/// the kernels that round the training (BENCHMARKS.md, "Learning
+/// experiments", "Keyframe scores of a briefly trained model"), so it
+/// cannot gate CI: another host's kernels round differently. Run it with
 /// `cargo test --test predict -- --ignored`.
 #[test]
 #[ignore = "depends on the training run; see the comment"]
