@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """RAMDepth in PyTorch, written from docs/model.md alone: the yardstick
-for our speed figures on the same machine (BENCHMARKS.md, "Tenth session").
+for our speed figures on the same machine (BENCHMARKS.md, "Network speed").
 
     python tools/pytorch_reference.py parity FIXTURE   # same network as the fixture?
     python tools/pytorch_reference.py bench [--channels-last]
