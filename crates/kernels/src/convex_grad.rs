@@ -1,4 +1,4 @@
-//! The convex combination of the upsampler (SPEC, iteration step 6: a
+//! The convex combination of the upsampler (the model's iteration step 6: a
 //! softmax over the 3×3 neighbourhood per sub-pixel, then the weighted sum
 //! of the neighbours' depths) as one loop on flex in f32: a plain loop in
 //! inference, an `Autodiff<Flex>` operation with its own backward in

@@ -1,4 +1,4 @@
-//! Hyper-parameters of the network (SPEC.md, "Architecture").
+//! Hyper-parameters of the network (docs/model.md, "Configurations").
 
 use burn::config::Config;
 

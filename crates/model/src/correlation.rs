@@ -1,5 +1,5 @@
 //! All-pairs correlation volume and its bilinear lookup around the projected
-//! pixel (SPEC, "Correlation volume" and iteration step 3).
+//! pixel (docs/model.md, "Correlation volume" and iteration step 3).
 
 use burn::tensor::{Device, FloatDType, Int, Tensor, TensorData};
 

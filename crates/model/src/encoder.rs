@@ -1,4 +1,4 @@
-//! The residual encoder (SPEC: stem, four stages of two blocks, 1×1 out).
+//! The residual encoder (docs/model.md, "Encoders": stem, four stages of two blocks, 1×1 out).
 //! Two instances exist: `feature_encoder` for matching features of all views
 //! and `reference_encoder` for the GRU's initial state and context.
 

@@ -1,4 +1,4 @@
-//! Projection of the current depth into a source view (SPEC, iteration step 1).
+//! Projection of the current depth into a source view (docs/model.md, iteration step 1).
 //!
 //! Intrinsics and poses are inputs without gradients, so the per-source
 //! constants (R·K₀⁻¹ rays, t, K_i at 1/8) are computed once per forward on the

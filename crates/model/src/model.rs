@@ -206,7 +206,7 @@ pub trait Refine {
     fn hidden(&self) -> Tensor<4>;
 }
 
-/// The paper's iteration step in the model's modules (SPEC, steps 2–5):
+/// The paper's iteration step in the model's modules (docs/model.md, "The iteration loop", steps 2–5):
 /// offsets Θ, the lookup around the projection, the update. The context's
 /// share of the convolutions that read it is computed once per forward.
 pub struct PaperStep<'a> {

@@ -1,4 +1,4 @@
-//! Pose normalisation (SPEC, "Tensors and conventions"): the network sees
+//! Pose normalisation (docs/model.md, "Inputs and conventions"): the network sees
 //! translations divided by s = mean ‖t‖ over the sources and its depth is
 //! scaled back by s, so its output is equivariant to the scene's scale.
 

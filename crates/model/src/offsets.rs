@@ -1,4 +1,4 @@
-//! Θ: learned offsets of the 9×9 sampling grid (SPEC, iteration step 2).
+//! Θ: learned offsets of the 9×9 sampling grid (docs/model.md, iteration step 2).
 
 use burn::module::Module;
 use burn::nn::conv::Conv2d;

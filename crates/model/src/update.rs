@@ -1,4 +1,4 @@
-//! The recurrent update (SPEC, iteration step 5): motion encoder, separable
+//! The recurrent update (docs/model.md, iteration step 5): motion encoder, separable
 //! ConvGRU and the depth head.
 
 use burn::module::Module;

@@ -1,4 +1,4 @@
-//! ×8 upsampling of the 1/8 depth (SPEC, iteration step 6).
+//! ×8 upsampling of the 1/8 depth (docs/model.md, iteration step 6).
 
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
@@ -47,7 +47,7 @@ impl ConvexUpsampler {
     }
 }
 
-/// The mask's logits are 0.25 · conv1(·) (SPEC).
+/// The mask's logits are 0.25 · conv1(·) (docs/model.md).
 const MASK_SCALE: f32 = 0.25;
 
 /// The combination of burn's operations, for every backend:

@@ -1,4 +1,4 @@
-//! Weights in the interchange naming of SPEC.md (PyTorch state-dict keys) as
+//! Weights in the interchange naming of docs/model.md (PyTorch state-dict keys) as
 //! safetensors. Our module tree uses those names natively (BatchNorm keeps
 //! `weight`/`bias`), so no renaming adapter is involved.
 
