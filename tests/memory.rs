@@ -7,7 +7,7 @@
 
 use burn::tensor::Device;
 use ramdepth_model::RamDepthConfig;
-use ramdepth_train::bench::random_views;
+use ramdepth_tests::random_views;
 
 fn reset_peak() {
     std::fs::write("/proc/self/clear_refs", "5").expect("Linux /proc/self/clear_refs");

@@ -3,7 +3,7 @@
 
 use burn::tensor::{Device, Distribution, Tensor};
 use ramdepth_model::{join_cpu_pool, RamDepthConfig};
-use ramdepth_train::bench::random_views;
+use ramdepth_tests::random_views;
 
 #[test]
 fn the_calling_thread_joins_the_pool_and_results_do_not_change() {

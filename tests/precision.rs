@@ -32,7 +32,7 @@ fn bf16_training_runs_in_bf16_and_learns() {
     let weights = ramdepth_tests::safetensors_f32(&ramdepth_tests::state_dict(&half));
     ramdepth_model::weights::load_safetensors_bytes(&mut full, weights, "bf16 weights as f32").unwrap();
     assert_eq!(full.update.head1.weight.val().dtype(), DType::F32);
-    let views = ramdepth_train::bench::random_views(2, 128, 160, &f32_device);
+    let views = ramdepth_tests::random_views(2, 128, 160, &f32_device);
     let on = |t: &burn::tensor::Tensor<5>| burn::tensor::Tensor::<5>::from_data(t.to_data(), &device);
     let on4 = |t: &burn::tensor::Tensor<4>| burn::tensor::Tensor::<4>::from_data(t.to_data(), &device);
     let half_views = ramdepth_model::Views { reference: on4(&views.reference), sources: on(&views.sources), intrinsics: on4(&views.intrinsics), poses: on4(&views.poses) };

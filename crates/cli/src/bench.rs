@@ -1,5 +1,15 @@
-use ramdepth_model::RamDepthConfig;
-use ramdepth_train::bench::{bench_inference, bench_train_step, BenchResult};
+//! `ramdepth bench`: the network's speed for BENCHMARKS.md ("Network
+//! speed"), inference and one training step (forward, sequence loss,
+//! backward, AdamW update) on random inputs.
+
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use ramdepth_model::flops::forward_flops;
+use ramdepth_model::{RamDepth, RamDepthConfig, Upsampling, Views};
+use ramdepth_train::sequence_loss;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -59,4 +69,116 @@ pub fn run(args: Args) -> Result<(), String> {
         print(&bench_train_step(&config, &device, args.sources, args.iterations, size(&args.train)?, args.repeats));
     }
     Ok(())
+}
+
+/// One measured configuration.
+#[derive(Clone, Debug)]
+struct BenchResult {
+    name: String,
+    /// Median wall-clock seconds over the timed repeats.
+    seconds: f64,
+    gflops_per_s: f64,
+    /// Peak resident memory of the process during the measurement, GiB.
+    peak_gib: f64,
+}
+
+/// Synthetic views of a fronto-parallel scene with sideways baselines.
+fn random_views(sources: usize, height: usize, width: usize, device: &Device) -> Views {
+    let f = 0.8 * width as f32;
+    let k = [f, 0.0, width as f32 / 2.0, 0.0, f, height as f32 / 2.0, 0.0, 0.0, 1.0];
+    let poses: Vec<f32> = (0..sources)
+        .flat_map(|i| {
+            let b = 0.1 * (i as f32 + 1.0);
+            [1.0, 0.0, 0.0, b, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.02, 0.0, 0.0, 0.0, 1.0]
+        })
+        .collect();
+    let normal = Distribution::Normal(0.0, 1.0);
+    Views {
+        reference: Tensor::random([1, 3, height, width], normal, device),
+        sources: Tensor::random([1, sources, 3, height, width], normal, device),
+        intrinsics: Tensor::from_data(TensorData::new(k.repeat(sources + 1), [1, sources + 1, 3, 3]), device),
+        poses: Tensor::from_data(TensorData::new(poses, [1, sources, 4, 4]), device),
+    }
+}
+
+/// Resets the kernel's peak-RSS counter (Linux); harmless elsewhere.
+fn reset_peak() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+/// Peak resident set size since the last reset, GiB (Linux `VmHWM`).
+fn peak_gib() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        .map(|kb| kb / (1024.0 * 1024.0))
+        .unwrap_or(f64::NAN)
+}
+
+/// The median time of `times` against `flops`, with the peak since the
+/// last [`reset_peak`].
+fn result(name: String, mut times: Vec<f64>, flops: f64) -> BenchResult {
+    times.sort_by(f64::total_cmp);
+    let seconds = times[times.len() / 2];
+    BenchResult { name, seconds, gflops_per_s: flops / seconds / 1e9, peak_gib: peak_gib() }
+}
+
+/// Inference with `iterations` updates, upsampling only the last.
+fn bench_inference(
+    config: &RamDepthConfig,
+    device: &Device,
+    sources: usize,
+    iterations: usize,
+    (height, width): (usize, usize),
+    repeats: usize,
+) -> BenchResult {
+    let model = config.init(device);
+    let views = random_views(sources, height, width, device);
+    // Warm-up: first-use allocations and kernel selection.
+    let _ = model.infer(&views, 1).depth().into_data();
+    reset_peak();
+    let times: Vec<f64> = (0..repeats.max(1))
+        .map(|_| {
+            let start = Instant::now();
+            let _ = model.infer(&views, iterations).depth().into_data();
+            start.elapsed().as_secs_f64()
+        })
+        .collect();
+    let flops = forward_flops(config, height, width, sources, iterations, 1) as f64;
+    result(format!("inference {height}×{width}, {sources} sources, {iterations} iterations"), times, flops)
+}
+
+/// One training step. GFLOP/s counts the backward as twice the forward.
+fn bench_train_step(
+    config: &RamDepthConfig,
+    device: &Device,
+    sources: usize,
+    iterations: usize,
+    (height, width): (usize, usize),
+    repeats: usize,
+) -> BenchResult {
+    let device = device.clone().autodiff();
+    let mut model = config.init(&device);
+    let mut optim = AdamWConfig::new().with_weight_decay(1e-5).init();
+    let views = random_views(sources, height, width, &device);
+    let gt = Tensor::<4>::random([1, 1, height, width], Distribution::Uniform(1.0, 5.0), &device);
+    let mut step = |model: RamDepth| {
+        let prediction = model.forward(&views, iterations, Upsampling::EveryIteration);
+        let loss = sequence_loss(&prediction.depths, gt.clone(), 0.8);
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        optim.step(1e-4, model, grads)
+    };
+    model = step(model);
+    reset_peak();
+    let mut times = Vec::new();
+    for _ in 0..repeats.max(1) {
+        let start = Instant::now();
+        model = step(model);
+        let _ = model.valid().update.head1.bias.as_ref().map(|b| b.val().into_data());
+        times.push(start.elapsed().as_secs_f64());
+    }
+    let flops = 3.0 * forward_flops(config, height, width, sources, iterations, iterations) as f64;
+    result(format!("training step {height}×{width}, {sources} sources, {iterations} iterations"), times, flops)
 }

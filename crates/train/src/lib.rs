@@ -11,7 +11,6 @@ pub mod grads;
 pub mod interchange;
 pub mod loss;
 pub mod metrics;
-pub mod plane_stereo;
 pub mod plot;
 pub mod predict;
 pub mod rank;
@@ -19,6 +18,5 @@ pub mod schedule;
 pub mod trainer;
 
 pub use loss::sequence_loss;
-pub mod bench;
 
 pub use error::TrainError;

@@ -7,12 +7,16 @@
 //! `cargo bench --workspace --profile dev --bench matching`
 //! (`RAMDEPTH_MATCHING=steps,HxW,iterations[,MODEL_KEY=VALUE...]`, default
 //! `1500,96x128,8`; e.g. `…,deformable=false` for the fixed-grid ablation).
+
+mod plane_stereo;
+
 use std::path::Path;
 
 use burn::tensor::Device;
 use ramdepth_train::config::RunConfig;
-use ramdepth_train::plane_stereo::PlaneStereo;
 use ramdepth_train::trainer::{train, StartOptions};
+
+use plane_stereo::PlaneStereo;
 
 fn main() {
     ramdepth_model::join_cpu_pool();

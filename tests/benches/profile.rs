@@ -17,7 +17,7 @@ use ramdepth_model::geometry::{project, source_geometries};
 use ramdepth_model::layers::{conv_forward, conv_relu_forward, fused_conv_forward};
 use ramdepth_model::RamDepthConfig;
 
-use ramdepth_train::bench::random_views;
+use ramdepth_tests::random_views;
 
 fn sync<const D: usize>(t: &Tensor<D>) {
     let _ = t.clone().slice_dim(0, 0..1).into_data();
