@@ -12,8 +12,9 @@ pub struct Args {
     /// Continue from the newest checkpoint of the run folder.
     #[arg(long)]
     resume: bool,
-    /// Start from other weights: a checkpoint folder or an interchange
-    /// safetensors file (e.g. the BlendedMVS checkpoint for DTU).
+    /// Start from other weights: a checkpoint folder, .safetensors, .bpk or
+    /// PyTorch .pth of the run's model (e.g. the BlendedMVS checkpoint for
+    /// DTU); unused with --resume.
     #[arg(long)]
     init: Option<PathBuf>,
     /// No progress bar.
@@ -46,7 +47,13 @@ pub fn run(args: Args) -> Result<(), String> {
     }
     // With --init the starting point is those weights, not an untrained model.
     let start = if args.init.is_some() { "at --init" } else { "untrained" };
-    let options = StartOptions { resume: args.resume, init: args.init, stop_after: None, quiet: args.quiet };
+    let init = match (&args.init, args.resume) {
+        (Some(path), false) => {
+            Some(ramdepth_train::interchange::load_model(path, Some(&model_config), &inner.clone().autodiff()).map_err(|e| e.to_string())?.0)
+        }
+        _ => None,
+    };
+    let options = StartOptions { resume: args.resume, init, stop_after: None, quiet: args.quiet };
     let report = train(&config, &model_config, &mut source, &val, &options).map_err(|e| e.to_string())?;
     println!("\n{} steps in {:.0} s ({} skipped as non-finite)", report.steps, report.seconds, report.skipped_steps);
     println!("validation on scenes never trained on:\n");

@@ -117,11 +117,26 @@ pub fn checkpoint_model_config(ckpt: &Path) -> Result<RamDepthConfig, TrainError
     serde_json::from_str(&text).map_err(|e| TrainError::Io { path: path.display().to_string(), message: e.to_string() })
 }
 
+/// The first field where two configs differ, as "field is X in the
+/// checkpoint but Y in the config".
+pub fn config_mismatch(found: &RamDepthConfig, expected: &RamDepthConfig) -> Option<String> {
+    if found == expected {
+        return None;
+    }
+    let a = serde_json::to_value(expected).expect("config serialises");
+    let b = serde_json::to_value(found).expect("config serialises");
+    let (key, want, got) = a
+        .as_object()
+        .and_then(|a| a.iter().find(|(k, v)| b.get(k.as_str()) != Some(v)).map(|(k, v)| (k.clone(), v.clone(), b[k.as_str()].clone())))
+        .unwrap_or_default();
+    Some(format!("model.{key} is {got} in the checkpoint but {want} in the config"))
+}
+
 /// Refuses a checkpoint of another model config, naming the first field
 /// that differs.
 pub fn check_config(ckpt: &Path, expected: &RamDepthConfig) -> Result<(), TrainError> {
     let found = checkpoint_model_config(ckpt)?;
-    match crate::interchange::config_mismatch(&found, expected) {
+    match config_mismatch(&found, expected) {
         None => Ok(()),
         Some(message) => Err(TrainError::ConfigMismatch { path: ckpt.display().to_string(), message }),
     }

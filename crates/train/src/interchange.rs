@@ -74,21 +74,6 @@ pub fn recorded_config(path: &Path) -> Result<Option<RamDepthConfig>, TrainError
     json.map(|j| serde_json::from_str(&j).map_err(|e| io(path, format!("metadata `{CONFIG_KEY}`: {e}")))).transpose()
 }
 
-/// The first field where two configs differ, as "field is X in the
-/// checkpoint but Y in the config".
-pub fn config_mismatch(found: &RamDepthConfig, expected: &RamDepthConfig) -> Option<String> {
-    if found == expected {
-        return None;
-    }
-    let a = serde_json::to_value(expected).expect("config serialises");
-    let b = serde_json::to_value(found).expect("config serialises");
-    let (key, want, got) = a
-        .as_object()
-        .and_then(|a| a.iter().find(|(k, v)| b.get(k.as_str()) != Some(v)).map(|(k, v)| (k.clone(), v.clone(), b[k.as_str()].clone())))
-        .unwrap_or_default();
-    Some(format!("model.{key} is {got} in the checkpoint but {want} in the config"))
-}
-
 /// Loads weights of any [`WeightsKind`]. The config is the recorded one,
 /// checked against `expected` when both exist; a file that records none
 /// needs `expected`.
@@ -96,7 +81,7 @@ pub fn load_model(path: &Path, expected: Option<&RamDepthConfig>, device: &Devic
     let kind = weights_kind(path)?;
     let config = match (recorded_config(path)?, expected) {
         (Some(found), Some(want)) => {
-            if let Some(message) = config_mismatch(&found, want) {
+            if let Some(message) = checkpoint::config_mismatch(&found, want) {
                 return Err(TrainError::ConfigMismatch { path: path.display().to_string(), message });
             }
             found

@@ -5,7 +5,7 @@
 
 use std::fs::OpenOptions;
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use burn::module::Module;
@@ -57,8 +57,11 @@ pub trait BatchSource {
 pub struct StartOptions {
     /// Continue from the newest checkpoint of the run folder.
     pub resume: bool,
-    /// Start from other weights (a checkpoint folder or a safetensors file).
-    pub init: Option<PathBuf>,
+    /// Start a fresh run from these weights instead of an untrained model:
+    /// a model of the run's config on its training device
+    /// (`config.inner_device()?.autodiff()`), loaded by the caller from
+    /// whatever format it reads. Unused when resuming.
+    pub init: Option<RamDepth>,
     /// Stop after this step as if killed (tests of resuming).
     pub stop_after: Option<usize>,
     /// Hide the progress bar (tests, logs).
@@ -176,7 +179,7 @@ pub fn train(
                 ckpt.display()
             )))
         }
-        (None, false, Some(init)) => model = load_init(init, model_config, &device)?,
+        (None, false, Some(init)) => model = init.clone(),
         (None, false, None) => {}
     }
     // A run resumed from a checkpoint without an average starts one there.
@@ -307,10 +310,4 @@ pub fn train(
 pub fn oracle_constant(val: &[ValSample]) -> Option<DepthMetrics> {
     let per_image: Vec<DepthMetrics> = val.iter().filter_map(|s| oracle_constant_metrics(&s.gt)).collect();
     MetricsMean::over(&per_image)
-}
-
-/// `--init`: any weights [`crate::interchange::load_model`] reads (a
-/// checkpoint folder, safetensors, burnpack, .pth), config checked.
-pub fn load_init(path: &Path, config: &RamDepthConfig, device: &Device) -> Result<RamDepth, TrainError> {
-    crate::interchange::load_model(path, Some(config), device).map(|(model, _)| model)
 }
