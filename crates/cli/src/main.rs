@@ -44,6 +44,13 @@ enum Command {
 
 fn main() {
     let cli = Cli::parse();
+    // A resumed run's optimizer state loads onto burn's default device, the
+    // GPU where wgpu is built in (see `checkpoint::load_checkpoint_state`);
+    // the CPU needs none and the state moves to the run's device at the next
+    // step. Set here, while this is the only thread.
+    if std::env::var_os("BURN_DEVICE").is_none() {
+        std::env::set_var("BURN_DEVICE", "flex");
+    }
     // oneDNN, where installed, loads while this is the only thread: loading
     // it sets libgomp's spin count in the environment (`onednn::load`).
     let _ = ramdepth_model::onednn::available();

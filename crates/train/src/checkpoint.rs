@@ -170,6 +170,11 @@ fn load_model_file(path: &Path, config: &RamDepthConfig, device: &Device) -> Res
 }
 
 /// Loads the optimizer state and the train state of a checkpoint.
+///
+/// burn materialises the optimizer state on its default device (`BURN_DEVICE`,
+/// else the first backend compiled in, a GPU one before the CPU) and moves
+/// each parameter's state to that parameter's device at the next step, so
+/// the training device needs no pinning here.
 pub fn load_checkpoint_state(ckpt: &Path, optimizer: ModuleOptimizer) -> Result<(ModuleOptimizer, TrainState), TrainError> {
     let path = ckpt.join(OPTIMIZER);
     let optimizer = optimizer

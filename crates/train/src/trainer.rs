@@ -149,10 +149,6 @@ pub fn train(
         ));
     }
     let device = config.inner_device()?.autodiff();
-    // The optimizer record loads onto burn's default device; pin it to ours.
-    if std::env::var_os("BURN_DEVICE").is_none() {
-        std::env::set_var("BURN_DEVICE", &config.device);
-    }
     let run_dir = config.run_dir();
     let ckpt_dir = run_dir.join("checkpoints");
     std::fs::create_dir_all(&ckpt_dir).map_err(|e| TrainError::Io { path: ckpt_dir.display().to_string(), message: e.to_string() })?;
