@@ -5,9 +5,9 @@
 use std::path::Path;
 
 use burn::tensor::Device;
+use ramdepth_apps::eval::{run_eval, EvalConfig};
 use ramdepth_data::{write_dataset, Format, SynthConfig};
 use ramdepth_model::RamDepthConfig;
-use ramdepth_train::eval::{run_eval, EvalConfig};
 
 fn config(kind: &str, root: &Path, out: &Path, extra: &str) -> EvalConfig {
     let text = format!(

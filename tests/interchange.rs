@@ -7,9 +7,9 @@ use std::path::Path;
 
 use burn::module::Module;
 use burn::tensor::Device;
+use ramdepth_apps::interchange::{export, load_model, recorded_config};
 use ramdepth_model::{RamDepth, RamDepthConfig};
 use ramdepth_tests::{fixture_model, fixture_views, host, max_abs_error, state_dict, training_config, train_quietly, write_pth, Fixture};
-use ramdepth_train::interchange::{export, load_model, recorded_config};
 use ramdepth_train::trainer::StartOptions;
 
 const EVAL_TOL: f32 = 1e-4;

@@ -26,7 +26,7 @@ fn bf16_training_runs_in_bf16_and_learns() {
     // with the same weights run in f32 (on ndarray) to bf16's precision.
     let ckpt = report.run_dir.join("checkpoints").join(ramdepth_train::checkpoint::step_name(40));
     let f32_device = ramdepth_model::device_by_name("ndarray").unwrap();
-    let (half, _) = ramdepth_train::interchange::load_model(&ckpt, None, &device).unwrap();
+    let (half, _) = ramdepth_apps::interchange::load_model(&ckpt, None, &device).unwrap();
     // ndarray has no bf16: hand it the weights converted to f32.
     let mut full = ramdepth_model::RamDepthConfig::tiny().init(&f32_device);
     let weights = ramdepth_tests::safetensors_f32(&ramdepth_tests::state_dict(&half));

@@ -8,14 +8,14 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use burn::tensor::Device;
+use ramdepth_apps::interchange::load_model;
+use ramdepth_apps::predict::{predict_scene, PredictOptions};
+use ramdepth_apps::rank::rank_sample;
 use ramdepth_data::formats::pfm::read_pfm;
 use ramdepth_data::{read_ply_header, write_dataset, ColmapScene, Format, FusionOptions, Image, SynthConfig};
 use ramdepth_model::{RamDepth, RamDepthConfig};
 use ramdepth_tests::{train_quietly, training_config};
 use ramdepth_train::data::{open_spec, pipeline, DatasetSpec};
-use ramdepth_train::interchange::load_model;
-use ramdepth_train::predict::{predict_scene, PredictOptions};
-use ramdepth_train::rank::rank_sample;
 use ramdepth_train::trainer::StartOptions;
 
 /// The shared model: tiny, 300 steps at 128×96 (2 sources, 4 iterations),

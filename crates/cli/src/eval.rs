@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 
-use ramdepth_train::eval::{report_table, run_eval, EvalConfig};
-use ramdepth_train::interchange::load_model;
+use ramdepth_apps::eval::{report_table, run_eval, EvalConfig};
+use ramdepth_apps::interchange::load_model;
 
 #[derive(clap::Args)]
 pub struct Args {

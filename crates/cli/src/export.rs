@@ -1,6 +1,6 @@
 use std::path::PathBuf;
 
-use ramdepth_train::interchange::{export, load_model};
+use ramdepth_apps::interchange::{export, load_model};
 
 #[derive(clap::Args)]
 pub struct Args {

@@ -1,11 +1,11 @@
 use std::path::PathBuf;
 
+use ramdepth_apps::eval::EvalConfig;
+use ramdepth_apps::predict::{predict_scene, write_depth, Outputs, PredictOptions};
+use ramdepth_apps::rank::infer_ranked;
 use ramdepth_data::{ColmapScene, DepthMap, FusionOptions};
-use ramdepth_train::eval::EvalConfig;
-use ramdepth_train::metrics::{image_metrics, table};
-use ramdepth_train::predict::{predict_scene, write_depth, Outputs, PredictOptions};
 use ramdepth_train::data::prepare_sample;
-use ramdepth_train::rank::infer_ranked;
+use ramdepth_train::metrics::{image_metrics, table};
 
 use crate::weights::{images_dir, size, Weights};
 

@@ -1,8 +1,8 @@
 use std::path::PathBuf;
 
+use ramdepth_apps::eval::EvalConfig;
+use ramdepth_apps::rank::{pruning_experiment, rank_sample, write_pruning, RankedSource};
 use ramdepth_data::{ColmapScene, ViewSelectionOptions};
-use ramdepth_train::eval::EvalConfig;
-use ramdepth_train::rank::{pruning_experiment, rank_sample, write_pruning, RankedSource};
 
 use crate::weights::{images_dir, Weights};
 

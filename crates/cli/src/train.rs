@@ -49,7 +49,7 @@ pub fn run(args: Args) -> Result<(), String> {
     let start = if args.init.is_some() { "at --init" } else { "untrained" };
     let init = match (&args.init, args.resume) {
         (Some(path), false) => {
-            Some(ramdepth_train::interchange::load_model(path, Some(&model_config), &inner.clone().autodiff()).map_err(|e| e.to_string())?.0)
+            Some(ramdepth_apps::interchange::load_model(path, Some(&model_config), &inner.clone().autodiff()).map_err(|e| e.to_string())?.0)
         }
         _ => None,
     };

@@ -26,7 +26,7 @@ impl Weights {
             .as_deref()
             .map(|m| RamDepthConfig::preset(m).ok_or(format!("--model: unknown preset `{m}` (expected tiny or paper)")))
             .transpose()?;
-        let (model, config) = ramdepth_train::interchange::load_model(&self.checkpoint, expected.as_ref(), &device).map_err(|e| e.to_string())?;
+        let (model, config) = ramdepth_apps::interchange::load_model(&self.checkpoint, expected.as_ref(), &device).map_err(|e| e.to_string())?;
         Ok((model, config, device))
     }
 }

@@ -233,7 +233,8 @@ pub struct TrainSection {
     pub ema_decay: Option<f64>,
 }
 
-pub(crate) fn default_device() -> String {
+/// The backend of a config that names none.
+pub fn default_device() -> String {
     "flex".into()
 }
 fn default_precision() -> String {
@@ -257,7 +258,7 @@ fn default_rig() -> String {
 fn default_scene_kind() -> String {
     "room".into()
 }
-pub(crate) fn yes() -> bool {
+fn yes() -> bool {
     true
 }
 fn one() -> f64 {

@@ -6,14 +6,10 @@ pub mod config;
 pub mod data;
 pub mod ema;
 pub mod error;
-pub mod eval;
 pub mod grads;
-pub mod interchange;
 pub mod loss;
 pub mod metrics;
 pub mod plot;
-pub mod predict;
-pub mod rank;
 pub mod schedule;
 pub mod trainer;
 

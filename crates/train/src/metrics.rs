@@ -104,15 +104,6 @@ impl MetricsMean {
     }
 }
 
-/// Stereo protocol: depth → disparity in pixels, fx·baseline / max(d, 0.1)
-/// for d > 0 (0 elsewhere, which stays invalid).
-pub fn depth_to_disparity(depth: &[f32], fx: f64, baseline: f64) -> Vec<f32> {
-    depth
-        .iter()
-        .map(|&d| if d > 0.0 { (fx * baseline / (d as f64).max(0.1)) as f32 } else { 0.0 })
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -155,12 +146,6 @@ mod tests {
         assert_eq!(m.pixels, 3);
         assert!((m.mae - 5.0 / 3.0).abs() < 1e-12 && (m.rel_mae - 5.0 / 9.0).abs() < 1e-12, "{m:?}");
         assert!(oracle_constant_metrics(&[0.0, f32::NAN]).is_none());
-    }
-
-    #[test]
-    fn stereo_disparity_conversion() {
-        let d = depth_to_disparity(&[2.0, 0.05, 0.0], 100.0, 0.5);
-        assert_eq!(d, vec![25.0, 500.0, 0.0]);
     }
 }
 

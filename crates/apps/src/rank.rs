@@ -12,9 +12,9 @@ use ramdepth_data::{MultiViewDataset, MultiViewSample, Pipeline};
 use ramdepth_model::RamDepth;
 use serde::Serialize;
 
-use crate::data::{prepare_sample, Prepared};
-use crate::error::TrainError;
-use crate::metrics::{image_metrics, MetricsMean};
+use ramdepth_train::data::{prepare_sample, Prepared};
+use ramdepth_train::metrics::{image_metrics, DepthMetrics, MetricsMean};
+use ramdepth_train::TrainError;
 
 /// One source of a reference with its keyframe score.
 #[derive(Clone, Debug, Serialize)]
@@ -104,7 +104,7 @@ pub fn pruning_experiment(
     let mut random = vec![MetricsMean::default(); n + 1];
     let mut rng = StdRng::seed_from_u64(seed);
     let model = model.valid();
-    let error = |sample: MultiViewSample, k: usize| -> Result<Option<crate::metrics::DepthMetrics>, TrainError> {
+    let error = |sample: MultiViewSample, k: usize| -> Result<Option<DepthMetrics>, TrainError> {
         let (depth, gt, _) = rank_sample(&model, sample, pipeline, cycles * k, device)?;
         Ok(image_metrics(&depth, &gt))
     };
@@ -128,7 +128,7 @@ pub fn pruning_experiment(
                 }
             }
             if let Some(m) = draws.mean() {
-                random[k].add(&crate::metrics::DepthMetrics { images: 1, ..m });
+                random[k].add(&DepthMetrics { images: 1, ..m });
             }
         }
     }
@@ -194,7 +194,7 @@ pub fn write_pruning(rows: &[PruningRow], dir: &std::path::Path) -> Result<(), T
     let csv = dir.join("pruning.csv");
     std::fs::write(&csv, pruning_csv(rows)).map_err(|e| TrainError::Io { path: csv.display().to_string(), message: e.to_string() })?;
     let series = |f: fn(&PruningRow) -> f64| rows.iter().map(|r| (r.views as f64, f(r))).collect::<Vec<_>>();
-    crate::plot::line_chart(
+    ramdepth_train::plot::line_chart(
         "view pruning: RMSE keeping the best-ranked sources (blue) or random ones (orange)",
         "views kept",
         &[("by keyframe score", "#1f77b4", series(|r| r.rmse_ranked)), ("random", "#ff7f0e", series(|r| r.rmse_random))],

@@ -13,8 +13,8 @@ use burn::store::{BurnpackStore, ModuleSnapshot, PytorchStore};
 use burn::tensor::Device;
 use ramdepth_model::{RamDepth, RamDepthConfig};
 
-use crate::checkpoint;
-use crate::error::TrainError;
+use ramdepth_train::checkpoint;
+use ramdepth_train::TrainError;
 
 /// Metadata key holding the model config (JSON) in exported files.
 pub const CONFIG_KEY: &str = "ramdepth.model_config";

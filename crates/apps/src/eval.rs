@@ -11,11 +11,11 @@ use ramdepth_data::{Fit, MultiViewDataset, Pipeline};
 use ramdepth_model::RamDepth;
 use serde::{Deserialize, Serialize};
 
-pub use crate::config::Protocol;
-use crate::config::{default_device, yes, DatasetKind, GenerateSection, ModelSection};
-use crate::data::{self, DatasetSpec};
-use crate::error::TrainError;
-use crate::metrics::{depth_to_disparity, image_metrics, oracle_constant_metrics, table, DepthMetrics, MetricsMean};
+pub use ramdepth_train::config::Protocol;
+use ramdepth_train::config::{default_device, DatasetKind, GenerateSection, ModelSection};
+use ramdepth_train::data::{self, DatasetSpec};
+use ramdepth_train::metrics::{image_metrics, oracle_constant_metrics, table, DepthMetrics, MetricsMean};
+use ramdepth_train::TrainError;
 
 /// The TOML of `ramdepth eval --config` (see `configs/eval/`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -83,6 +83,9 @@ fn default_split() -> String {
 }
 fn four() -> usize {
     4
+}
+fn yes() -> bool {
+    true
 }
 
 impl EvalConfig {
@@ -184,7 +187,7 @@ pub struct ImageResult {
     pub scene: String,
     pub metrics: Option<DepthMetrics>,
     /// The image predicted as its own true median (a reference, see
-    /// [`crate::metrics::oracle_constant_metrics`]).
+    /// [`ramdepth_train::metrics::oracle_constant_metrics`]).
     pub oracle_constant: Option<DepthMetrics>,
 }
 
@@ -262,6 +265,15 @@ pub fn evaluate(model: &RamDepth, dataset: &dyn MultiViewDataset, settings: &Eva
     }
     bar.finish_and_clear();
     Ok((results, start.elapsed().as_secs_f64()))
+}
+
+/// Stereo protocol: depth → disparity in pixels, fx·baseline / max(d, 0.1)
+/// for d > 0 (0 elsewhere, which stays invalid).
+pub fn depth_to_disparity(depth: &[f32], fx: f64, baseline: f64) -> Vec<f32> {
+    depth
+        .iter()
+        .map(|&d| if d > 0.0 { (fx * baseline / (d as f64).max(0.1)) as f32 } else { 0.0 })
+        .collect()
 }
 
 /// Overall and per-scene means of per-image results.
@@ -381,6 +393,12 @@ protocol = "stereo"
         assert!(e.contains("e.toml") && e.contains("protocl"), "{e}");
         let e = EvalConfig::from_toml(&GOOD.replace("unreal", "dtu"), Path::new("e.toml")).unwrap_err().to_string();
         assert!(e.contains("stereo"), "{e}");
+    }
+
+    #[test]
+    fn stereo_disparity_conversion() {
+        let d = depth_to_disparity(&[2.0, 0.05, 0.0], 100.0, 0.5);
+        assert_eq!(d, vec![25.0, 500.0, 0.0]);
     }
 
     #[test]

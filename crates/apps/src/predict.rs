@@ -17,8 +17,9 @@ use ramdepth_data::{write_depth_png, write_ply, ColmapScene, DepthMap, Fit, Fusi
 use ramdepth_model::RamDepth;
 use serde::Serialize;
 
-use crate::error::TrainError;
-use crate::data::prepare_sample;
+use ramdepth_train::data::prepare_sample;
+use ramdepth_train::TrainError;
+
 use crate::rank::{infer_ranked, rank_sample, RankedSource};
 
 /// Which depth files to write per view.
