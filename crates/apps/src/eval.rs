@@ -15,7 +15,9 @@ pub use ramdepth_train::config::Protocol;
 use ramdepth_train::config::{default_device, DatasetKind, GenerateSection, ModelSection};
 use ramdepth_train::data::{self, DatasetSpec};
 use ramdepth_train::metrics::{image_metrics, oracle_constant_metrics, table, DepthMetrics, MetricsMean};
-use ramdepth_train::TrainError;
+use ramdepth_train::error::{ConfigError, InvalidValue, TrainError};
+
+use crate::error::AppError;
 
 /// The TOML of `ramdepth eval --config` (see `configs/eval/`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -89,20 +91,22 @@ fn yes() -> bool {
 }
 
 impl EvalConfig {
-    pub fn from_file(path: &Path) -> Result<Self, TrainError> {
-        let text = std::fs::read_to_string(path).map_err(|e| TrainError::Config { path: path.display().to_string(), message: e.to_string() })?;
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
         Self::from_toml(&text, path)
     }
 
-    pub fn from_toml(text: &str, path: &Path) -> Result<Self, TrainError> {
-        let err = |message: String| TrainError::Config { path: path.display().to_string(), message };
-        let config: EvalConfig = toml::from_str(text).map_err(|e| err(e.to_string()))?;
+    pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let invalid = ConfigError::invalid(path);
+        let err = |message: String| invalid(InvalidValue(message));
+        let config: EvalConfig = toml::from_str(text).map_err(|source| ConfigError::Parse { path: path.to_path_buf(), source })?;
         if let Some(m) = &config.model {
-            m.resolve().map_err(err)?;
+            m.resolve().map_err(&invalid)?;
         }
         let d = &config.data;
         match (d.height, d.width) {
-            (Some(h), Some(w)) => ramdepth_model::model::check_input_size(h, w).map_err(|m| err(format!("data.height/width: {m}")))?,
+            (Some(h), Some(w)) => ramdepth_model::model::check_input_size(h, w)
+                .map_err(|source| ConfigError::Model { path: path.to_path_buf(), key: "data.height/width", source })?,
             (None, None) => {}
             _ => return Err(err("data.height and data.width go together".into())),
         }
@@ -110,7 +114,7 @@ impl EvalConfig {
             return Err(err("data.sources and data.iterations must be at least 1".into()));
         }
         if let Some(g) = &d.generate {
-            g.kind_and_rig().map_err(err)?;
+            g.kind_and_rig().map_err(&invalid)?;
         }
         if d.protocol == Protocol::Stereo && d.kind != DatasetKind::Unreal {
             return Err(err("data.protocol = \"stereo\" exists for UnrealStereo4K only".into()));
@@ -174,7 +178,7 @@ impl EvalConfig {
     pub fn open(&self) -> Result<std::sync::Arc<dyn MultiViewDataset>, TrainError> {
         data::ensure_generated_at(self.data.kind, &self.data.root, self.data.generate.as_ref())?;
         if !self.data.root.exists() {
-            return Err(TrainError::Data(format!("{}: dataset root does not exist", self.data.root.display())));
+            return Err(TrainError::NoDatasetRoot { root: self.data.root.clone() });
         }
         data::open_spec(&self.spec())
     }
@@ -224,11 +228,11 @@ pub struct EvalSettings {
 }
 
 /// Runs `model` (in inference mode) over `dataset` and measures it.
-pub fn evaluate(model: &RamDepth, dataset: &dyn MultiViewDataset, settings: &EvalSettings) -> Result<(Vec<ImageResult>, f64), TrainError> {
-    let device = model.devices().first().cloned().ok_or_else(|| TrainError::Other("model has no device".into()))?;
+pub fn evaluate(model: &RamDepth, dataset: &dyn MultiViewDataset, settings: &EvalSettings) -> Result<(Vec<ImageResult>, f64), AppError> {
+    let device = model.devices().first().cloned().ok_or(AppError::NoDevice)?;
     let count = settings.max_samples.map_or(dataset.len(), |n| n.min(dataset.len()));
     if count == 0 {
-        return Err(TrainError::Data("the evaluation split has no sample".into()));
+        return Err(AppError::NoSamples);
     }
     let bar = if settings.quiet { ProgressBar::hidden() } else { ProgressBar::new(count as u64) };
     bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("template"));
@@ -236,10 +240,10 @@ pub fn evaluate(model: &RamDepth, dataset: &dyn MultiViewDataset, settings: &Eva
     let mut results = Vec::with_capacity(count);
     let mut running = MetricsMean::default();
     for i in 0..count {
-        let load = |i: usize| dataset.sample(i).map_err(|e| TrainError::Data(format!("sample {i} ({}): {e}", dataset.sample_id(i))));
+        let load = |index: usize| dataset.sample(index).map_err(|source| AppError::Sample { index, id: dataset.sample_id(index).to_string(), source });
         let mut sample = load(i)?;
         if settings.foreign_sources {
-            let j = data::donor_index(dataset, i).ok_or_else(|| TrainError::Data("foreign_sources needs samples of at least two scenes".into()))?;
+            let j = data::donor_index(dataset, i).ok_or(TrainError::OneScene { setting: "foreign_sources" })?;
             sample = data::with_foreign_sources(&sample, &load(j)?)?;
         }
         let p = data::prepare_sample(sample, &settings.pipeline, i, &device)?;
@@ -292,7 +296,7 @@ pub fn summarise(images: &[ImageResult]) -> (Option<DepthMetrics>, BTreeMap<Stri
 
 /// Evaluates as `config` says and writes `metrics.json` and `metrics.csv`
 /// into its run folder.
-pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet: bool) -> Result<EvalReport, TrainError> {
+pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet: bool) -> Result<EvalReport, AppError> {
     let dataset = config.open()?;
     let settings = EvalSettings {
         iterations: config.iterations(),
@@ -323,14 +327,10 @@ pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet:
 
 /// `metrics.json` (everything) and `metrics.csv` (one row per image, scene
 /// and the overall mean; empty cells where no pixel was valid).
-pub fn write_report(report: &EvalReport, dir: &Path) -> Result<(), TrainError> {
-    let io = |p: &Path| {
-        let p = p.display().to_string();
-        move |e: std::io::Error| TrainError::Io { path: p.clone(), message: e.to_string() }
-    };
-    std::fs::create_dir_all(dir).map_err(io(dir))?;
+pub fn write_report(report: &EvalReport, dir: &Path) -> Result<(), AppError> {
+    std::fs::create_dir_all(dir).map_err(AppError::io("creating", dir))?;
     let json = dir.join("metrics.json");
-    std::fs::write(&json, serde_json::to_string_pretty(report).expect("report serialises")).map_err(io(&json))?;
+    std::fs::write(&json, serde_json::to_string_pretty(report).expect("report serialises")).map_err(AppError::io("writing", &json))?;
     let mut csv = String::from("level,name,scene,images,pixels,mae,rmse,rel_mae,above_1,above_2,above_3,above_4,above_8\n");
     let mut row = |level: &str, name: &str, scene: &str, m: &Option<DepthMetrics>| {
         csv += &format!("{level},{name},{scene},");
@@ -354,7 +354,7 @@ pub fn write_report(report: &EvalReport, dir: &Path) -> Result<(), TrainError> {
     row("reference", "oracle_constant", "", &report.oracle_constant);
     row("overall", "overall", "", &report.overall);
     let path = dir.join("metrics.csv");
-    std::fs::write(&path, csv).map_err(io(&path))
+    std::fs::write(&path, csv).map_err(AppError::io("writing", &path))
 }
 
 /// The table `ramdepth eval` prints: overall, then each scene.
@@ -368,6 +368,7 @@ pub fn report_table(report: &EvalReport) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::error::chain;
 
     const GOOD: &str = r#"
 name = "e"
@@ -389,7 +390,7 @@ protocol = "stereo"
 
     #[test]
     fn bad_keys_are_named() {
-        let e = EvalConfig::from_toml(&GOOD.replace("protocol", "protocl"), Path::new("e.toml")).unwrap_err().to_string();
+        let e = chain(&EvalConfig::from_toml(&GOOD.replace("protocol", "protocl"), Path::new("e.toml")).unwrap_err());
         assert!(e.contains("e.toml") && e.contains("protocl"), "{e}");
         let e = EvalConfig::from_toml(&GOOD.replace("unreal", "dtu"), Path::new("e.toml")).unwrap_err().to_string();
         assert!(e.contains("stereo"), "{e}");
@@ -459,7 +460,7 @@ mod shipped {
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
             if path.extension().is_some_and(|e| e == "toml") {
-                let c = EvalConfig::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
+                let c = EvalConfig::from_file(&path).unwrap_or_else(|e| panic!("{}", crate::error::chain(&e)));
                 kinds.insert(format!("{:?}", c.data.kind));
             }
         }

@@ -16,6 +16,8 @@ use ramdepth_model::{RamDepth, RamDepthConfig};
 use ramdepth_train::checkpoint;
 use ramdepth_train::TrainError;
 
+use crate::error::AppError;
+
 /// Metadata key holding the model config (JSON) in exported files.
 pub const CONFIG_KEY: &str = "ramdepth.model_config";
 
@@ -32,65 +34,60 @@ pub enum WeightsKind {
     Pytorch,
 }
 
-fn io(path: &Path, message: impl ToString) -> TrainError {
-    TrainError::Io { path: path.display().to_string(), message: message.to_string() }
-}
-
 /// Recognises a weights path by its layout or extension.
-pub fn weights_kind(path: &Path) -> Result<WeightsKind, TrainError> {
+pub fn weights_kind(path: &Path) -> Result<WeightsKind, AppError> {
     if !path.exists() {
-        return Err(io(path, "no such checkpoint or weights file"));
+        return Err(AppError::NoWeights { path: path.to_path_buf() });
     }
     if path.is_dir() {
         return if path.join("model.bpk").is_file() {
             Ok(WeightsKind::Checkpoint)
         } else {
-            Err(io(path, "a folder but not a checkpoint (no model.bpk inside)"))
+            Err(AppError::NotACheckpoint { path: path.to_path_buf() })
         };
     }
     match path.extension().and_then(|e| e.to_str()).unwrap_or("") {
         "safetensors" => Ok(WeightsKind::Safetensors),
         "bpk" | "burnpack" => Ok(WeightsKind::Burnpack),
         "pth" | "pt" => Ok(WeightsKind::Pytorch),
-        other => Err(io(path, format!("unknown weights extension `.{other}` (expected a checkpoint folder, .safetensors, .bpk or .pth)"))),
+        other => Err(AppError::UnknownWeightsFormat { path: path.to_path_buf(), extension: other.to_string() }),
     }
 }
 
 /// The model config stored with the weights, if the format records one.
-pub fn recorded_config(path: &Path) -> Result<Option<RamDepthConfig>, TrainError> {
+pub fn recorded_config(path: &Path) -> Result<Option<RamDepthConfig>, AppError> {
     let json = match weights_kind(path)? {
-        WeightsKind::Checkpoint => return checkpoint::checkpoint_model_config(path).map(Some),
+        WeightsKind::Checkpoint => return Ok(Some(checkpoint::checkpoint_model_config(path)?)),
         WeightsKind::Pytorch => return Ok(None),
         WeightsKind::Safetensors => {
-            let bytes = std::fs::read(path).map_err(|e| io(path, e))?;
-            let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| io(path, format!("not a safetensors file: {e}")))?;
+            let bytes = std::fs::read(path).map_err(AppError::io("reading", path))?;
+            let (_, meta) =
+                safetensors::SafeTensors::read_metadata(&bytes).map_err(|source| AppError::NotSafetensors { path: path.to_path_buf(), source })?;
             meta.metadata().as_ref().and_then(|m| m.get(CONFIG_KEY).cloned())
         }
         WeightsKind::Burnpack => {
-            let reader = burn_pack::Reader::from_file_exact(path).map_err(|e| io(path, format!("not a burnpack file: {e}")))?;
+            let reader = burn::store::burn_pack::Reader::from_file_exact(path).map_err(|source| AppError::NotBurnpack { path: path.to_path_buf(), source })?;
             reader.metadata().get(CONFIG_KEY).cloned()
         }
     };
-    json.map(|j| serde_json::from_str(&j).map_err(|e| io(path, format!("metadata `{CONFIG_KEY}`: {e}")))).transpose()
+    json.map(|j| serde_json::from_str(&j).map_err(|source| AppError::RecordedConfig { path: path.to_path_buf(), source })).transpose()
 }
 
 /// Loads weights of any [`WeightsKind`]. The config is the recorded one,
 /// checked against `expected` when both exist; a file that records none
 /// needs `expected`.
-pub fn load_model(path: &Path, expected: Option<&RamDepthConfig>, device: &Device) -> Result<(RamDepth, RamDepthConfig), TrainError> {
+pub fn load_model(path: &Path, expected: Option<&RamDepthConfig>, device: &Device) -> Result<(RamDepth, RamDepthConfig), AppError> {
     let kind = weights_kind(path)?;
     let config = match (recorded_config(path)?, expected) {
         (Some(found), Some(want)) => {
             if let Some(message) = checkpoint::config_mismatch(&found, want) {
-                return Err(TrainError::ConfigMismatch { path: path.display().to_string(), message });
+                return Err(TrainError::ConfigMismatch { path: path.to_path_buf(), message }.into());
             }
             found
         }
         (Some(found), None) => found,
         (None, Some(want)) => want.clone(),
-        (None, None) => {
-            return Err(io(path, "the file records no model config: name one (`--model tiny|paper` or a [model] section)"))
-        }
+        (None, None) => return Err(AppError::NoRecordedConfig { path: path.to_path_buf() }),
     };
     let mut model = config.init(device);
     match kind {
@@ -98,7 +95,7 @@ pub fn load_model(path: &Path, expected: Option<&RamDepthConfig>, device: &Devic
         WeightsKind::Safetensors => ramdepth_model::load_safetensors(&mut model, path, "")?,
         WeightsKind::Burnpack => {
             let mut store = BurnpackStore::from_file(path).auto_extension(false).allow_partial(true).validate(false);
-            let result = model.load_from(&mut store).map_err(|e| io(path, e))?;
+            let result = model.load_from(&mut store).map_err(|source| AppError::LoadBurnpack { path: path.to_path_buf(), source })?;
             check_applied(path, &model, result)?;
         }
         WeightsKind::Pytorch => model = load_pytorch(path, model)?,
@@ -107,7 +104,7 @@ pub fn load_model(path: &Path, expected: Option<&RamDepthConfig>, device: &Devic
 }
 
 /// A PyTorch state dict, either saved bare or under a conventional key.
-fn load_pytorch(path: &Path, model: RamDepth) -> Result<RamDepth, TrainError> {
+fn load_pytorch(path: &Path, model: RamDepth) -> Result<RamDepth, AppError> {
     let mut last = None;
     for key in [None, Some("state_dict"), Some("model_state_dict"), Some("model")] {
         let mut candidate = model.clone();
@@ -124,18 +121,18 @@ fn load_pytorch(path: &Path, model: RamDepth) -> Result<RamDepth, TrainError> {
             Err(e) => last = Some(e),
         }
     }
-    Err(last.unwrap_or_else(|| io(path, "no RAMDepth state dict found (tried the top level and the keys state_dict, model_state_dict, model)")))
+    Err(last.unwrap_or_else(|| AppError::NoStateDict { path: path.to_path_buf() }))
 }
 
 /// Turns a partial application into an error naming the first bad key.
-fn check_applied(path: &Path, model: &RamDepth, result: burn::store::ApplyResult) -> Result<(), TrainError> {
+fn check_applied(path: &Path, model: &RamDepth, result: burn::store::ApplyResult) -> Result<(), AppError> {
     let file = path.display().to_string();
-    if let Some(err) = result.errors.first() {
+    if let Some(err) = result.errors.into_iter().next() {
         return Err(match err {
             burn::store::ApplyError::ShapeMismatch { path, expected, found } => {
-                ramdepth_model::WeightsError::Shape { file, key: path.clone(), expected: expected.to_vec(), found: found.to_vec() }.into()
+                ramdepth_model::WeightsError::Shape { file, key: path, expected: expected.to_vec(), found: found.to_vec() }.into()
             }
-            other => io(path, other),
+            other => AppError::Apply { path: path.to_path_buf(), source: other },
         });
     }
     if let Some((key, _)) = result.missing.first() {
@@ -147,18 +144,18 @@ fn check_applied(path: &Path, model: &RamDepth, result: burn::store::ApplyResult
 
 /// Writes `out` (`.safetensors`, interchange naming) and the burnpack
 /// record beside it (same stem, `.bpk`), both with the config recorded.
-pub fn export(model: &RamDepth, config: &RamDepthConfig, out: &Path) -> Result<Vec<PathBuf>, TrainError> {
+pub fn export(model: &RamDepth, config: &RamDepthConfig, out: &Path) -> Result<Vec<PathBuf>, AppError> {
     if out.extension().and_then(|e| e.to_str()) != Some("safetensors") {
-        return Err(io(out, "the export target must end in .safetensors (the burnpack record is written beside it)"));
+        return Err(AppError::ExportTarget { path: out.to_path_buf() });
     }
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+        std::fs::create_dir_all(dir).map_err(AppError::io("creating", dir))?;
     }
     let json = serde_json::to_string(config).expect("config serialises");
     let mut st = burn::store::SafetensorsStore::from_file(out).overwrite(true).metadata(CONFIG_KEY, json.clone());
-    model.save_into(&mut st).map_err(|e| io(out, e))?;
+    model.save_into(&mut st).map_err(|source| AppError::SaveSafetensors { path: out.to_path_buf(), source })?;
     let bpk = out.with_extension("bpk");
     let mut bp = BurnpackStore::from_file(&bpk).auto_extension(false).overwrite(true).metadata(CONFIG_KEY, json);
-    model.save_into(&mut bp).map_err(|e| io(&bpk, e))?;
+    model.save_into(&mut bp).map_err(|source| AppError::SaveBurnpack { path: bpk.clone(), source })?;
     Ok(vec![out.to_path_buf(), bpk])
 }

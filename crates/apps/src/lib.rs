@@ -3,7 +3,10 @@
 //! view-pruning experiment (`rank`), and weights in and out of other formats
 //! (`interchange`).
 
+pub mod error;
 pub mod eval;
 pub mod interchange;
 pub mod predict;
 pub mod rank;
+
+pub use error::AppError;

@@ -18,8 +18,8 @@ use ramdepth_model::RamDepth;
 use serde::Serialize;
 
 use ramdepth_train::data::prepare_sample;
-use ramdepth_train::TrainError;
 
+use crate::error::AppError;
 use crate::rank::{infer_ranked, rank_sample, RankedSource};
 
 /// Which depth files to write per view.
@@ -111,11 +111,9 @@ fn stem(name: &str) -> String {
 
 /// Predicts depth for the references of `scene` and writes it under `out`
 /// (`depth/<stem>.{pfm,exr,npy,png}`, `points.ply`, `predict.json`).
-pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOptions, out: &Path, device: &Device) -> Result<PredictReport, TrainError> {
-    let io = |p: &Path, e: &dyn std::fmt::Display| TrainError::Io { path: p.display().to_string(), message: e.to_string() };
-    let data = |e: ramdepth_data::DataError| TrainError::Data(e.to_string());
+pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOptions, out: &Path, device: &Device) -> Result<PredictReport, AppError> {
     if options.sources == 0 {
-        return Err(TrainError::Other("predict needs at least one source per reference".into()));
+        return Err(AppError::NoSources);
     }
     let references: Vec<usize> = if options.references.is_empty() {
         (0..scene.len()).collect()
@@ -123,11 +121,11 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
         options
             .references
             .iter()
-            .map(|n| scene.index_of(n).ok_or_else(|| TrainError::Data(format!("{}: no image named `{n}` in images.txt", scene.model_dir().display()))))
+            .map(|n| scene.index_of(n).ok_or_else(|| AppError::UnknownImage { model: scene.model_dir().to_path_buf(), name: n.clone() }))
             .collect::<Result<_, _>>()?
     };
     let depth_dir = out.join("depth");
-    std::fs::create_dir_all(&depth_dir).map_err(|e| io(&depth_dir, &e))?;
+    std::fs::create_dir_all(&depth_dir).map_err(AppError::io("creating", &depth_dir))?;
     let pipeline = Pipeline { resize: options.size, fit_multiple: Some((8, Fit::Crop)), normalise_poses: options.normalize_poses, ..Pipeline::default() };
     let model = model.valid();
     let bar = if options.quiet { ProgressBar::hidden() } else { ProgressBar::new(references.len() as u64) };
@@ -141,11 +139,11 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
         let selection = ViewSelectionOptions::default();
         let candidates: Vec<_> = scene.select_sources(r, &selection).into_iter().filter(|c| c.score > 0.0).take(options.candidates.max(options.sources)).collect();
         if candidates.is_empty() {
-            let message = format!("{name}: no usable source (no other view overlaps it)");
+            let error = AppError::NoUsableSource { name: name.clone() };
             if !options.references.is_empty() {
-                return Err(TrainError::Data(message));
+                return Err(error);
             }
-            bar.println(format!("warning: {message}; skipped"));
+            bar.println(format!("warning: {error}; skipped"));
             skipped.push(name);
             bar.inc(1);
             continue;
@@ -153,13 +151,13 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
         let indices: Vec<usize> = candidates.iter().map(|c| c.index).collect();
         // Refine by keyframe score: rank every candidate, keep the best N.
         let chosen: Vec<usize> = if indices.len() > options.sources {
-            let sample = scene.sample(r, &indices).map_err(data)?;
+            let sample = scene.sample(r, &indices)?;
             let (_, _, ranked) = rank_sample(&model, sample, &pipeline, options.cycles * indices.len(), device)?;
             ranked.iter().take(options.sources).map(|s| indices[s.source]).collect()
         } else {
             indices.clone()
         };
-        let p = prepare_sample(scene.sample(r, &chosen).map_err(data)?, &pipeline, 0, device)?;
+        let p = prepare_sample(scene.sample(r, &chosen)?, &pipeline, 0, device)?;
         let camera = Camera { k: p.sample.intrinsics[0], e: scene.views()[r].extrinsic, width: p.sample.width(), height: p.sample.height() };
         let (depth, ranked) = infer_ranked(&model, &p, options.cycles * chosen.len());
         let image = p.sample.reference;
@@ -180,7 +178,7 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
     }
     bar.finish_and_clear();
     if views.is_empty() {
-        return Err(TrainError::Data(format!("{}: no reference has a usable source", scene.model_dir().display())));
+        return Err(AppError::NoReference { model: scene.model_dir().to_path_buf() });
     }
 
     let (mut point_cloud, mut points) = (None, 0);
@@ -190,22 +188,21 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
         let images: Vec<Image> = predicted.iter().map(|p| p.image.clone()).collect();
         let mut cloud = PointCloud::default();
         for i in 0..predicted.len() {
-            fuse_view(&cameras, &depths, &images, i, fusion, &mut cloud).map_err(data)?;
+            fuse_view(&cameras, &depths, &images, i, fusion, &mut cloud)?;
         }
         let path = out.join("points.ply");
-        write_ply(&path, &cloud.points, &cloud.colors).map_err(data)?;
+        write_ply(&path, &cloud.points, &cloud.colors)?;
         points = cloud.len();
         point_cloud = Some(path);
     }
     let report = PredictReport { views, skipped, point_cloud, points, seconds: start.elapsed().as_secs_f64() };
     let json = out.join("predict.json");
-    std::fs::write(&json, serde_json::to_string_pretty(&report).expect("report serialises")).map_err(|e| io(&json, &e))?;
+    std::fs::write(&json, serde_json::to_string_pretty(&report).expect("report serialises")).map_err(AppError::io("writing", &json))?;
     Ok(report)
 }
 
 /// Writes one depth map in the chosen formats; returns the files.
-pub fn write_depth(dir: &Path, stem: &str, depth: &DepthMap, outputs: Outputs) -> Result<Vec<PathBuf>, TrainError> {
-    let data = |e: ramdepth_data::DataError| TrainError::Data(e.to_string());
+pub fn write_depth(dir: &Path, stem: &str, depth: &DepthMap, outputs: Outputs) -> Result<Vec<PathBuf>, AppError> {
     let (w, h) = (depth.width, depth.height);
     let mut files = Vec::new();
     let mut file = |ext: &str| {
@@ -214,16 +211,16 @@ pub fn write_depth(dir: &Path, stem: &str, depth: &DepthMap, outputs: Outputs) -
         p
     };
     if outputs.pfm {
-        pfm::write_pfm(&file("pfm"), w, h, &depth.values).map_err(data)?;
+        pfm::write_pfm(&file("pfm"), w, h, &depth.values)?;
     }
     if outputs.exr {
-        exr::write_exr_depth(&file("exr"), w, h, &depth.values).map_err(data)?;
+        exr::write_exr_depth(&file("exr"), w, h, &depth.values)?;
     }
     if outputs.npy {
-        npy::write_npy_f32(&file("npy"), &[h, w], &depth.values).map_err(data)?;
+        npy::write_npy_f32(&file("npy"), &[h, w], &depth.values)?;
     }
     if outputs.png {
-        write_depth_png(&file("png"), depth).map_err(data)?;
+        write_depth_png(&file("png"), depth)?;
     }
     Ok(files)
 }

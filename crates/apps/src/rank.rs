@@ -14,7 +14,8 @@ use serde::Serialize;
 
 use ramdepth_train::data::{prepare_sample, Prepared};
 use ramdepth_train::metrics::{image_metrics, DepthMetrics, MetricsMean};
-use ramdepth_train::TrainError;
+
+use crate::error::AppError;
 
 /// One source of a reference with its keyframe score.
 #[derive(Clone, Debug, Serialize)]
@@ -46,7 +47,7 @@ pub fn rank_sample(
     pipeline: &Pipeline,
     iterations: usize,
     device: &Device,
-) -> Result<(Vec<f32>, Vec<f32>, Vec<RankedSource>), TrainError> {
+) -> Result<(Vec<f32>, Vec<f32>, Vec<RankedSource>), AppError> {
     let p = prepare_sample(sample, pipeline, 0, device)?;
     let (depth, ranked) = infer_ranked(model, &p, iterations);
     Ok((depth, p.gt, ranked))
@@ -94,22 +95,22 @@ pub fn pruning_experiment(
     random_draws: usize,
     seed: u64,
     device: &Device,
-) -> Result<Vec<PruningRow>, TrainError> {
+) -> Result<Vec<PruningRow>, AppError> {
     let count = max_samples.min(dataset.len());
-    let n = if count > 0 { dataset.sample(0).map_err(|e| TrainError::Data(e.to_string()))?.num_sources() } else { 0 };
+    let n = if count > 0 { dataset.sample(0)?.num_sources() } else { 0 };
     if n < 2 {
-        return Err(TrainError::Data(format!("view pruning needs samples with at least 2 sources (found {n})")));
+        return Err(AppError::TooFewSources { found: n });
     }
     let mut ranked = vec![MetricsMean::default(); n + 1];
     let mut random = vec![MetricsMean::default(); n + 1];
     let mut rng = StdRng::seed_from_u64(seed);
     let model = model.valid();
-    let error = |sample: MultiViewSample, k: usize| -> Result<Option<DepthMetrics>, TrainError> {
+    let error = |sample: MultiViewSample, k: usize| -> Result<Option<DepthMetrics>, AppError> {
         let (depth, gt, _) = rank_sample(&model, sample, pipeline, cycles * k, device)?;
         Ok(image_metrics(&depth, &gt))
     };
     for i in 0..count {
-        let sample = dataset.sample(i).map_err(|e| TrainError::Data(e.to_string()))?;
+        let sample = dataset.sample(i)?;
         if sample.num_sources() != n {
             continue;
         }
@@ -189,15 +190,15 @@ mod tests {
 }
 
 /// Writes `pruning.csv` and `pruning.svg` (RMSE against views kept).
-pub fn write_pruning(rows: &[PruningRow], dir: &std::path::Path) -> Result<(), TrainError> {
-    std::fs::create_dir_all(dir).map_err(|e| TrainError::Io { path: dir.display().to_string(), message: e.to_string() })?;
+pub fn write_pruning(rows: &[PruningRow], dir: &std::path::Path) -> Result<(), AppError> {
+    std::fs::create_dir_all(dir).map_err(AppError::io("creating", dir))?;
     let csv = dir.join("pruning.csv");
-    std::fs::write(&csv, pruning_csv(rows)).map_err(|e| TrainError::Io { path: csv.display().to_string(), message: e.to_string() })?;
+    std::fs::write(&csv, pruning_csv(rows)).map_err(AppError::io("writing", &csv))?;
     let series = |f: fn(&PruningRow) -> f64| rows.iter().map(|r| (r.views as f64, f(r))).collect::<Vec<_>>();
-    ramdepth_train::plot::line_chart(
+    Ok(ramdepth_train::plot::line_chart(
         "view pruning: RMSE keeping the best-ranked sources (blue) or random ones (orange)",
         "views kept",
         &[("by keyframe score", "#1f77b4", series(|r| r.rmse_ranked)), ("random", "#ff7f0e", series(|r| r.rmse_random))],
         &dir.join("pruning.svg"),
-    )
+    )?)
 }

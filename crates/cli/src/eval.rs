@@ -35,7 +35,7 @@ pub fn run(args: Args) -> Result<(), String> {
         config.data.max_samples = args.max_samples;
     }
     let device = ramdepth_model::device_by_name(&config.device).map_err(|e| e.to_string())?;
-    let expected = config.model.as_ref().map(|m| m.resolve()).transpose()?;
+    let expected = config.model.as_ref().map(|m| m.resolve()).transpose().map_err(|e| e.to_string())?;
     let (model, _) = load_model(&args.checkpoint, expected.as_ref(), &device).map_err(|e| e.to_string())?;
     println!(
         "evaluating {} ({} parameters) on {:?} `{}` at {}: {} sources, {} iterations, metrics in {}",

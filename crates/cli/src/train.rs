@@ -24,7 +24,7 @@ pub struct Args {
 
 pub fn run(args: Args) -> Result<(), String> {
     let config = RunConfig::from_file(&args.config).map_err(|e| e.to_string())?;
-    let model_config = config.model.resolve()?;
+    let model_config = config.model.resolve().map_err(|e| e.to_string())?;
     // Before anything runs on the device: a precision is set only once.
     let inner = config.inner_device().map_err(|e| e.to_string())?;
     if ramdepth_train::data::ensure_generated(&config.data).map_err(|e| e.to_string())? {

@@ -34,9 +34,6 @@ const STATE: &str = "state.json";
 const MODEL_CONFIG: &str = "model_config.json";
 const RUN_CONFIG: &str = "config.toml";
 
-fn io(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
-    move |e| TrainError::Io { path: path.display().to_string(), message: e.to_string() }
-}
 
 /// Writes `dir/<name>` atomically: into `dir/.<name>.tmp`, then rename.
 /// An existing checkpoint of that name is replaced.
@@ -50,21 +47,24 @@ pub fn save_checkpoint(
     state: &TrainState,
     run_config_toml: &str,
 ) -> Result<PathBuf, TrainError> {
-    fs::create_dir_all(dir).map_err(io(dir))?;
+    fs::create_dir_all(dir).map_err(TrainError::io("creating", dir))?;
     let tmp = dir.join(format!(".{name}.tmp"));
     if tmp.exists() {
-        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+        fs::remove_dir_all(&tmp).map_err(TrainError::io("removing", &tmp))?;
     }
-    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    fs::create_dir_all(&tmp).map_err(TrainError::io("creating", &tmp))?;
     for (file, m) in [(MODEL, Some(model)), (AVERAGE, average)] {
         let Some(m) = m else { continue };
-        let mut store = BurnpackStore::from_file(tmp.join(file)).overwrite(true);
-        m.save_into(&mut store).map_err(|e| TrainError::Io { path: tmp.join(file).display().to_string(), message: e.to_string() })?;
+        let path = tmp.join(file);
+        let mut store = BurnpackStore::from_file(&path).overwrite(true);
+        m.save_into(&mut store).map_err(|source| TrainError::ModelRecord { action: "saving", path, source })?;
     }
-    optimizer
-        .save(tmp.join(OPTIMIZER))
-        .map_err(|e| TrainError::Io { path: tmp.join(OPTIMIZER).display().to_string(), message: e.to_string() })?;
-    let write = |file: &str, text: String| fs::write(tmp.join(file), text).map_err(io(&tmp));
+    let path = tmp.join(OPTIMIZER);
+    optimizer.save(&path).map_err(|source| TrainError::OptimizerRecord { action: "saving", path, source })?;
+    let write = |file: &str, text: String| {
+        let path = tmp.join(file);
+        fs::write(&path, text).map_err(TrainError::io("writing", &path))
+    };
     write(STATE, serde_json::to_string_pretty(state).expect("state serialises"))?;
     write(MODEL_CONFIG, serde_json::to_string_pretty(model_config).expect("config serialises"))?;
     write(RUN_CONFIG, run_config_toml.to_string())?;
@@ -73,11 +73,11 @@ pub fn save_checkpoint(
         // Renaming over a non-empty directory is not atomic: move it aside first.
         let old = dir.join(format!(".{name}.old"));
         let _ = fs::remove_dir_all(&old);
-        fs::rename(&target, &old).map_err(io(&target))?;
-        fs::rename(&tmp, &target).map_err(io(&target))?;
+        fs::rename(&target, &old).map_err(TrainError::io("moving aside", &target))?;
+        fs::rename(&tmp, &target).map_err(TrainError::io("renaming into place", &target))?;
         let _ = fs::remove_dir_all(&old);
     } else {
-        fs::rename(&tmp, &target).map_err(io(&target))?;
+        fs::rename(&tmp, &target).map_err(TrainError::io("renaming into place", &target))?;
     }
     Ok(target)
 }
@@ -105,7 +105,7 @@ pub fn step_checkpoints(dir: &Path) -> Vec<PathBuf> {
 pub fn prune(dir: &Path, keep: usize) -> Result<(), TrainError> {
     let all = step_checkpoints(dir);
     for old in &all[..all.len().saturating_sub(keep.max(1))] {
-        fs::remove_dir_all(old).map_err(io(old))?;
+        fs::remove_dir_all(old).map_err(TrainError::io("removing", old))?;
     }
     Ok(())
 }
@@ -113,8 +113,8 @@ pub fn prune(dir: &Path, keep: usize) -> Result<(), TrainError> {
 /// The model config a checkpoint was trained with.
 pub fn checkpoint_model_config(ckpt: &Path) -> Result<RamDepthConfig, TrainError> {
     let path = ckpt.join(MODEL_CONFIG);
-    let text = fs::read_to_string(&path).map_err(io(&path))?;
-    serde_json::from_str(&text).map_err(|e| TrainError::Io { path: path.display().to_string(), message: e.to_string() })
+    let text = fs::read_to_string(&path).map_err(TrainError::io("reading", &path))?;
+    serde_json::from_str(&text).map_err(|source| TrainError::Json { path, source })
 }
 
 /// The first field where two configs differ, as "field is X in the
@@ -138,14 +138,14 @@ pub fn check_config(ckpt: &Path, expected: &RamDepthConfig) -> Result<(), TrainE
     let found = checkpoint_model_config(ckpt)?;
     match config_mismatch(&found, expected) {
         None => Ok(()),
-        Some(message) => Err(TrainError::ConfigMismatch { path: ckpt.display().to_string(), message }),
+        Some(message) => Err(TrainError::ConfigMismatch { path: ckpt.to_path_buf(), message }),
     }
 }
 
 /// Loads the model of a checkpoint directory (config checked first).
 pub fn load_checkpoint_model(ckpt: &Path, config: &RamDepthConfig, device: &Device) -> Result<RamDepth, TrainError> {
     if !ckpt.exists() {
-        return Err(TrainError::Io { path: ckpt.display().to_string(), message: "no such checkpoint".into() });
+        return Err(TrainError::NoCheckpoint { path: ckpt.to_path_buf() });
     }
     check_config(ckpt, config)?;
     load_model_file(&ckpt.join(MODEL), config, device)
@@ -165,7 +165,7 @@ pub fn load_checkpoint_average(ckpt: &Path, config: &RamDepthConfig, device: &De
 fn load_model_file(path: &Path, config: &RamDepthConfig, device: &Device) -> Result<RamDepth, TrainError> {
     let mut model = config.init(device);
     let mut store = BurnpackStore::from_file(path);
-    model.load_from(&mut store).map_err(|e| TrainError::Io { path: path.display().to_string(), message: e.to_string() })?;
+    model.load_from(&mut store).map_err(|source| TrainError::ModelRecord { action: "loading", path: path.to_path_buf(), source })?;
     Ok(model)
 }
 
@@ -177,11 +177,9 @@ fn load_model_file(path: &Path, config: &RamDepthConfig, device: &Device) -> Res
 /// the training device needs no pinning here.
 pub fn load_checkpoint_state(ckpt: &Path, optimizer: ModuleOptimizer) -> Result<(ModuleOptimizer, TrainState), TrainError> {
     let path = ckpt.join(OPTIMIZER);
-    let optimizer = optimizer
-        .load(&path)
-        .map_err(|e| TrainError::Io { path: path.display().to_string(), message: e.to_string() })?;
+    let optimizer = optimizer.load(&path).map_err(|source| TrainError::OptimizerRecord { action: "loading", path, source })?;
     let path = ckpt.join(STATE);
-    let text = fs::read_to_string(&path).map_err(io(&path))?;
-    let state = serde_json::from_str(&text).map_err(|e| TrainError::Io { path: path.display().to_string(), message: e.to_string() })?;
+    let text = fs::read_to_string(&path).map_err(TrainError::io("reading", &path))?;
+    let state = serde_json::from_str(&text).map_err(|source| TrainError::Json { path, source })?;
     Ok((optimizer, state))
 }

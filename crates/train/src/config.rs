@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use ramdepth_model::RamDepthConfig;
 use serde::{Deserialize, Serialize};
 
-use crate::error::TrainError;
+use crate::error::{ConfigError, InvalidValue, TrainError};
 use crate::schedule::Schedule;
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -49,9 +49,9 @@ pub struct ModelSection {
 }
 
 impl ModelSection {
-    pub fn resolve(&self) -> Result<RamDepthConfig, String> {
+    pub fn resolve(&self) -> Result<RamDepthConfig, InvalidValue> {
         let mut c = RamDepthConfig::preset(&self.preset)
-            .ok_or_else(|| format!("model.preset: unknown preset `{}` (expected `paper` or `tiny`)", self.preset))?;
+            .ok_or_else(|| InvalidValue(format!("model.preset: unknown preset `{}` (expected `paper` or `tiny`)", self.preset)))?;
         if let Some(v) = self.deformable {
             c.deformable = v;
         }
@@ -63,7 +63,7 @@ impl ModelSection {
         }
         if let Some(v) = self.initial_step {
             if !v.is_finite() {
-                return Err(format!("model.initial_step is {v}, expected a finite number"));
+                return Err(InvalidValue(format!("model.initial_step is {v}, expected a finite number")));
             }
             c.initial_step = Some(v);
         }
@@ -178,11 +178,11 @@ pub struct GenerateSection {
 
 impl GenerateSection {
     /// The scene kind and rig, or an error naming the key.
-    pub fn kind_and_rig(&self) -> Result<(ramdepth_data::SceneKind, ramdepth_data::Rig), String> {
-        let kind = self.scene.parse().map_err(|e: String| format!("data.generate.scene: {e}"))?;
-        let rig: ramdepth_data::Rig = self.rig.parse().map_err(|e: String| format!("data.generate.rig: {e}"))?;
+    pub fn kind_and_rig(&self) -> Result<(ramdepth_data::SceneKind, ramdepth_data::Rig), InvalidValue> {
+        let kind = self.scene.parse().map_err(|e: String| InvalidValue(format!("data.generate.scene: {e}")))?;
+        let rig: ramdepth_data::Rig = self.rig.parse().map_err(|e: String| InvalidValue(format!("data.generate.rig: {e}")))?;
         if rig.needs_ground() && kind != ramdepth_data::SceneKind::GroundBoxes {
-            return Err(format!("data.generate.rig = \"{}\" needs scene = \"ground-boxes\"", self.rig));
+            return Err(InvalidValue(format!("data.generate.rig = \"{}\" needs scene = \"ground-boxes\"", self.rig)));
         }
         Ok((kind, rig))
     }
@@ -282,18 +282,19 @@ fn default_max_nonfinite() -> usize {
 
 impl RunConfig {
     /// Parses and checks a run config file.
-    pub fn from_file(path: &Path) -> Result<Self, TrainError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| TrainError::Config { path: path.display().to_string(), message: e.to_string() })?;
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
         Self::from_toml(&text, path)
     }
 
-    pub fn from_toml(text: &str, path: &Path) -> Result<Self, TrainError> {
-        let err = |message: String| TrainError::Config { path: path.display().to_string(), message };
-        let config: RunConfig = toml::from_str(text).map_err(|e| err(e.to_string()))?;
-        config.model.resolve().map_err(err)?;
+    pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let invalid = ConfigError::invalid(path);
+        let err = |message: String| invalid(InvalidValue(message));
+        let config: RunConfig = toml::from_str(text).map_err(|source| ConfigError::Parse { path: path.to_path_buf(), source })?;
+        config.model.resolve().map_err(&invalid)?;
         let d = &config.data;
-        ramdepth_model::model::check_input_size(d.height, d.width).map_err(|m| err(format!("data.height/width: {m}")))?;
+        ramdepth_model::model::check_input_size(d.height, d.width)
+            .map_err(|source| ConfigError::Model { path: path.to_path_buf(), key: "data.height/width", source })?;
         if d.sources == 0 || d.iterations == 0 {
             return Err(err("data.sources and data.iterations must be at least 1".into()));
         }
@@ -301,7 +302,7 @@ impl RunConfig {
             return Err(err("data.protocol = \"stereo\" needs kind = \"unreal\" and sources = 1".into()));
         }
         if let Some(g) = &d.generate {
-            g.kind_and_rig().map_err(err)?;
+            g.kind_and_rig().map_err(&invalid)?;
             if let Some([a, b]) = g.scale {
                 if !(a > 0.0 && a <= b && b.is_finite()) {
                     return Err(err(format!("data.generate.scale is [{a}, {b}], expected 0 < min ≤ max")));
@@ -337,7 +338,7 @@ impl RunConfig {
 
     /// The (inner, non-autodiff) device at the configured precision.
     pub fn inner_device(&self) -> Result<burn::tensor::Device, TrainError> {
-        ramdepth_model::device::device_with_precision(&self.device, &self.precision).map_err(|e| TrainError::Other(e.to_string()))
+        Ok(ramdepth_model::device::device_with_precision(&self.device, &self.precision)?)
     }
 
     pub fn to_toml(&self) -> String {
@@ -348,6 +349,7 @@ impl RunConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::error::chain;
 
     const GOOD: &str = r#"
 name = "t"
@@ -377,7 +379,7 @@ checkpoint_every = 5
     #[test]
     fn unknown_key_names_the_key_the_file_and_the_line() {
         let bad = GOOD.replace("steps = 10", "stepz = 10");
-        let e = RunConfig::from_toml(&bad, Path::new("bad.toml")).unwrap_err().to_string();
+        let e = chain(&RunConfig::from_toml(&bad, Path::new("bad.toml")).unwrap_err());
         assert!(e.contains("bad.toml") && e.contains("stepz") && e.contains("line"), "{e}");
     }
 
@@ -385,7 +387,7 @@ checkpoint_every = 5
     fn optim_keys_left_out_take_the_papers_values() {
         let c = RunConfig::from_toml(&format!("{GOOD}[optim]\nlr = 5e-4\n"), Path::new("o.toml")).unwrap();
         assert_eq!((c.optim.lr, c.optim.weight_decay, c.optim.clip_norm, c.optim.gamma), (5e-4, 1e-5, 1.0, 0.8));
-        let e = RunConfig::from_toml(&format!("{GOOD}[optim]\nlr = 5e-4\nbeta = 0.9\n"), Path::new("o.toml")).unwrap_err().to_string();
+        let e = chain(&RunConfig::from_toml(&format!("{GOOD}[optim]\nlr = 5e-4\nbeta = 0.9\n"), Path::new("o.toml")).unwrap_err());
         assert!(e.contains("beta") && e.contains("o.toml"), "{e}");
     }
 
@@ -442,8 +444,8 @@ checkpoint_every = 5
     #[test]
     fn wrong_type_is_an_error() {
         let bad = GOOD.replace("sources = 2", "sources = \"two\"");
-        let e = RunConfig::from_toml(&bad, Path::new("bad.toml")).unwrap_err().to_string();
-        assert!(e.contains("sources"), "{e}");
+        let e = chain(&RunConfig::from_toml(&bad, Path::new("bad.toml")).unwrap_err());
+        assert!(e.contains("bad.toml") && e.contains("sources"), "{e}");
     }
 
     #[test]
@@ -465,7 +467,7 @@ mod shipped {
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
             if path.extension().is_some_and(|e| e == "toml") {
-                RunConfig::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
+                RunConfig::from_file(&path).unwrap_or_else(|e| panic!("{}", crate::error::chain(&e)));
                 n += 1;
             }
         }

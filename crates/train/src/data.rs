@@ -16,12 +16,8 @@ use ramdepth_data::{
 use ramdepth_model::Views;
 
 use crate::config::{DataSection, DatasetKind, GenerateSection};
-use crate::error::TrainError;
+use crate::error::{ConfigError, TrainError};
 use crate::trainer::{Batch, BatchSource, ValSample};
-
-fn data_err(e: ramdepth_data::DataError) -> TrainError {
-    TrainError::Data(e.to_string())
-}
 
 fn split(name: &str) -> Split {
     match name {
@@ -52,7 +48,7 @@ pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&Gen
         DatasetKind::Tartanair => Format::TartanAir,
         DatasetKind::Unreal => Format::UnrealStereo4k,
     };
-    let (kind, rig) = g.kind_and_rig().map_err(|message| TrainError::Config { path: root.display().to_string(), message })?;
+    let (kind, rig) = g.kind_and_rig().map_err(ConfigError::invalid(root))?;
     let config = SynthConfig {
         scenes: g.scenes,
         views: g.views,
@@ -66,7 +62,7 @@ pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&Gen
         rig,
         ..SynthConfig::default()
     };
-    ramdepth_data::write_dataset(format, &config, root).map_err(data_err)?;
+    ramdepth_data::write_dataset(format, &config, root)?;
     Ok(true)
 }
 
@@ -104,17 +100,17 @@ pub fn open_dataset(data: &DataSection, split_name: &str) -> Result<Arc<dyn Mult
 pub fn open_spec(spec: &DatasetSpec) -> Result<Arc<dyn MultiViewDataset>, TrainError> {
     let (root, s, n) = (spec.root.clone(), split(&spec.split), spec.sources);
     Ok(match spec.kind {
-        DatasetKind::Blendedmvs => Arc::new(BlendedMvs::open(BlendedMvsOptions { num_sources: n, ..BlendedMvsOptions::new(root, s) }).map_err(data_err)?),
+        DatasetKind::Blendedmvs => Arc::new(BlendedMvs::open(BlendedMvsOptions { num_sources: n, ..BlendedMvsOptions::new(root, s) })?),
         DatasetKind::Dtu => {
             let depth = if spec.dtu_raw_depth { DtuDepthSource::DepthsRaw } else { DtuDepthSource::Depths };
-            Arc::new(Dtu::open(DtuOptions { num_sources: n, depth, ..DtuOptions::new(root, s) }).map_err(data_err)?)
+            Arc::new(Dtu::open(DtuOptions { num_sources: n, depth, ..DtuOptions::new(root, s) })?)
         }
-        DatasetKind::Tartanair => Arc::new(TartanAir::open(TartanAirOptions { num_sources: n, ..TartanAirOptions::new(root, s) }).map_err(data_err)?),
+        DatasetKind::Tartanair => Arc::new(TartanAir::open(TartanAirOptions { num_sources: n, ..TartanAirOptions::new(root, s) })?),
         DatasetKind::Unreal => {
             let protocol = if spec.stereo { UnrealProtocol::Stereo } else { UnrealProtocol::Video { successor: spec.successor } };
             let options =
                 if spec.quarter_png { UnrealOptions::ramdepth_quarter(root, s, protocol) } else { UnrealOptions::new(root, s, protocol) };
-            Arc::new(UnrealStereo4k::open(UnrealOptions { num_sources: n, ..options }).map_err(data_err)?)
+            Arc::new(UnrealStereo4k::open(UnrealOptions { num_sources: n, ..options })?)
         }
     })
 }
@@ -152,13 +148,13 @@ pub struct LoaderSource {
 impl LoaderSource {
     pub fn new(dataset: Arc<dyn MultiViewDataset>, data: &DataSection, batch_size: usize, seed: u64) -> Result<Self, TrainError> {
         if dataset.is_empty() {
-            return Err(TrainError::Data(format!("{}: the training split has no sample", data.root.display())));
+            return Err(TrainError::EmptySplit { root: data.root.clone() });
         }
         let pipeline = pipeline(data, true);
         let config = LoaderConfig { batch_size, workers: data.workers, shuffle: true, seed, drop_last: true, prefetch: 4 };
         let loader = SampleLoader::new(dataset, pipeline.clone(), config);
         if loader.num_batches() == 0 {
-            return Err(TrainError::Data(format!("{}: fewer samples than one batch", data.root.display())));
+            return Err(TrainError::SmallerThanBatch { root: data.root.clone(), batch_size });
         }
         Ok(Self { loader, batcher: MultiViewBatcher::default(), pipeline, seed, current: None })
     }
@@ -169,9 +165,8 @@ impl LoaderSource {
         let samples = ids
             .iter()
             .map(|&i| self.pipeline.apply(self.loader.dataset().sample(i)?, &mut sample_rng(self.seed, epoch, i)))
-            .collect::<ramdepth_data::Result<Vec<_>>>()
-            .map_err(data_err)?;
-        self.batcher.prepare(&samples).map_err(data_err)
+            .collect::<ramdepth_data::Result<Vec<_>>>()?;
+        Ok(self.batcher.prepare(&samples)?)
     }
 }
 
@@ -187,7 +182,7 @@ impl BatchSource for LoaderSource {
         let host = match &mut self.current {
             Some((e, next, iter)) if *e == epoch && *next == index => {
                 *next += 1;
-                iter.next().ok_or_else(|| TrainError::Data("loader ended early".into()))?.map_err(data_err)?
+                iter.next().ok_or(TrainError::LoaderEnded { step })??
             }
             _ => self.load_direct(epoch, index)?,
         };
@@ -214,8 +209,8 @@ pub struct Prepared {
 /// Runs `sample` through `pipeline` (deterministically: crops, if any,
 /// use the rng of index `i`) and the batcher.
 pub fn prepare_sample(sample: MultiViewSample, pipeline: &Pipeline, i: usize, device: &Device) -> Result<Prepared, TrainError> {
-    let sample = pipeline.apply(sample, &mut sample_rng(0, 0, i)).map_err(data_err)?;
-    let host = MultiViewBatcher::default().prepare(std::slice::from_ref(&sample)).map_err(data_err)?;
+    let sample = pipeline.apply(sample, &mut sample_rng(0, 0, i))?;
+    let host = MultiViewBatcher::default().prepare(std::slice::from_ref(&sample))?;
     let scale = host.scales[0] as f32;
     let gt: Vec<f32> = host.depth.iter().map(|d| d * scale).collect();
     Ok(Prepared { views: to_batch(host, device).views, gt, scale, sample })
@@ -225,15 +220,12 @@ pub fn prepare_sample(sample: MultiViewSample, pipeline: &Pipeline, i: usize, de
 /// its cameras kept: what matching sees when the sources show something else.
 pub fn with_foreign_sources(sample: &MultiViewSample, donor: &MultiViewSample) -> Result<MultiViewSample, TrainError> {
     if (donor.width(), donor.height()) != (sample.width(), sample.height()) || donor.sources.is_empty() {
-        return Err(TrainError::Data(format!(
-            "{}: foreign sources from {} are {}×{}, the sample {}×{}",
-            sample.id,
-            donor.id,
-            donor.width(),
-            donor.height(),
-            sample.width(),
-            sample.height()
-        )));
+        return Err(TrainError::ForeignSize {
+            sample: sample.id.to_string(),
+            donor: donor.id.to_string(),
+            donor_size: (donor.width(), donor.height()),
+            sample_size: (sample.width(), sample.height()),
+        });
     }
     let mut out = sample.clone();
     for (k, s) in out.sources.iter_mut().enumerate() {
@@ -255,13 +247,12 @@ pub fn validation_samples(dataset: &dyn MultiViewDataset, data: &DataSection, de
     let count = data.val_samples.map_or(dataset.len(), |n| n.min(dataset.len()));
     (0..count)
         .map(|i| {
-            let sample = dataset.sample(i).map_err(data_err)?;
+            let sample = dataset.sample(i)?;
             let foreign = match data.val_foreign {
                 false => None,
                 true => {
-                    let j = donor_index(dataset, i)
-                        .ok_or_else(|| TrainError::Data("data.val_foreign needs validation samples of at least two scenes".into()))?;
-                    let donor = dataset.sample(j).map_err(data_err)?;
+                    let j = donor_index(dataset, i).ok_or(TrainError::OneScene { setting: "data.val_foreign" })?;
+                    let donor = dataset.sample(j)?;
                     Some(prepare_sample(with_foreign_sources(&sample, &donor)?, &pipeline, i, device)?.views)
                 }
             };
@@ -276,7 +267,7 @@ pub fn validation_samples(dataset: &dyn MultiViewDataset, data: &DataSection, de
 pub fn prepare(data: &DataSection, batch_size: usize, seed: u64, device: &Device) -> Result<(LoaderSource, Vec<ValSample>), TrainError> {
     ensure_generated(data)?;
     if !Path::new(&data.root).exists() {
-        return Err(TrainError::Data(format!("{}: dataset root does not exist", data.root.display())));
+        return Err(TrainError::NoDatasetRoot { root: data.root.clone() });
     }
     let train = open_dataset(data, &data.train_split)?;
     let val = open_dataset(data, &data.val_split)?;

@@ -1,19 +1,148 @@
-//! Errors of the training layer; each names the file (and key) at fault.
+//! Errors of the training layer. Each names the file (and key) at fault; an
+//! error from below (I/O, TOML, JSON, the data and model crates, burn's
+//! records) is kept as the source, not repeated in the message, so that a
+//! report of the whole chain reads each cause once.
+
+use std::path::{Path, PathBuf};
+
+use burn::store::burn_pack;
+use burn::store::RecordError;
+use ramdepth_data::DataError;
+use ramdepth_model::ModelError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
-    #[error("{path}: {message}")]
-    Io { path: String, message: String },
-    #[error("{path}: {message}")]
-    Config { path: String, message: String },
-    #[error("{path}: checkpoint of another model: {message}")]
-    ConfigMismatch { path: String, message: String },
-    #[error("{0}")]
-    Data(String),
-    #[error("{0}")]
-    Weights(#[from] ramdepth_model::WeightsError),
-    #[error("stopped after {count} consecutive non-finite steps (last good checkpoint: {last_checkpoint})")]
-    NonFinite { count: usize, last_checkpoint: String },
-    #[error("{0}")]
-    Other(String),
+    /// A file or folder that could not be read, written, created or removed.
+    #[error("{action} {}", path.display())]
+    Io {
+        /// What was being done: "reading", "writing", "creating", …
+        action: &'static str,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// A checkpoint's JSON (its model config or train state).
+    #[error("parsing {}", path.display())]
+    Json {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{}: no such checkpoint", path.display())]
+    NoCheckpoint { path: PathBuf },
+    #[error("{}: checkpoint of another model: {message}", path.display())]
+    ConfigMismatch { path: PathBuf, message: String },
+    /// A model record (burnpack) that could not be saved or loaded.
+    #[error("{action} the model record {}", path.display())]
+    ModelRecord {
+        /// "saving" or "loading".
+        action: &'static str,
+        path: PathBuf,
+        #[source]
+        source: burn_pack::Error,
+    },
+    /// The optimizer state of a checkpoint that could not be saved or loaded.
+    #[error("{action} the optimizer state {}", path.display())]
+    OptimizerRecord {
+        /// "saving" or "loading".
+        action: &'static str,
+        path: PathBuf,
+        #[source]
+        source: RecordError,
+    },
+    #[error(transparent)]
+    Data(#[from] DataError),
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error("{}: dataset root does not exist", root.display())]
+    NoDatasetRoot { root: PathBuf },
+    #[error("{}: the training split has no sample", root.display())]
+    EmptySplit { root: PathBuf },
+    #[error("{}: fewer samples than one batch of {batch_size}", root.display())]
+    SmallerThanBatch { root: PathBuf, batch_size: usize },
+    #[error("the loader ended before step {step}")]
+    LoaderEnded { step: usize },
+    /// Foreign sources (`data.val_foreign`, `foreign_sources`) of another size.
+    #[error("{sample}: foreign sources from {donor} are {}×{}, the sample {}×{}", donor_size.0, donor_size.1, sample_size.0, sample_size.1)]
+    ForeignSize { sample: String, donor: String, donor_size: (usize, usize), sample_size: (usize, usize) },
+    /// Foreign sources asked for (by the named setting) where every sample
+    /// shows the same scene.
+    #[error("{setting} needs samples of at least two scenes")]
+    OneScene { setting: &'static str },
+    #[error("the ndarray backend has no backward for bilinear interpolation, which `convex_upsampling = false` trains through: use flex or wgpu")]
+    NoBilinearBackward,
+    #[error("--resume: no checkpoint in {}", dir.display())]
+    NothingToResume { dir: PathBuf },
+    #[error("{} already holds checkpoints ({}): pass --resume to continue, or choose another run name", run_dir.display(), checkpoint.display())]
+    RunExists { run_dir: PathBuf, checkpoint: PathBuf },
+    #[error(
+        "stopped after {count} consecutive non-finite steps (last good checkpoint: {})",
+        last_checkpoint.as_deref().map_or("none".into(), Path::to_string_lossy)
+    )]
+    NonFinite { count: usize, last_checkpoint: Option<PathBuf> },
+}
+
+impl TrainError {
+    /// Turns an I/O error on `path` into [`TrainError::Io`].
+    pub fn io<'a>(action: &'static str, path: &'a Path) -> impl FnOnce(std::io::Error) -> Self + 'a {
+        move |source| Self::Io { action, path: path.to_path_buf(), source }
+    }
+}
+
+/// Errors of a TOML config (a run or an evaluation description), naming the
+/// file and, where it is about one value, the key.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("reading {}", path.display())]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// Not TOML, an unknown key or a wrong type (the source names line and key).
+    #[error("parsing {}", path.display())]
+    Parse {
+        path: PathBuf,
+        #[source]
+        source: toml::de::Error,
+    },
+    /// A value that parses but cannot work.
+    #[error("{}: {problem}", path.display())]
+    Invalid { path: PathBuf, problem: InvalidValue },
+    /// A value the model refuses (`data.height/width` not a multiple of 8).
+    #[error("{}: {key}", path.display())]
+    Model {
+        path: PathBuf,
+        key: &'static str,
+        #[source]
+        source: ModelError,
+    },
+}
+
+impl ConfigError {
+    /// Turns what is wrong with a value of the config at `path` into
+    /// [`ConfigError::Invalid`].
+    pub fn invalid(path: &Path) -> impl Fn(InvalidValue) -> Self + '_ {
+        move |problem| Self::Invalid { path: path.to_path_buf(), problem }
+    }
+}
+
+/// What is wrong with one value of a config, its key named
+/// (`model.preset: unknown preset …`).
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct InvalidValue(pub String);
+
+/// An error and its causes, each once, as one line: what a test looks for.
+#[cfg(test)]
+pub(crate) fn chain(error: &dyn std::error::Error) -> String {
+    let mut out = error.to_string();
+    let mut cause = error.source();
+    while let Some(e) = cause {
+        out += &format!(": {e}");
+        cause = e.source();
+    }
+    out
 }

@@ -32,7 +32,7 @@ fn header(title: &str) -> String {
 }
 
 fn write(out: &Path, svg: String) -> Result<(), TrainError> {
-    std::fs::write(out, svg).map_err(|e| TrainError::Io { path: out.display().to_string(), message: e.to_string() })
+    std::fs::write(out, svg).map_err(TrainError::io("writing", out))
 }
 
 /// Several series on shared axes (e.g. error against number of views),
@@ -64,7 +64,7 @@ pub fn line_chart(title: &str, x_label: &str, series: &[(&str, &str, Vec<(f64, f
 /// Reads the JSONL log and writes the SVG: training loss (blue, left
 /// scale) and validation MAE (orange, right scale) against the step.
 pub fn plot_curves(log: &Path, out: &Path) -> Result<(), TrainError> {
-    let text = std::fs::read_to_string(log).map_err(|e| TrainError::Io { path: log.display().to_string(), message: e.to_string() })?;
+    let text = std::fs::read_to_string(log).map_err(TrainError::io("reading", log))?;
     let (mut loss, mut mae, mut foreign) = (Vec::new(), Vec::new(), Vec::new());
     for line in text.lines() {
         let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else { continue };

@@ -144,16 +144,15 @@ pub fn train(
     options: &StartOptions,
 ) -> Result<TrainReport, TrainError> {
     if config.device == "ndarray" && !model_config.convex_upsampling {
-        return Err(TrainError::Other(
-            "the ndarray backend has no backward for bilinear interpolation, which `convex_upsampling = false` trains through: use flex or wgpu".into(),
-        ));
+        return Err(TrainError::NoBilinearBackward);
     }
     let device = config.inner_device()?.autodiff();
     let run_dir = config.run_dir();
     let ckpt_dir = run_dir.join("checkpoints");
-    std::fs::create_dir_all(&ckpt_dir).map_err(|e| TrainError::Io { path: ckpt_dir.display().to_string(), message: e.to_string() })?;
+    std::fs::create_dir_all(&ckpt_dir).map_err(TrainError::io("creating", &ckpt_dir))?;
     let run_toml = config.to_toml();
-    std::fs::write(run_dir.join("config.toml"), &run_toml).map_err(|e| TrainError::Io { path: run_dir.display().to_string(), message: e.to_string() })?;
+    let run_config = run_dir.join("config.toml");
+    std::fs::write(&run_config, &run_toml).map_err(TrainError::io("writing", &run_config))?;
 
     device.seed(config.seed);
     let mut model = model_config.init(&device);
@@ -167,14 +166,8 @@ pub fn train(
             resumed_average = checkpoint::load_checkpoint_average(ckpt, model_config, &device)?;
             (optim, state) = checkpoint::load_checkpoint_state(ckpt, optim)?;
         }
-        (None, true, _) => return Err(TrainError::Other(format!("--resume: no checkpoint in {}", ckpt_dir.display()))),
-        (Some(ckpt), false, _) => {
-            return Err(TrainError::Other(format!(
-                "{} already holds checkpoints ({}): pass --resume to continue, or choose another run name",
-                run_dir.display(),
-                ckpt.display()
-            )))
-        }
+        (None, true, _) => return Err(TrainError::NothingToResume { dir: ckpt_dir }),
+        (Some(ckpt), false, _) => return Err(TrainError::RunExists { run_dir, checkpoint: ckpt.clone() }),
         (None, false, Some(init)) => model = init.clone(),
         (None, false, None) => {}
     }
@@ -187,7 +180,7 @@ pub fn train(
     };
 
     let log_path = run_dir.join("metrics.jsonl");
-    let mut log = OpenOptions::new().create(true).append(true).open(&log_path).map_err(|e| TrainError::Io { path: log_path.display().to_string(), message: e.to_string() })?;
+    let mut log = OpenOptions::new().create(true).append(true).open(&log_path).map_err(TrainError::io("opening", &log_path))?;
     let val_iterations = config.data.val_iterations.unwrap_or(10 * config.data.sources);
     let initial_validation = if state.step == 0 { validate(&model, val, val_iterations) } else { None };
     let initial_foreign = if state.step == 0 { validate_foreign(&model, val, val_iterations) } else { None };
@@ -231,8 +224,8 @@ pub fn train(
             nonfinite_run += 1;
             bar.println(format!("warning: step {step}: non-finite loss {loss_value} or gradient norm {norm}; step skipped"));
             if nonfinite_run >= config.train.max_nonfinite {
-                let last = checkpoint::step_checkpoints(&ckpt_dir).pop().map_or("none".into(), |p| p.display().to_string());
-                return Err(TrainError::NonFinite { count: nonfinite_run, last_checkpoint: last });
+                let last_checkpoint = checkpoint::step_checkpoints(&ckpt_dir).pop();
+                return Err(TrainError::NonFinite { count: nonfinite_run, last_checkpoint });
             }
         }
         state.step += 1;
