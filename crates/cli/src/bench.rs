@@ -4,6 +4,7 @@
 
 use std::time::Instant;
 
+use anyhow::{Context, Result};
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
@@ -37,11 +38,10 @@ pub struct Args {
     train: String,
 }
 
-fn size(s: &str) -> Result<(usize, usize), String> {
-    let (h, w) = s.split_once('x').ok_or(format!("size `{s}` is not HxW"))?;
-    let p = |v: &str| v.parse::<usize>().map_err(|_| format!("size `{s}` is not HxW"));
-    let (h, w) = (p(h)?, p(w)?);
-    ramdepth_model::model::check_input_size(h, w).map_err(|e| e.to_string())?;
+fn size(s: &str) -> Result<(usize, usize)> {
+    let parse = |v: &str| v.parse::<usize>().ok();
+    let (h, w) = s.split_once('x').and_then(|(h, w)| Some((parse(h)?, parse(w)?))).with_context(|| format!("size `{s}` is not HxW"))?;
+    ramdepth_model::model::check_input_size(h, w).with_context(|| format!("size `{s}`"))?;
     Ok((h, w))
 }
 
@@ -49,9 +49,10 @@ fn print(r: &BenchResult) {
     println!("| {} | {:.2} s | {:.1} GFLOP/s | {:.2} GiB |", r.name, r.seconds, r.gflops_per_s, r.peak_gib);
 }
 
-pub fn run(args: Args) -> Result<(), String> {
-    let device = ramdepth_model::device::device_with_precision(&args.device, &args.precision).map_err(|e| e.to_string())?;
-    let config = RamDepthConfig::preset(&args.model).ok_or(format!("unknown model preset `{}`", args.model))?;
+pub fn run(args: Args) -> Result<()> {
+    let device = ramdepth_model::device::device_with_precision(&args.device, &args.precision)
+        .with_context(|| format!("--device {} --precision {}", args.device, args.precision))?;
+    let config = RamDepthConfig::preset(&args.model).with_context(|| format!("unknown model preset `{}`", args.model))?;
     println!(
         "model {}, device {} ({}), median of {} runs; convolutions: {}",
         args.model,

@@ -1,3 +1,4 @@
+use anyhow::{Context, Result};
 use burn::tensor::{Tensor, TensorData};
 use ramdepth_model::{device_by_name, RamDepthConfig, Views};
 
@@ -50,16 +51,16 @@ fn generated_views(args: &Args, device: &burn::tensor::Device) -> Views {
     }
 }
 
-pub fn run(args: Args) -> Result<(), String> {
-    let device = device_by_name(&args.device).map_err(|e| e.to_string())?;
-    ramdepth_model::model::check_input_size(args.height, args.width).map_err(|e| e.to_string())?;
-    let config = RamDepthConfig::preset(&args.model).ok_or(format!("unknown model preset `{}`", args.model))?;
+pub fn run(args: Args) -> Result<()> {
+    let device = device_by_name(&args.device).with_context(|| format!("--device {}", args.device))?;
+    ramdepth_model::model::check_input_size(args.height, args.width).with_context(|| format!("--height {} --width {}", args.height, args.width))?;
+    let config = RamDepthConfig::preset(&args.model).with_context(|| format!("unknown model preset `{}`", args.model))?;
     device.seed(args.seed);
     let model = config.init(&device);
     let views = generated_views(&args, &device);
     let start = std::time::Instant::now();
     let prediction = model.infer_normalized(&views, args.iterations);
-    let depth = prediction.depth().try_to_vec_as::<f32>().map_err(|e| format!("{e:?}"))?;
+    let depth = prediction.depth().try_to_vec_as::<f32>().context("reading the predicted depth")?;
     let elapsed = start.elapsed().as_secs_f64();
     let (min, max) = depth.iter().fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
     let mean = depth.iter().sum::<f32>() / depth.len() as f32;
@@ -67,7 +68,7 @@ pub fn run(args: Args) -> Result<(), String> {
     println!("input: {}×{}, {} sources, {} iterations, device {}", args.width, args.height, args.sources, args.iterations, args.device);
     println!("true depth of the generated plane: 2.0");
     println!("predicted depth: min {min:.4}  mean {mean:.4}  max {max:.4}   ({elapsed:.2} s)");
-    let scores = prediction.scores.try_to_vec_as::<f32>().map_err(|e| format!("{e:?}"))?;
+    let scores = prediction.scores.try_to_vec_as::<f32>().context("reading the keyframe scores")?;
     println!("keyframe ranking (best first):");
     for (rank, i) in prediction.ranking()[0].iter().enumerate() {
         println!("  {}. source {i}  score {:.5}", rank + 1, scores[*i]);

@@ -1,5 +1,6 @@
 use std::path::PathBuf;
 
+use anyhow::{Context, Result};
 use ramdepth_apps::eval::{report_table, run_eval, EvalConfig};
 use ramdepth_apps::interchange::load_model;
 
@@ -25,8 +26,9 @@ pub struct Args {
     quiet: bool,
 }
 
-pub fn run(args: Args) -> Result<(), String> {
-    let mut config = EvalConfig::from_file(&args.config).map_err(|e| e.to_string())?;
+pub fn run(args: Args) -> Result<()> {
+    let mut config = EvalConfig::from_file(&args.config)?;
+    let device_from = if args.device.is_some() { "--device".to_string() } else { format!("the device of {}", args.config.display()) };
     if let Some(d) = args.device {
         config.device = d;
     }
@@ -34,9 +36,9 @@ pub fn run(args: Args) -> Result<(), String> {
     if args.max_samples.is_some() {
         config.data.max_samples = args.max_samples;
     }
-    let device = ramdepth_model::device_by_name(&config.device).map_err(|e| e.to_string())?;
-    let expected = config.model.as_ref().map(|m| m.resolve()).transpose().map_err(|e| e.to_string())?;
-    let (model, _) = load_model(&args.checkpoint, expected.as_ref(), &device).map_err(|e| e.to_string())?;
+    let device = ramdepth_model::device_by_name(&config.device).context(device_from)?;
+    let expected = config.model.as_ref().map(|m| m.resolve()).transpose().with_context(|| format!("the [model] of {}", args.config.display()))?;
+    let (model, _) = load_model(&args.checkpoint, expected.as_ref(), &device).context("loading the weights")?;
     println!(
         "evaluating {} ({} parameters) on {:?} `{}` at {}: {} sources, {} iterations, metrics in {}",
         args.checkpoint.display(),
@@ -48,7 +50,7 @@ pub fn run(args: Args) -> Result<(), String> {
         config.iterations(),
         config.unit()
     );
-    let report = run_eval(&config, &model, &args.checkpoint, args.quiet).map_err(|e| e.to_string())?;
+    let report = run_eval(&config, &model, &args.checkpoint, args.quiet).with_context(|| format!("evaluating {}", args.checkpoint.display()))?;
     println!("\n{}", report_table(&report));
     if report.images_without_valid_pixels > 0 {
         println!("{} image(s) without a valid ground-truth pixel were left out", report.images_without_valid_pixels);

@@ -1,5 +1,6 @@
 use std::path::PathBuf;
 
+use anyhow::{Context, Result};
 use ramdepth_apps::interchange::{export, load_model};
 
 #[derive(clap::Args)]
@@ -18,15 +19,15 @@ pub struct Args {
     model: Option<String>,
 }
 
-pub fn run(args: Args) -> Result<(), String> {
+pub fn run(args: Args) -> Result<()> {
     let expected = args
         .model
         .as_deref()
-        .map(|m| ramdepth_model::RamDepthConfig::preset(m).ok_or(format!("--model: unknown preset `{m}` (expected tiny or paper)")))
+        .map(|m| ramdepth_model::RamDepthConfig::preset(m).with_context(|| format!("--model: unknown preset `{m}` (expected tiny or paper)")))
         .transpose()?;
-    let device = ramdepth_model::device_by_name("flex").map_err(|e| e.to_string())?;
-    let (model, config) = load_model(&args.checkpoint, expected.as_ref(), &device).map_err(|e| e.to_string())?;
-    for path in export(&model, &config, &args.out).map_err(|e| e.to_string())? {
+    let device = ramdepth_model::device_by_name("flex")?;
+    let (model, config) = load_model(&args.checkpoint, expected.as_ref(), &device).context("loading the weights")?;
+    for path in export(&model, &config, &args.out).context("exporting")? {
         println!("written {}", path.display());
     }
     println!("{} parameters; PyTorch: model.load_state_dict(safetensors.torch.load_file(\"{}\"))", model.parameter_count(), args.out.display());

@@ -68,7 +68,8 @@ fn main() {
         Command::Synth(args) => synth::run(args),
     };
     if let Err(e) = result {
-        eprintln!("error: {e}");
+        // The whole chain: what was being done, then each cause.
+        eprintln!("error: {e:#}");
         std::process::exit(1);
     }
 }

@@ -1,5 +1,6 @@
 use std::path::PathBuf;
 
+use anyhow::{bail, Context, Result};
 use ramdepth_apps::eval::EvalConfig;
 use ramdepth_apps::predict::{predict_scene, write_depth, Outputs, PredictOptions};
 use ramdepth_apps::rank::infer_ranked;
@@ -66,7 +67,7 @@ pub struct Args {
     quiet: bool,
 }
 
-fn outputs(formats: &[String]) -> Result<Outputs, String> {
+fn outputs(formats: &[String]) -> Result<Outputs> {
     let mut o = Outputs { pfm: false, exr: false, npy: false, png: false };
     for f in formats {
         match f.as_str() {
@@ -74,21 +75,21 @@ fn outputs(formats: &[String]) -> Result<Outputs, String> {
             "exr" => o.exr = true,
             "npy" => o.npy = true,
             "png" => o.png = true,
-            other => return Err(format!("--formats: unknown format `{other}` (expected pfm, exr, npy, png)")),
+            other => bail!("--formats: unknown format `{other}` (expected pfm, exr, npy, png)"),
         }
     }
     Ok(o)
 }
 
-pub fn run(args: Args) -> Result<(), String> {
+pub fn run(args: Args) -> Result<()> {
     let (model, _, device) = args.weights.load()?;
     let outputs = outputs(&args.formats)?;
-    let size = args.size.as_deref().map(size).transpose()?;
+    let size = args.size.as_deref().map(size).transpose().context("--size")?;
     if let Some(config) = &args.config {
         return predict_sample(&args, config, &model, &device, outputs);
     }
-    let colmap = args.colmap.as_ref().ok_or("give --colmap DIR (a COLMAP text model) or --config EVAL.toml --sample I")?;
-    let scene = ColmapScene::open(colmap, &images_dir(colmap, args.images.as_deref())?).map_err(|e| e.to_string())?;
+    let colmap = args.colmap.as_ref().context("give --colmap DIR (a COLMAP text model) or --config EVAL.toml --sample I")?;
+    let scene = ColmapScene::open(colmap, &images_dir(colmap, args.images.as_deref())?).context("opening the COLMAP model")?;
     let options = PredictOptions {
         sources: args.sources,
         candidates: args.candidates,
@@ -106,7 +107,7 @@ pub fn run(args: Args) -> Result<(), String> {
         quiet: args.quiet,
     };
     println!("predicting {} view(s) of {} with {} sources each", if args.reference.is_empty() { scene.len() } else { args.reference.len() }, scene.name(), args.sources);
-    let report = predict_scene(&model, &scene, &options, &args.out, &device).map_err(|e| e.to_string())?;
+    let report = predict_scene(&model, &scene, &options, &args.out, &device).with_context(|| format!("predicting {}", scene.name()))?;
     println!("| view | sources (by keyframe score) | median depth |\n|---|---|---|");
     for v in &report.views {
         let sources: Vec<String> = v.sources.iter().map(|s| format!("{} ({:.3})", s.view, s.score)).collect();
@@ -123,20 +124,20 @@ pub fn run(args: Args) -> Result<(), String> {
 }
 
 /// A dataset sample: depth files and, where the sample has ground truth, its metrics.
-fn predict_sample(args: &Args, config: &std::path::Path, model: &ramdepth_model::RamDepth, device: &burn::tensor::Device, outputs: Outputs) -> Result<(), String> {
-    let eval = EvalConfig::from_file(config).map_err(|e| e.to_string())?;
-    let dataset = eval.open().map_err(|e| e.to_string())?;
+fn predict_sample(args: &Args, config: &std::path::Path, model: &ramdepth_model::RamDepth, device: &burn::tensor::Device, outputs: Outputs) -> Result<()> {
+    let eval = EvalConfig::from_file(config)?;
+    let dataset = eval.open().with_context(|| format!("opening the dataset of {}", config.display()))?;
     if args.sample >= dataset.len() {
-        return Err(format!("--sample {}: the split has {} samples", args.sample, dataset.len()));
+        bail!("--sample {}: the split has {} samples", args.sample, dataset.len());
     }
-    let sample = dataset.sample(args.sample).map_err(|e| e.to_string())?;
+    let sample = dataset.sample(args.sample).with_context(|| format!("--sample {}", args.sample))?;
     let id = sample.id.to_string();
-    let p = prepare_sample(sample, &eval.pipeline(), args.sample, device).map_err(|e| e.to_string())?;
+    let p = prepare_sample(sample, &eval.pipeline(), args.sample, device).with_context(|| format!("preparing {id}"))?;
     let (depth, ranked) = infer_ranked(model, &p, eval.iterations());
     let (w, h, gt) = (p.sample.width(), p.sample.height(), p.gt);
-    std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let stem = format!("sample{:05}", args.sample);
-    let files = write_depth(&args.out, &stem, &DepthMap::from_raw(w, h, depth.clone()), outputs).map_err(|e| e.to_string())?;
+    let files = write_depth(&args.out, &stem, &DepthMap::from_raw(w, h, depth.clone()), outputs).context("writing the depth maps")?;
     println!("{id}: sources by keyframe score: {}", ranked.iter().map(|s| format!("{} ({:.3})", s.view, s.score)).collect::<Vec<_>>().join(", "));
     print!("{}", table(&[(id, image_metrics(&depth, &gt))]));
     for f in files {

@@ -1,5 +1,6 @@
 use std::path::PathBuf;
 
+use anyhow::{bail, Context, Result};
 use ramdepth_apps::eval::EvalConfig;
 use ramdepth_apps::rank::{pruning_experiment, rank_sample, write_pruning, RankedSource};
 use ramdepth_data::{ColmapScene, ViewSelectionOptions};
@@ -52,56 +53,56 @@ fn print_ranking(reference: &str, ranked: &[RankedSource]) {
     }
 }
 
-pub fn run(args: Args) -> Result<(), String> {
+pub fn run(args: Args) -> Result<()> {
     let (model, _, device) = args.weights.load()?;
-    std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let (reference, ranked) = if let Some(config) = &args.config {
-        let mut eval = EvalConfig::from_file(config).map_err(|e| e.to_string())?;
+        let mut eval = EvalConfig::from_file(config)?;
         if let Some(n) = args.sources {
             eval.data.sources = n;
         }
-        let dataset = eval.open().map_err(|e| e.to_string())?;
+        let dataset = eval.open().with_context(|| format!("opening the dataset of {}", config.display()))?;
         if args.sample >= dataset.len() {
-            return Err(format!("--sample {}: the split has {} samples", args.sample, dataset.len()));
+            bail!("--sample {}: the split has {} samples", args.sample, dataset.len());
         }
-        let sample = dataset.sample(args.sample).map_err(|e| e.to_string())?;
+        let sample = dataset.sample(args.sample).with_context(|| format!("--sample {}", args.sample))?;
         let id = sample.id.to_string();
         let n = sample.num_sources();
-        let (_, _, ranked) = rank_sample(&model, sample, &eval.pipeline(), args.cycles * n, &device).map_err(|e| e.to_string())?;
+        let (_, _, ranked) = rank_sample(&model, sample, &eval.pipeline(), args.cycles * n, &device).with_context(|| format!("ranking {id}"))?;
         if args.prune {
             let rows = pruning_experiment(&model, &*dataset, &eval.pipeline(), args.cycles, args.prune_samples, args.draws, 0, &device)
-                .map_err(|e| e.to_string())?;
+                .context("the view-pruning experiment")?;
             println!("view pruning over {} samples ({}):\n\n| views | RMSE by rank | RMSE random |\n|---|---|---|", rows.first().map_or(0, |r| r.samples), eval.unit());
             for r in &rows {
                 println!("| {} | {:.4} | {:.4} |", r.views, r.rmse_ranked, r.rmse_random);
             }
-            write_pruning(&rows, &args.out).map_err(|e| e.to_string())?;
+            write_pruning(&rows, &args.out)?;
             println!("written {0}/pruning.csv and {0}/pruning.svg\n", args.out.display());
         }
         (id, ranked)
     } else {
-        let colmap = args.colmap.as_ref().ok_or("give --config EVAL.toml [--sample I] or --colmap DIR --reference NAME")?;
+        let colmap = args.colmap.as_ref().context("give --config EVAL.toml [--sample I] or --colmap DIR --reference NAME")?;
         if args.prune {
-            return Err("--prune needs a dataset with ground truth (--config)".into());
+            bail!("--prune needs a dataset with ground truth (--config)");
         }
-        let name = args.reference.as_ref().ok_or("--colmap needs --reference NAME")?;
-        let scene = ColmapScene::open(colmap, &images_dir(colmap, args.images.as_deref())?).map_err(|e| e.to_string())?;
-        let r = scene.index_of(name).ok_or(format!("{}: no image named `{name}` in images.txt", colmap.display()))?;
+        let name = args.reference.as_ref().context("--colmap needs --reference NAME")?;
+        let scene = ColmapScene::open(colmap, &images_dir(colmap, args.images.as_deref())?).context("opening the COLMAP model")?;
+        let r = scene.index_of(name).with_context(|| format!("{}: no image named `{name}` in images.txt", colmap.display()))?;
         let candidates: Vec<usize> =
             scene.select_sources(r, &ViewSelectionOptions::default()).into_iter().filter(|c| c.score > 0.0).take(args.sources.unwrap_or(8)).map(|c| c.index).collect();
         if candidates.is_empty() {
-            return Err(format!("{name}: no usable source (no other view overlaps it)"));
+            bail!("{name}: no usable source (no other view overlaps it)");
         }
-        let sample = scene.sample(r, &candidates).map_err(|e| e.to_string())?;
+        let sample = scene.sample(r, &candidates).with_context(|| format!("reading {name} and its sources"))?;
         let pipeline = ramdepth_data::Pipeline { fit_multiple: Some((8, ramdepth_data::Fit::Crop)), normalise_poses: true, ..Default::default() };
-        let (_, _, ranked) = rank_sample(&model, sample, &pipeline, args.cycles * candidates.len(), &device).map_err(|e| e.to_string())?;
+        let (_, _, ranked) = rank_sample(&model, sample, &pipeline, args.cycles * candidates.len(), &device).with_context(|| format!("ranking {name}"))?;
         let ranked = ranked.into_iter().map(|s| RankedSource { view: scene.views()[candidates[s.source]].name.clone(), ..s }).collect();
         (name.clone(), ranked)
     };
     print_ranking(&reference, &ranked);
     let json = args.out.join("rank.json");
     let value = serde_json::json!({ "reference": reference, "sources": ranked });
-    std::fs::write(&json, serde_json::to_string_pretty(&value).expect("json")).map_err(|e| format!("{}: {e}", json.display()))?;
+    std::fs::write(&json, serde_json::to_string_pretty(&value).expect("json")).with_context(|| format!("writing {}", json.display()))?;
     println!("\nwritten {}", json.display());
     Ok(())
 }

@@ -1,5 +1,6 @@
 use std::path::PathBuf;
 
+use anyhow::{Context, Result};
 use ramdepth_data::{Format, Rig, SceneKind, SynthConfig};
 
 #[derive(clap::Args)]
@@ -38,13 +39,13 @@ pub struct Args {
     stereo_baseline: (f64, f64),
 }
 
-fn parse_range(s: &str) -> Result<(f64, f64), String> {
-    let (a, b) = s.split_once(',').ok_or_else(|| format!("`{s}`: expected MIN,MAX"))?;
-    let num = |v: &str| v.trim().parse::<f64>().map_err(|e| format!("`{v}`: {e}"));
+fn parse_range(s: &str) -> Result<(f64, f64)> {
+    let (a, b) = s.split_once(',').with_context(|| format!("`{s}`: expected MIN,MAX"))?;
+    let num = |v: &str| v.trim().parse::<f64>().with_context(|| format!("`{v}`"));
     Ok((num(a)?, num(b)?))
 }
 
-pub fn run(args: Args) -> Result<(), String> {
+pub fn run(args: Args) -> Result<()> {
     let config = SynthConfig {
         scenes: args.scenes,
         views: args.views,
@@ -57,7 +58,7 @@ pub fn run(args: Args) -> Result<(), String> {
         stereo_baseline: args.stereo_baseline,
         ..SynthConfig::default()
     };
-    let s = ramdepth_data::write_dataset(args.format, &config, &args.out).map_err(|e| e.to_string())?;
+    let s = ramdepth_data::write_dataset(args.format, &config, &args.out).with_context(|| format!("writing a synthetic dataset to {}", args.out.display()))?;
     println!(
         "wrote {} views ({} files) of {} scenes to {} in {:.1} s: train {:?}, val {:?}, test {:?}",
         s.views,

@@ -1,5 +1,6 @@
 use std::path::PathBuf;
 
+use anyhow::{Context, Result};
 use ramdepth_train::config::RunConfig;
 use ramdepth_train::metrics::table;
 use ramdepth_train::trainer::{train, StartOptions};
@@ -22,16 +23,16 @@ pub struct Args {
     quiet: bool,
 }
 
-pub fn run(args: Args) -> Result<(), String> {
-    let config = RunConfig::from_file(&args.config).map_err(|e| e.to_string())?;
-    let model_config = config.model.resolve().map_err(|e| e.to_string())?;
+pub fn run(args: Args) -> Result<()> {
+    let config = RunConfig::from_file(&args.config)?;
+    let model_config = config.model.resolve().with_context(|| format!("the [model] of {}", args.config.display()))?;
     // Before anything runs on the device: a precision is set only once.
-    let inner = config.inner_device().map_err(|e| e.to_string())?;
-    if ramdepth_train::data::ensure_generated(&config.data).map_err(|e| e.to_string())? {
+    let inner = config.inner_device().with_context(|| format!("the device and precision of {}", args.config.display()))?;
+    if ramdepth_train::data::ensure_generated(&config.data).context("generating the synthetic dataset")? {
         println!("generated a synthetic {:?} dataset at {}", config.data.kind, config.data.root.display());
     }
     let (mut source, val) =
-        ramdepth_train::data::prepare(&config.data, config.train.batch_size, config.seed, &inner).map_err(|e| e.to_string())?;
+        ramdepth_train::data::prepare(&config.data, config.train.batch_size, config.seed, &inner).context("opening the training data")?;
     println!(
         "training {} ({} parameters) on {} ({}) for {} steps; {} validation samples; run folder {}",
         config.model.preset,
@@ -49,12 +50,13 @@ pub fn run(args: Args) -> Result<(), String> {
     let start = if args.init.is_some() { "at --init" } else { "untrained" };
     let init = match (&args.init, args.resume) {
         (Some(path), false) => {
-            Some(ramdepth_apps::interchange::load_model(path, Some(&model_config), &inner.clone().autodiff()).map_err(|e| e.to_string())?.0)
+            let (model, _) = ramdepth_apps::interchange::load_model(path, Some(&model_config), &inner.clone().autodiff()).context("loading --init")?;
+            Some(model)
         }
         _ => None,
     };
     let options = StartOptions { resume: args.resume, init, stop_after: None, quiet: args.quiet };
-    let report = train(&config, &model_config, &mut source, &val, &options).map_err(|e| e.to_string())?;
+    let report = train(&config, &model_config, &mut source, &val, &options).with_context(|| format!("training {}", config.run_dir().display()))?;
     println!("\n{} steps in {:.0} s ({} skipped as non-finite)", report.steps, report.seconds, report.skipped_steps);
     println!("validation on scenes never trained on:\n");
     let mut rows = vec![(start.to_string(), report.initial_validation.clone()), ("trained".into(), report.final_validation.clone())];

@@ -2,6 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
+use anyhow::{Context, Result};
 use ramdepth_model::{RamDepth, RamDepthConfig};
 
 #[derive(clap::Args)]
@@ -19,21 +20,21 @@ pub struct Weights {
 }
 
 impl Weights {
-    pub fn load(&self) -> Result<(RamDepth, RamDepthConfig, burn::tensor::Device), String> {
-        let device = ramdepth_model::device_by_name(&self.device).map_err(|e| e.to_string())?;
+    pub fn load(&self) -> Result<(RamDepth, RamDepthConfig, burn::tensor::Device)> {
+        let device = ramdepth_model::device_by_name(&self.device).with_context(|| format!("--device {}", self.device))?;
         let expected = self
             .model
             .as_deref()
-            .map(|m| RamDepthConfig::preset(m).ok_or(format!("--model: unknown preset `{m}` (expected tiny or paper)")))
+            .map(|m| RamDepthConfig::preset(m).with_context(|| format!("--model: unknown preset `{m}` (expected tiny or paper)")))
             .transpose()?;
-        let (model, config) = ramdepth_apps::interchange::load_model(&self.checkpoint, expected.as_ref(), &device).map_err(|e| e.to_string())?;
+        let (model, config) = ramdepth_apps::interchange::load_model(&self.checkpoint, expected.as_ref(), &device).context("loading the weights")?;
         Ok((model, config, device))
     }
 }
 
 /// The images folder of a COLMAP model folder: `--images`, else `images`
 /// beside the model or one or two levels up (`<scene>/sparse/0`).
-pub fn images_dir(colmap: &Path, images: Option<&Path>) -> Result<PathBuf, String> {
+pub fn images_dir(colmap: &Path, images: Option<&Path>) -> Result<PathBuf> {
     if let Some(i) = images {
         return Ok(i.to_path_buf());
     }
@@ -42,14 +43,13 @@ pub fn images_dir(colmap: &Path, images: Option<&Path>) -> Result<PathBuf, Strin
         .take(3)
         .map(|d| d.join("images"))
         .find(|d| d.is_dir())
-        .ok_or_else(|| format!("{}: no images folder found beside the model; pass --images", colmap.display()))
+        .with_context(|| format!("{}: no images folder found beside the model; pass --images", colmap.display()))
 }
 
 /// "WxH" → (W, H), multiples of 8.
-pub fn size(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s.split_once('x').ok_or(format!("size `{s}` is not WxH"))?;
-    let p = |v: &str| v.parse::<usize>().map_err(|_| format!("size `{s}` is not WxH"));
-    let (w, h) = (p(w)?, p(h)?);
-    ramdepth_model::model::check_input_size(h, w).map_err(|e| e.to_string())?;
+pub fn size(s: &str) -> Result<(usize, usize)> {
+    let parse = |v: &str| v.parse::<usize>().ok();
+    let (w, h) = s.split_once('x').and_then(|(w, h)| Some((parse(w)?, parse(h)?))).with_context(|| format!("size `{s}` is not WxH"))?;
+    ramdepth_model::model::check_input_size(h, w).with_context(|| format!("size `{s}`"))?;
     Ok((w, h))
 }
