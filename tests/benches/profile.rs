@@ -1,7 +1,7 @@
-//! Where the time goes (BENCHMARKS.md, "Profile"): a breakdown of one
-//! inference by stage, and the throughput of single convolutions, raw
-//! matmuls and the fused GRU gates. Run one at a time (they time the
-//! machine):
+//! Where the time goes (BENCHMARKS.md, "Kernels and profiles"): a
+//! breakdown of one inference by stage, and the throughput of single
+//! convolutions, raw matmuls and the fused GRU gates. Run one at a time
+//! (they time the machine):
 //!
 //! `cargo bench --workspace --profile dev --bench profile -- stage|conv|matmul|conv_backward|gru_fusion|weight_grad|lookup_backward|upsample_train`
 //!

@@ -3,11 +3,11 @@
 //!
 //! With batch 1, each AdamW step moves the weights a full learning rate
 //! along one sample's gradient, so the weights at any given step carry that
-//! noise: on the sample scenes, validation moved between 0.37 and 0.64 rel.
-//! MAE within 100 steps (BENCHMARKS.md). The average over the last
-//! ~1/(1 − decay) steps is a steadier model. burn visits BatchNorm's
-//! running statistics as float parameters, so they are averaged too (as
-//! timm's `ModelEmaV2` averages every buffer).
+//! noise: on the sample scenes, validation moved by a large part of its
+//! value within 100 steps (BENCHMARKS.md, "Training runs"). The average
+//! over the last ~1/(1 − decay) steps is a steadier model. burn visits
+//! BatchNorm's running statistics as float parameters, so they are averaged
+//! too (as timm's `ModelEmaV2` averages every buffer).
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::Tensor;

@@ -1,6 +1,7 @@
-//! Does training teach matching? (BENCHMARKS.md, issue 4.) Trains the tiny
-//! model on [`PlaneStereo`]: a random texture on a plane at a random depth,
-//! a unit-baseline stereo pair, so that only the disparity tells the depth.
+//! Does training teach matching? (BENCHMARKS.md, "Learning experiments".)
+//! Trains the tiny model on [`PlaneStereo`]: a random texture on a plane at
+//! a random depth, a unit-baseline stereo pair, so that only the disparity
+//! tells the depth.
 //! Validation runs with the true source and with another plane's; the curve
 //! goes to `runs/plane-stereo/metrics.jsonl` and `loss.svg`.
 //!
