@@ -50,6 +50,13 @@ fn main() {
         std::env::set_var("GOMP_SPINCOUNT", ramdepth_kernels::onednn::RECOMMENDED_GOMP_SPINCOUNT);
     }
     let cli = Cli::parse();
+    // A resumed run's optimizer state loads onto burn's default device, the
+    // GPU where wgpu is built in (see `checkpoint::load_checkpoint_state`);
+    // the CPU needs none and the state moves to the run's device at the next
+    // step. Set here, while this is the only thread.
+    if std::env::var_os("BURN_DEVICE").is_none() {
+        std::env::set_var("BURN_DEVICE", "flex");
+    }
     let _ = ramdepth_model::ops::onednn_enabled();
     // Before anything runs: the main thread then works in the CPU pool
     // instead of waiting on it.
@@ -65,7 +72,8 @@ fn main() {
         Command::Synth(args) => synth::run(args),
     };
     if let Err(e) = result {
-        eprintln!("error: {e}");
+        // The whole chain: what was being done, then each cause.
+        eprintln!("error: {e:#}");
         std::process::exit(1);
     }
 }

@@ -6,19 +6,13 @@ pub mod config;
 pub mod data;
 pub mod ema;
 pub mod error;
-pub mod eval;
 pub mod grads;
-pub mod interchange;
 pub mod loss;
 pub mod metrics;
-pub mod plane_stereo;
 pub mod plot;
-pub mod predict;
-pub mod rank;
 pub mod schedule;
 pub mod trainer;
 
 pub use loss::sequence_loss;
-pub mod bench;
 
 pub use error::TrainError;

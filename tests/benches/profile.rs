@@ -1,7 +1,7 @@
-//! Where the time goes (BENCHMARKS.md, "Profile"): a breakdown of one
-//! inference by stage, and the throughput of single convolutions, raw
-//! matmuls and the fused GRU gates. Run one at a time (they time the
-//! machine):
+//! Where the time goes (BENCHMARKS.md, "Kernels and profiles"): a
+//! breakdown of one inference by stage, and the throughput of single
+//! convolutions, raw matmuls and the fused GRU gates. Run one at a time
+//! (they time the machine):
 //!
 //! `cargo bench --workspace --profile dev --bench profile -- stage|conv|matmul|conv_backward|weight_grad|lookup_backward|upsample_train`
 //!
@@ -19,7 +19,7 @@ use ramdepth_model::geometry::{project, source_geometries};
 use ramdepth_model::ops::{Activation, Ops, Path};
 use ramdepth_model::RamDepthConfig;
 
-use ramdepth_train::bench::random_views;
+use ramdepth_tests::random_views;
 
 fn sync<const D: usize>(t: &Tensor<D>) {
     let _ = t.clone().slice_dim(0, 0..1).into_data();

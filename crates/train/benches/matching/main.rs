@@ -1,18 +1,23 @@
-//! Does training teach matching? (BENCHMARKS.md, issue 4.) Trains the tiny
-//! model on [`PlaneStereo`]: a random texture on a plane at a random depth,
-//! a unit-baseline stereo pair, so that only the disparity tells the depth.
+//! Does training teach matching? (BENCHMARKS.md, "Learning experiments".)
+//! Trains the tiny model on [`PlaneStereo`]: a random texture on a plane at
+//! a random depth, a unit-baseline stereo pair, so that only the disparity
+//! tells the depth.
 //! Validation runs with the true source and with another plane's; the curve
 //! goes to `runs/plane-stereo/metrics.jsonl` and `loss.svg`.
 //!
 //! `cargo bench --workspace --profile dev --bench matching`
 //! (`RAMDEPTH_MATCHING=steps,HxW,iterations[,MODEL_KEY=VALUE...]`, default
 //! `1500,96x128,8`; e.g. `…,deformable=false` for the fixed-grid ablation).
+
+mod plane_stereo;
+
 use std::path::Path;
 
 use burn::tensor::Device;
 use ramdepth_train::config::RunConfig;
-use ramdepth_train::plane_stereo::PlaneStereo;
 use ramdepth_train::trainer::{train, StartOptions};
+
+use plane_stereo::PlaneStereo;
 
 fn main() {
     ramdepth_model::join_cpu_pool();
