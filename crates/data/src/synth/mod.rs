@@ -394,16 +394,12 @@ mod tests {
         assert!((va.camera.e[0][3] * 10.0 - vb.camera.e[0][3]).abs() < 1e-9);
     }
 
+    /// The default configuration makes scenes of 6 views (how long that
+    /// takes is a benchmark's business: `cargo bench --bench loading`).
     #[test]
-    fn default_generation_is_fast_enough() {
-        // The README's first command generates the default dataset; in the
-        // dev profile one scene of 6 views at 160×128 must take well under
-        // a couple of seconds.
+    fn default_generation_makes_six_views_a_scene() {
         let config = SynthConfig { scenes: 1, ..SynthConfig::default() };
-        let start = Instant::now();
         let d = generate(Format::BlendedMvs, &config).unwrap();
-        let secs = start.elapsed().as_secs_f64();
         assert_eq!(d.scenes[0].views.len(), 6);
-        assert!(secs < 2.0, "one scene took {secs:.2}s");
     }
 }
