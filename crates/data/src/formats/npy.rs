@@ -82,8 +82,11 @@ pub fn decode_npy(bytes: &[u8], path: &Path) -> Result<NpyArray> {
     if file.order() == Order::Fortran {
         return Err(DataError::format(path, "fortran_order arrays are not supported: save it C-ordered (np.ascontiguousarray)"));
     }
-    let shape: Vec<usize> = file.shape().iter().map(|&d| d as usize).collect();
-    let count: usize = shape.iter().product();
+    // The shape is untrusted: every size computed from it is checked, and
+    // compared with the bytes present before npyz allocates the elements.
+    let overflow = || DataError::format(path, format!("shape {:?}: the element count overflows", file.shape()));
+    let shape: Vec<usize> = file.shape().iter().map(|&d| usize::try_from(d).map_err(|_| overflow())).collect::<Result<_>>()?;
+    let count = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).ok_or_else(overflow)?;
     let descr = match file.dtype() {
         DType::Plain(ty) => ty.to_string(),
         other => return Err(DataError::format(path, format!("unsupported dtype {}: expected a plain numeric type", other.descr()))),
@@ -96,11 +99,9 @@ pub fn decode_npy(bytes: &[u8], path: &Path) -> Result<NpyArray> {
         _ => return Err(DataError::format(path, format!("unsupported dtype `{descr}`: expected <f4, <f2, <f8, <u2 or |u1"))),
     };
     let have = bytes.len() - offset;
-    if have < count * item {
-        return Err(DataError::format(
-            path,
-            format!("truncated: shape {shape:?} of `{descr}` needs {} data bytes, found {have}", count * item),
-        ));
+    let need = count.checked_mul(item).ok_or_else(overflow)?;
+    if have < need {
+        return Err(DataError::format(path, format!("truncated: shape {shape:?} of `{descr}` needs {need} data bytes, found {have}")));
     }
     let io = |e: std::io::Error| DataError::format(path, format!("bad .npy data: {e}"));
     let data = match &descr[1..] {
@@ -219,5 +220,21 @@ mod tests {
         assert_eq!(back.shape, vec![3, 4]);
         assert_eq!(back.data, NpyData::F32(data));
         assert!(NpyArray { shape: vec![2, 2, 2], data: NpyData::U8(vec![0; 8]) }.image_size(path()).is_err());
+    }
+
+    #[test]
+    fn huge_shapes_are_refused_before_allocating() {
+        // (2⁶², 4) overflows the element count; (2⁴⁰,) of f8 needs 8 TiB.
+        for (shape, word) in [("(4611686018427387904, 4)", "overflow"), ("(18446744073709551615, 18446744073709551615)", "overflow"), ("(1099511627776,)", "truncated")] {
+            let err = decode_npy(&raw_npy(1, "<f8", false, shape, &[0u8; 16]), path()).unwrap_err();
+            assert!(matches!(err, DataError::Format { .. }), "{err:?}");
+            let msg = err.to_string();
+            assert!(msg.contains("/x/depth.npy") && msg.contains(word), "{shape}: {msg}");
+        }
+        // A header length beyond the file.
+        let mut bytes = raw_npy(2, "<f4", false, "(1,)", &[0u8; 4]);
+        bytes[8..12].copy_from_slice(&u32::MAX.to_le_bytes());
+        let msg = decode_npy(&bytes, path()).unwrap_err().to_string();
+        assert!(msg.contains("truncated header"), "{msg}");
     }
 }

@@ -29,7 +29,9 @@ pub fn parse_pair(text: &str, path: &Path) -> Result<Vec<PairEntry>> {
     let count: usize = first
         .parse()
         .map_err(|_| DataError::parse(path, n_line, format!("expected the number of views, found `{first}`")))?;
-    let mut entries = Vec::with_capacity(count);
+    // Two lines per view: the capacity is what the rest of the file can
+    // hold, not what its first line claims.
+    let mut entries = Vec::with_capacity(count.min(lines.clone().count() / 2));
     for i in 0..count {
         let (rn, rl) = lines
             .next()
@@ -43,8 +45,12 @@ pub fn parse_pair(text: &str, path: &Path) -> Result<Vec<PairEntry>> {
         let k: usize = tokens[0]
             .parse()
             .map_err(|_| DataError::parse(path, sn, format!("expected the number of sources, found `{}`", tokens[0])))?;
-        if tokens.len() != 1 + 2 * k {
-            return Err(DataError::parse(path, sn, format!("{k} sources need {} values after the count, found {}", 2 * k, tokens.len() - 1)));
+        if k > (tokens.len() - 1) / 2 || tokens.len() != 1 + 2 * k {
+            return Err(DataError::parse(
+                path,
+                sn,
+                format!("{k} sources need {} values after the count, found {}", k.saturating_mul(2), tokens.len() - 1),
+            ));
         }
         let sources = (0..k)
             .map(|j| {
@@ -112,5 +118,16 @@ mod tests {
         let truncated = "2\n0\n1 1 2.5\n";
         assert!(parse_pair(truncated, Path::new("p")).unwrap_err().to_string().contains("after 1 of 2"));
         assert!(parse_pair("x\n", Path::new("p")).unwrap_err().to_string().contains("p:1:"));
+    }
+
+    #[test]
+    fn huge_counts_are_refused_with_the_line() {
+        let err = parse_pair("1000000000000\n0\n1 1 2.0\n", Path::new("/s/pair.txt")).unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.starts_with("/s/pair.txt:3:") && msg.contains("after 1 of 1000000000000 views"), "{msg}");
+        let msg = parse_pair("1\n0\n18446744073709551615 1 2.0\n", Path::new("/s/pair.txt")).unwrap_err().to_string();
+        assert!(msg.starts_with("/s/pair.txt:3:") && msg.contains("18446744073709551615"), "{msg}");
+        let msg = parse_pair("1\n0\n9223372036854775808 1 2.0\n", Path::new("/s/pair.txt")).unwrap_err().to_string();
+        assert!(msg.starts_with("/s/pair.txt:3:") && msg.contains("9223372036854775808"), "{msg}");
     }
 }

@@ -56,16 +56,24 @@ pub fn decode_pfm(bytes: &[u8], path: &Path) -> Result<Pfm> {
         return Err(DataError::format(path, "scale 0 gives no endianness"));
     }
     let little = scale < 0.0;
-    let n = width * height * channels;
     let body = &bytes[pos..];
-    if body.len() < 4 * n {
+    // The header's size is checked against the bytes present before anything
+    // is allocated; the arithmetic is checked since the header is untrusted.
+    let need = width.checked_mul(height).and_then(|n| n.checked_mul(channels)).and_then(|n| n.checked_mul(4));
+    let Some(need) = need else {
+        return Err(DataError::format(path, format!("header claims {width}×{height}×{channels} values: the size overflows")));
+    };
+    if body.len() < need {
         return Err(DataError::format(
             path,
-            format!("truncated: {width}×{height}×{channels} needs {} data bytes, found {}", 4 * n, body.len()),
+            format!("truncated: {width}×{height}×{channels} needs {need} data bytes, found {}", body.len()),
         ));
     }
+    let n = need / 4;
     let mut data = vec![0f32; n];
-    let row = width * channels;
+    // With no value (a zero side) the other side may be anything: skip the
+    // row arithmetic rather than overflow it.
+    let row = if n > 0 { width * channels } else { 0 };
     if row > 0 {
         // The file's first row is the image's bottom row.
         for (file_row, bytes) in body[..4 * n].chunks_exact(4 * row).enumerate() {
@@ -151,5 +159,18 @@ mod tests {
         assert!(decode_pfm(b"P6\n1 1\n-1\n", Path::new("a")).unwrap_err().to_string().contains("magic"));
         assert!(decode_pfm(b"Pf\n1\n-1\n", Path::new("a")).unwrap_err().to_string().contains("size"));
         assert!(decode_pfm(b"Pf\n1 1\n", Path::new("a")).unwrap_err().to_string().contains("truncated header"));
+    }
+
+    #[test]
+    fn huge_header_sizes_are_refused_before_allocating() {
+        // 2³¹×2³¹ fits in usize but needs far more data than the file holds;
+        // 2³²×2³² and u64::MAX×2 overflow usize arithmetic.
+        for (magic, dims) in [("Pf", "2147483648 2147483648"), ("PF", "2147483648 2147483648"), ("Pf", "4294967296 4294967296"), ("PF", "18446744073709551615 2")] {
+            let bytes = format!("{magic}\n{dims}\n-1.0\n\0\0\0\0").into_bytes();
+            let err = decode_pfm(&bytes, Path::new("/d/huge.pfm")).unwrap_err();
+            assert!(matches!(err, DataError::Format { .. }), "{err:?}");
+            let msg = err.to_string();
+            assert!(msg.contains("/d/huge.pfm") && msg.contains(&dims.replace(' ', "×")), "{msg}");
+        }
     }
 }

@@ -98,12 +98,14 @@ pub fn decode_ply_header(bytes: &[u8], path: &Path) -> Result<PlyHeader> {
         }
     }
     let format = format.ok_or_else(|| DataError::format(path, "PLY header has no `format` line"))?;
-    let vertex_count = vertex_count.ok_or_else(|| DataError::format(path, "PLY header has no `element vertex` line"))?;
+    let vertex_count: usize = vertex_count.ok_or_else(|| DataError::format(path, "PLY header has no `element vertex` line"))?;
     if format != "ascii" && !other_before_vertex {
         let sizes: Option<Vec<usize>> = properties.iter().map(|(t, _)| scalar_size(t)).collect();
         if let Some(sizes) = sizes {
-            let need = vertex_count * sizes.iter().sum::<usize>();
             let have = bytes.len() - header_len;
+            let Some(need) = vertex_count.checked_mul(sizes.iter().sum::<usize>()) else {
+                return Err(DataError::format(path, format!("truncated: {vertex_count} vertices need more data bytes than fit in memory, found {have}")));
+            };
             if have < need {
                 return Err(DataError::format(path, format!("truncated: {vertex_count} vertices need {need} data bytes, found {have}")));
             }
@@ -120,8 +122,12 @@ pub fn read_ply_header(path: &Path) -> Result<PlyHeader> {
 /// Reads the points and colours of a PLY in the layout [`write_ply`] writes
 /// (anything else is a format error).
 pub fn read_ply(path: &Path) -> Result<(Vec<[f32; 3]>, Vec<[u8; 3]>)> {
-    let bytes = read_bytes(path)?;
-    let header = decode_ply_header(&bytes, path)?;
+    decode_ply(&read_bytes(path)?, path)
+}
+
+/// Decodes PLY bytes as [`read_ply`] does; `path` only names the file in errors.
+pub fn decode_ply(bytes: &[u8], path: &Path) -> Result<(Vec<[f32; 3]>, Vec<[u8; 3]>)> {
+    let header = decode_ply_header(bytes, path)?;
     let expected: Vec<(String, String)> =
         [("float", "x"), ("float", "y"), ("float", "z"), ("uchar", "red"), ("uchar", "green"), ("uchar", "blue")]
             .iter()
@@ -131,6 +137,9 @@ pub fn read_ply(path: &Path) -> Result<(Vec<[f32; 3]>, Vec<[u8; 3]>)> {
         return Err(DataError::format(path, "only binary little-endian PLY with float x y z and uchar red green blue is read"));
     }
     let body = &bytes[header.header_len..];
+    if body.len() / 15 < header.vertex_count {
+        return Err(DataError::format(path, format!("truncated: {} vertices need {} data bytes, found {}", header.vertex_count, header.vertex_count.saturating_mul(15), body.len())));
+    }
     let (mut points, mut colors) = (Vec::with_capacity(header.vertex_count), Vec::with_capacity(header.vertex_count));
     for v in body.chunks_exact(15).take(header.vertex_count) {
         let f = |i: usize| f32::from_le_bytes([v[4 * i], v[4 * i + 1], v[4 * i + 2], v[4 * i + 3]]);
@@ -191,5 +200,16 @@ mod tests {
         let h = decode_ply_header(text, Path::new("a")).unwrap();
         assert_eq!((h.format.as_str(), h.vertex_count), ("ascii", 2));
         assert_eq!(h.properties[1], ("list uchar int".to_string(), "idx".to_string()));
+    }
+
+    #[test]
+    fn ply_huge_vertex_counts_are_refused() {
+        for n in ["18446744073709551615", "4611686018427387904", "1000000000000"] {
+            let text = format!("ply\nformat binary_little_endian 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n");
+            let msg = decode_ply_header(text.as_bytes(), Path::new("/c.ply")).unwrap_err().to_string();
+            assert!(msg.contains("/c.ply") && msg.contains(n), "{msg}");
+            let msg = decode_ply(text.as_bytes(), Path::new("/c.ply")).unwrap_err().to_string();
+            assert!(msg.contains("/c.ply") && msg.contains(n), "{msg}");
+        }
     }
 }
