@@ -68,9 +68,14 @@ pub fn read_cam(path: &Path, two_value: TwoValueDepth) -> Result<Cam> {
     parse_cam(&read_text(path)?, path, two_value)
 }
 
+/// The values of a line; NaN and infinities are refused like text that is
+/// no number (Rust's parser accepts `NaN` and `inf`).
 fn numbers(line: &str, path: &Path, number: usize) -> Result<Vec<f64>> {
     line.split_whitespace()
-        .map(|t| t.parse::<f64>().map_err(|_| DataError::parse(path, number, format!("`{t}` is not a number"))))
+        .map(|t| match t.parse::<f64>() {
+            Ok(v) if v.is_finite() => Ok(v),
+            _ => Err(DataError::parse(path, number, format!("`{t}` is not a finite number"))),
+        })
         .collect()
 }
 
@@ -91,7 +96,7 @@ fn rows<'a>(
     what: &str,
     path: &Path,
     last: usize,
-) -> Result<Vec<Vec<f64>>> {
+) -> Result<Vec<(usize, Vec<f64>)>> {
     (0..count)
         .map(|r| {
             let (n, l) = lines.next().ok_or_else(|| DataError::parse(path, last, format!("{what} has {r} rows, expected {count}")))?;
@@ -99,7 +104,7 @@ fn rows<'a>(
             if v.len() != width {
                 return Err(DataError::parse(path, n, format!("{what} row {} has {} values, expected {width}", r + 1, v.len())));
             }
-            Ok(v)
+            Ok((n, v))
         })
         .collect()
 }
@@ -113,6 +118,12 @@ pub fn parse_cam(text: &str, path: &Path, two_value: TwoValueDepth) -> Result<Ca
     let e = rows(&mut lines, 4, 4, "extrinsic", path, last_line)?;
     expect_keyword(&mut lines, "intrinsic", path, last_line)?;
     let k = rows(&mut lines, 3, 3, "intrinsic", path, last_line)?;
+    for (axis, (n, row)) in ["fx", "fy"].iter().zip(&k) {
+        let f = row[if *axis == "fx" { 0 } else { 1 }];
+        if f <= 0.0 {
+            return Err(DataError::parse(path, *n, format!("intrinsic focal length {axis} is {f}, expected a positive number of pixels")));
+        }
+    }
     let depth = match lines.next() {
         None => None,
         Some((n, l)) => {
@@ -132,8 +143,8 @@ pub fn parse_cam(text: &str, path: &Path, two_value: TwoValueDepth) -> Result<Ca
         return Err(DataError::parse(path, n, format!("unexpected text after the depth line: `{l}`")));
     }
     Ok(Cam {
-        extrinsic: std::array::from_fn(|r| std::array::from_fn(|c| e[r][c])),
-        intrinsic: std::array::from_fn(|r| std::array::from_fn(|c| k[r][c])),
+        extrinsic: std::array::from_fn(|r| std::array::from_fn(|c| e[r].1[c])),
+        intrinsic: std::array::from_fn(|r| std::array::from_fn(|c| k[r].1[c])),
         depth,
     })
 }
@@ -248,5 +259,23 @@ mod tests {
         let no_intrinsic: String = good.lines().take(5).map(|l| format!("{l}\n")).collect();
         assert!(parse_cam(&no_intrinsic, p(), TwoValueDepth::MinMax).unwrap_err().to_string().contains("missing `intrinsic`"));
         assert!(parse_cam("intrinsic\n", p(), TwoValueDepth::MinMax).unwrap_err().to_string().contains(":1: expected `extrinsic`"));
+    }
+
+    #[test]
+    fn non_finite_values_and_degenerate_focal_lengths_name_the_line() {
+        let good = format_cam(&E, &K, DepthLine::MinInterval(1.0, 2.0));
+        // Lines: extrinsic rows 2–5, intrinsic rows 8–10, the depth line 12.
+        for (from, to, line) in [("-3 ", "NaN ", 3), ("-3 ", "inf ", 3), ("600 ", "-inf ", 4), ("361.54 ", "nan ", 8), ("1 2\n", "1 NaN\n", 12)] {
+            let text = good.replacen(from, to, 1);
+            let err = parse_cam(&text, p(), TwoValueDepth::MinMax).unwrap_err();
+            let msg = err.to_string();
+            assert!(matches!(err, DataError::Parse { .. }), "{err:?}");
+            assert!(msg.starts_with(&format!("/cams/00000003_cam.txt:{line}:")) && msg.contains("not a finite number"), "{to}: {msg}");
+        }
+        for (from, to, what, line) in [("361.54 ", "0 ", "fx", 8), ("360.39 ", "-2 ", "fy", 9)] {
+            let text = good.replacen(from, to, 1);
+            let msg = parse_cam(&text, p(), TwoValueDepth::MinMax).unwrap_err().to_string();
+            assert!(msg.starts_with(&format!("/cams/00000003_cam.txt:{line}:")) && msg.contains("focal length") && msg.contains(what), "{msg}");
+        }
     }
 }

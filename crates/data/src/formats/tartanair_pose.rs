@@ -61,11 +61,22 @@ pub fn parse_tartanair_poses(text: &str, path: &Path) -> Result<Vec<Mat4>> {
         if v.len() != 7 {
             return Err(DataError::parse(path, i + 1, format!("{} values, expected 7 (tx ty tz qx qy qz qw)", v.len())));
         }
-        let norm = (v[3] * v[3] + v[4] * v[4] + v[5] * v[5] + v[6] * v[6]).sqrt();
-        if !(norm > 1e-6) {
-            return Err(DataError::parse(path, i + 1, "zero quaternion"));
+        if !v[..3].iter().all(|x| x.is_finite()) {
+            return Err(DataError::parse(path, i + 1, format!("non-finite translation (tx ty tz) {:?}", &v[..3])));
         }
-        out.push(ned_pose_to_extrinsics([v[0], v[1], v[2]], [v[3], v[4], v[5], v[6]]));
+        let q = [v[3], v[4], v[5], v[6]];
+        if !q.iter().all(|x| x.is_finite()) {
+            return Err(DataError::parse(path, i + 1, format!("non-finite quaternion (qx qy qz qw) {q:?}")));
+        }
+        // Scaled by the largest component first, so huge finite values do not
+        // overflow the norm.
+        let big = q.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        let norm = if big > 0.0 { big * q.iter().map(|x| (x / big).powi(2)).sum::<f64>().sqrt() } else { 0.0 };
+        if !(norm > 1e-6) {
+            return Err(DataError::parse(path, i + 1, format!("zero quaternion (qx qy qz qw) {q:?}: norm {norm}, expected about 1")));
+        }
+        let q = q.map(|x| x / big);
+        out.push(ned_pose_to_extrinsics([v[0], v[1], v[2]], q));
     }
     Ok(out)
 }
@@ -135,5 +146,23 @@ mod tests {
         let msg = parse_tartanair_poses("0 0 0 0 0 0 1\n1 2 3 0 0 1\n", Path::new("/t/pose_left.txt")).unwrap_err().to_string();
         assert!(msg.starts_with("/t/pose_left.txt:2:") && msg.contains("6 values"), "{msg}");
         assert!(parse_tartanair_poses("0 0 0 0 0 0 0\n", Path::new("p")).unwrap_err().to_string().contains("zero quaternion"));
+    }
+
+    #[test]
+    fn non_finite_values_are_told_apart_from_zero_quaternions() {
+        let p = Path::new("/t/pose_left.txt");
+        let msg = parse_tartanair_poses("0 0 0 0 0 0 1\n0 0 0 NaN 0 0 1\n", p).unwrap_err().to_string();
+        assert!(msg.starts_with("/t/pose_left.txt:2:") && msg.contains("non-finite quaternion") && !msg.contains("zero"), "{msg}");
+        let msg = parse_tartanair_poses("0 0 0 0 inf 0 1\n", p).unwrap_err().to_string();
+        assert!(msg.starts_with("/t/pose_left.txt:1:") && msg.contains("non-finite quaternion"), "{msg}");
+        let msg = parse_tartanair_poses("\n1 nan 3 0 0 0 1\n", p).unwrap_err().to_string();
+        assert!(msg.starts_with("/t/pose_left.txt:2:") && msg.contains("non-finite translation"), "{msg}");
+        let msg = parse_tartanair_poses("0 0 0 0 0 0 0\n", p).unwrap_err().to_string();
+        assert!(msg.contains("zero quaternion") && !msg.contains("non-finite"), "{msg}");
+        // Huge but finite components are a valid rotation once normalised.
+        let big = parse_tartanair_poses("0 0 0 0 0 1e300 1e300\n", p).unwrap()[0];
+        let h = std::f64::consts::FRAC_PI_8 * 2.0;
+        let want = ned_pose_to_extrinsics([0.0; 3], [0.0, 0.0, h.sin(), h.cos()]);
+        assert!(big.iter().flatten().zip(want.iter().flatten()).all(|(a, b)| (a - b).abs() < 1e-12), "{big:?}");
     }
 }

@@ -40,7 +40,10 @@ pub fn parse_unreal_camera(text: &str, path: &Path) -> Result<UnrealCamera> {
     let values = |(n, l): (usize, &str), want: usize, what: &str| -> Result<Vec<f64>> {
         let v: Vec<f64> = l
             .split_whitespace()
-            .map(|t| t.parse::<f64>().map_err(|_| DataError::parse(path, n, format!("`{t}` is not a number"))))
+            .map(|t| match t.parse::<f64>() {
+                Ok(v) if v.is_finite() => Ok(v),
+                _ => Err(DataError::parse(path, n, format!("`{t}` is not a finite number"))),
+            })
             .collect::<Result<_>>()?;
         if v.len() != want {
             return Err(DataError::parse(path, n, format!("{what} has {} values, expected {want}", v.len())));
@@ -48,6 +51,11 @@ pub fn parse_unreal_camera(text: &str, path: &Path) -> Result<UnrealCamera> {
         Ok(v)
     };
     let k = values(lines[0], 9, "K")?;
+    for (what, f) in [("fx", k[0]), ("fy", k[4])] {
+        if f <= 0.0 {
+            return Err(DataError::parse(path, lines[0].0, format!("K's focal length {what} is {f}, expected a positive number of pixels")));
+        }
+    }
     let rt = values(lines[1], 12, "[R|t]")?;
     let mut extrinsic = crate::geometry::IDENTITY4;
     for r in 0..3 {
@@ -160,5 +168,17 @@ mod tests {
         assert_eq!(stereo_disparity(5.0, 100.0, 0.5), 10.0);
         assert_eq!(stereo_disparity(0.05, 100.0, 0.5), 500.0);
         assert_eq!(stereo_disparity(0.0, 100.0, 0.5), 0.0);
+    }
+
+    #[test]
+    fn non_finite_and_degenerate_cameras_name_the_line() {
+        let p = Path::new("/u/Extrinsics0/00001.txt");
+        let rt = "1 0 0 0 0 1 0 0 0 0 1 0";
+        let msg = parse_unreal_camera(&format!("1920 0 960 0 1920 540 0 0 1\n1 0 0 NaN 0 1 0 0 0 0 1 0\n"), p).unwrap_err().to_string();
+        assert!(msg.starts_with("/u/Extrinsics0/00001.txt:2:") && msg.contains("not a finite number"), "{msg}");
+        let msg = parse_unreal_camera(&format!("1920 0 960 0 inf 540 0 0 1\n{rt}\n"), p).unwrap_err().to_string();
+        assert!(msg.starts_with("/u/Extrinsics0/00001.txt:1:") && msg.contains("not a finite number"), "{msg}");
+        let msg = parse_unreal_camera(&format!("0 0 960 0 1920 540 0 0 1\n{rt}\n"), p).unwrap_err().to_string();
+        assert!(msg.starts_with("/u/Extrinsics0/00001.txt:1:") && msg.contains("focal length") && msg.contains("fx"), "{msg}");
     }
 }
