@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{DataError, Result};
 use crate::formats::colmap::{find_model_dir, read_colmap_text, undistort_image, ColmapCamera, ColmapModel, CAMERAS_TXT};
-use crate::formats::raster::read_image;
+use crate::formats::raster::read_image_checked;
 use crate::geometry::{Mat3, Mat4};
 use crate::sample::{DatasetKind, DepthMap, Image, MultiViewSample, SampleId, ViewId};
 use crate::synth::camera::Camera;
@@ -162,22 +162,23 @@ impl ColmapScene {
     pub fn load_image(&self, i: usize) -> Result<Image> {
         self.check_index(i)?;
         let v = &self.views[i];
-        let img = read_image(&v.path)?;
         let cam = self.colmap_camera(i);
-        if (img.width, img.height) != (cam.width, cam.height) {
-            return Err(DataError::format(
+        // The header's size against the camera's, before decoding.
+        let img = read_image_checked(&v.path, |w, h| {
+            if (w, h) == (cam.width, cam.height) {
+                return Ok(());
+            }
+            Err(DataError::format(
                 &v.path,
                 format!(
-                    "image is {}×{} but its camera {} in {} is {}×{} (resized after reconstruction?)",
-                    img.width,
-                    img.height,
+                    "image is {w}×{h} but its camera {} in {} is {}×{} (resized after reconstruction?)",
                     cam.id,
                     self.model_dir.join(CAMERAS_TXT).display(),
                     cam.width,
                     cam.height
                 ),
-            ));
-        }
+            ))
+        })?;
         Ok(undistort_image(cam, &img))
     }
 
@@ -243,7 +244,7 @@ mod tests {
     use super::*;
     use crate::formats::colmap::{write_colmap_text, CameraModel, ColmapImage};
     use crate::formats::pfm::read_pfm;
-    use crate::formats::raster::{to_u8, write_png};
+    use crate::formats::raster::{read_image, to_u8, write_png};
     use crate::geometry::{backproject, invert_rigid, project, transform_point, IDENTITY4};
     use crate::synth::{generate, write, Format, SynthConfig};
 

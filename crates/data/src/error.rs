@@ -61,6 +61,18 @@ pub enum DataError {
         /// Its width × height.
         image_size: (usize, usize),
     },
+    /// An image whose header claims more pixels than [`crate::formats::raster::MAX_IMAGE_PIXELS`].
+    #[error("{}: the header claims {width}×{height} pixels, above the limit of {limit} pixels", path.display())]
+    ImageTooLarge {
+        /// The image file.
+        path: PathBuf,
+        /// Claimed width.
+        width: u64,
+        /// Claimed height.
+        height: u64,
+        /// The limit on width × height.
+        limit: u64,
+    },
     /// An option or argument that cannot work (e.g. a crop larger than the image).
     #[error("{0}")]
     Invalid(String),

@@ -9,12 +9,12 @@
 
 use std::path::{Path, PathBuf};
 
-use super::{check_depth_size, check_num_sources, check_scenes, image_size, impl_burn_dataset, list_dirs, read_list, MultiViewDataset, Split};
+use super::{check_depth_size, check_num_sources, check_scenes, image_size, impl_burn_dataset, list_dirs, read_list, same_size, MultiViewDataset, Split};
 use crate::error::{DataError, Result};
 use crate::formats::cam::{read_cam, TwoValueDepth};
 use crate::formats::pair::read_pair;
 use crate::formats::pfm::read_pfm;
-use crate::formats::raster::read_image;
+use crate::formats::raster::read_image_checked;
 use crate::sample::{DatasetKind, DepthMap, Image, MultiViewSample, SampleId, ViewId};
 
 /// The training list at the root.
@@ -151,23 +151,23 @@ impl MultiViewDataset for BlendedMvs {
 
     fn sample(&self, index: usize) -> Result<MultiViewSample> {
         let (e, views) = self.views(index);
+        // Sizes from the headers first: the depth map is checked against the
+        // reference's, every source's against it, and only then is any
+        // image decoded.
+        let ref_path = self.image_path(&e.scan, e.reference);
+        let wh = image_size(&ref_path)?;
+        let depth = self.depth(&e.scan, e.reference, &ref_path, wh)?;
         let mut images: Vec<Image> = Vec::with_capacity(views.len());
         let (mut intrinsics, mut extrinsics) = (Vec::new(), Vec::new());
         for &v in &views {
             let path = self.image_path(&e.scan, v);
-            let img = read_image(&path)?;
-            if let Some(first) = images.first() {
-                if (img.width, img.height) != (first.width, first.height) {
-                    return Err(DataError::format(&path, format!("image is {}×{}, reference {}×{}", img.width, img.height, first.width, first.height)));
-                }
-            }
+            let img = read_image_checked(&path, |w, h| same_size(&path, (w, h), wh))?;
             images.push(img);
             let cam = read_cam(&self.cam_path(&e.scan, v), self.options.two_value_depth)?;
             intrinsics.push(cam.intrinsic);
             extrinsics.push(cam.extrinsic);
         }
         let reference = images.remove(0);
-        let depth = self.depth(&e.scan, e.reference, &self.image_path(&e.scan, e.reference), (reference.width, reference.height))?;
         Ok(MultiViewSample { reference, sources: images, intrinsics, extrinsics, depth, scale: 1.0, id: self.sample_id(index) })
     }
 

@@ -15,12 +15,12 @@
 
 use std::path::PathBuf;
 
-use super::{check_num_sources, check_scenes, image_size, impl_burn_dataset, list_dirs, MultiViewDataset, Split};
+use super::{check_num_sources, check_scenes, image_size, impl_burn_dataset, list_dirs, same_size, MultiViewDataset, Split};
 use crate::error::{DataError, Result};
 use crate::formats::cam::{read_cam, Cam, TwoValueDepth};
 use crate::formats::pair::{read_pair, PairEntry};
 use crate::formats::pfm::read_pfm;
-use crate::formats::raster::read_image;
+use crate::formats::raster::read_image_checked;
 use crate::geometry::scale_intrinsics;
 use crate::sample::{DatasetKind, DepthMap, Image, MultiViewSample, SampleId, ViewId};
 use crate::transforms::{resize_depth, resize_image};
@@ -235,12 +235,12 @@ impl Dtu {
         match self.options.depth {
             DtuDepthSource::Depths => {
                 let path = root.join("Depths").join(format!("scan{scan}_train")).join(format!("depth_map_{view:04}.pfm"));
-                let pfm = read_pfm(&path)?;
+                let pfm = read_depth_pfm(&path)?;
                 let depth = DepthMap::from_raw(pfm.width, pfm.height, pfm.data);
                 let dwh = (depth.width, depth.height);
                 if dwh == image_wh {
                     Ok(depth)
-                } else if (dwh.0 * 4, dwh.1 * 4) == image_wh {
+                } else if (dwh.0.checked_mul(4), dwh.1.checked_mul(4)) == (Some(image_wh.0), Some(image_wh.1)) {
                     Ok(match self.options.quarter_depth {
                         QuarterDepth::Upsample => resize_depth(&depth, image_wh.0, image_wh.1),
                         QuarterDepth::DownsampleImages => depth,
@@ -251,7 +251,7 @@ impl Dtu {
             }
             DtuDepthSource::DepthsRaw => {
                 let path = root.join("Depths_raw").join(format!("scan{scan}")).join(format!("depth_map_{view:04}.pfm"));
-                let pfm = read_pfm(&path)?;
+                let pfm = read_depth_pfm(&path)?;
                 let (x0, y0) = RAW_CROP_OFFSET;
                 let (hw, hh) = (pfm.width / 2, pfm.height / 2);
                 if hw < x0 + image_wh.0 || hh < y0 + image_wh.1 {
@@ -268,6 +268,15 @@ impl Dtu {
             }
         }
     }
+}
+
+/// A one-channel (`Pf`) PFM: a three-channel one is not a depth map.
+fn read_depth_pfm(path: &std::path::Path) -> Result<crate::formats::pfm::Pfm> {
+    let pfm = read_pfm(path)?;
+    if pfm.channels != 1 {
+        return Err(DataError::format(path, "depth PFM must have one channel (Pf)"));
+    }
+    Ok(pfm)
 }
 
 impl MultiViewDataset for Dtu {
@@ -288,24 +297,21 @@ impl MultiViewDataset for Dtu {
 
     fn sample(&self, index: usize) -> Result<MultiViewSample> {
         let e = &self.entries[index];
+        // Sizes from the headers first: the depth map is checked against the
+        // reference's, every source's against it, and only then is any
+        // image decoded.
+        let ref_path = self.image_path(e.scan, e.views[0], e.light);
+        let (iw, ih) = image_size(&ref_path)?;
+        let depth = self.depth(e.scan, e.views[0], &ref_path, (iw, ih))?;
         let mut images: Vec<Image> = Vec::with_capacity(e.views.len());
         let (mut intrinsics, mut extrinsics) = (Vec::new(), Vec::new());
         for &v in &e.views {
             let path = self.image_path(e.scan, v, e.light);
-            let img = read_image(&path)?;
-            if let Some(first) = images.first() {
-                if (img.width, img.height) != (first.width, first.height) {
-                    return Err(DataError::format(&path, format!("image is {}×{}, reference {}×{}", img.width, img.height, first.width, first.height)));
-                }
-            }
-            images.push(img);
+            images.push(read_image_checked(&path, |w, h| same_size(&path, (w, h), (iw, ih)))?);
             let cam = self.cam(e.scan, v)?;
             intrinsics.push(cam.intrinsic);
             extrinsics.push(cam.extrinsic);
         }
-        let (iw, ih) = (images[0].width, images[0].height);
-        let ref_path = self.image_path(e.scan, e.views[0], e.light);
-        let depth = self.depth(e.scan, e.views[0], &ref_path, (iw, ih))?;
         if (depth.width, depth.height) != (iw, ih) {
             // Quarter-size depth kept as is: bring the images and K to it.
             let (sx, sy) = (depth.width as f64 / iw as f64, depth.height as f64 / ih as f64);
@@ -371,5 +377,21 @@ mod tests {
             let want = 1.0 + (2 * (x + 80)) as f32 + 1000.0 * (2 * (y + 44)) as f32;
             assert_eq!(d.values[y * iw + x], want);
         }
+    }
+
+    #[test]
+    fn three_channel_depth_is_an_error_not_a_panic() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let pfm = crate::formats::pfm::Pfm { width: 8, height: 6, channels: 3, data: vec![1.0; 8 * 6 * 3] };
+        crate::error::write_bytes(&root.join("Depths/scan2_train/depth_map_0000.pfm"), &crate::formats::pfm::encode_pfm(&pfm, true)).unwrap();
+        crate::formats::raster::write_png(&root.join("Rectified/scan2_train/rect_001_3_r5000.png"), &Image::zeros(8, 6), false).unwrap();
+        std::fs::create_dir_all(root.join("Cameras")).unwrap();
+        std::fs::write(root.join("Cameras/pair.txt"), "2\n0\n1 1 1.0\n1\n1 0 1.0\n").unwrap();
+        let mut opts = DtuOptions::new(root, Split::Scenes(vec!["scan2".into()]));
+        opts.num_sources = 1;
+        let dtu = Dtu::open(opts).unwrap();
+        let msg = dtu.depth(2, 0, &root.join("Rectified/scan2_train/rect_001_3_r5000.png"), (8, 6)).unwrap_err().to_string();
+        assert!(msg.contains("depth_map_0000.pfm") && msg.contains("one channel"), "{msg}");
     }
 }

@@ -144,14 +144,20 @@ pub fn check_depth_size(depth: &Path, depth_size: (usize, usize), image: &Path, 
     }
 }
 
-/// Width and height of an image file from its header (no decoding).
+/// Width and height of an image file from its header (no decoding), checked
+/// against the limits of [`crate::formats::raster::image_dimensions`].
 pub fn image_size(path: &Path) -> Result<(usize, usize)> {
-    if !path.exists() {
-        return Err(DataError::MissingFile { path: path.to_path_buf() });
+    crate::formats::raster::image_dimensions(path)
+}
+
+/// Errors unless an image's header size is the reference's (`image is W×H,
+/// reference w×h`).
+pub(crate) fn same_size(path: &Path, size: (usize, usize), reference: (usize, usize)) -> Result<()> {
+    if size == reference {
+        Ok(())
+    } else {
+        Err(DataError::format(path, format!("image is {}×{}, reference {}×{}", size.0, size.1, reference.0, reference.1)))
     }
-    image::image_dimensions(path)
-        .map(|(w, h)| (w as usize, h as usize))
-        .map_err(|e| DataError::format(path, format!("cannot read image header: {e}")))
 }
 
 /// Errors unless `num_sources` is at least 1.

@@ -8,10 +8,10 @@
 
 use std::path::PathBuf;
 
-use super::{check_depth_size, check_num_sources, check_scenes, impl_burn_dataset, join, list_dirs, MultiViewDataset, Split};
+use super::{check_depth_size, check_num_sources, check_scenes, image_size, impl_burn_dataset, join, list_dirs, same_size, MultiViewDataset, Split};
 use crate::error::{DataError, Result};
 use crate::formats::npy::read_npy;
-use crate::formats::raster::read_image;
+use crate::formats::raster::read_image_checked;
 use crate::formats::tartanair_pose::read_tartanair_poses;
 use crate::geometry::{Mat3, Mat4};
 use crate::sample::{DatasetKind, DepthMap, Image, MultiViewSample, SampleId, ViewId};
@@ -206,19 +206,16 @@ impl MultiViewDataset for TartanAir {
 
     fn sample(&self, index: usize) -> Result<MultiViewSample> {
         let (traj, frames) = self.frames(index);
+        // Sizes from the headers first: the depth map is checked against the
+        // reference's, every source's against it, and only then is any
+        // image decoded.
+        let (w, h) = image_size(&self.image_path(traj, frames[0]))?;
+        let depth = self.depth(traj, frames[0], (w, h))?;
         let mut images: Vec<Image> = Vec::with_capacity(frames.len());
         for &f in &frames {
             let path = self.image_path(traj, f);
-            let img = read_image(&path)?;
-            if let Some(first) = images.first() {
-                if (img.width, img.height) != (first.width, first.height) {
-                    return Err(DataError::format(&path, format!("image is {}×{}, reference {}×{}", img.width, img.height, first.width, first.height)));
-                }
-            }
-            images.push(img);
+            images.push(read_image_checked(&path, |iw, ih| same_size(&path, (iw, ih), (w, h)))?);
         }
-        let (w, h) = (images[0].width, images[0].height);
-        let depth = self.depth(traj, frames[0], (w, h))?;
         let reference = images.remove(0);
         Ok(MultiViewSample {
             reference,
@@ -233,7 +230,7 @@ impl MultiViewDataset for TartanAir {
 
     fn view_depth(&self, index: usize, view: usize) -> Result<DepthMap> {
         let (traj, frames) = self.frames(index);
-        let wh = super::image_size(&self.image_path(traj, frames[view]))?;
+        let wh = image_size(&self.image_path(traj, frames[view]))?;
         self.depth(traj, frames[view], wh)
     }
 }

@@ -11,10 +11,10 @@
 
 use std::path::{Path, PathBuf};
 
-use super::{check_depth_size, check_num_sources, check_scenes, impl_burn_dataset, join, list_dirs, MultiViewDataset, Split};
+use super::{check_depth_size, check_num_sources, check_scenes, image_size, impl_burn_dataset, join, list_dirs, same_size, MultiViewDataset, Split};
 use crate::error::{read_text, DataError, Result};
 use crate::formats::npy::read_npy;
-use crate::formats::raster::{read_image, read_png_u16};
+use crate::formats::raster::{read_image_checked, read_png_u16_checked};
 use crate::formats::unreal::{baseline, depth_from_disparity, depth_from_png_disparity, read_unreal_camera};
 use crate::geometry::{scale_intrinsics, Mat3, Mat4};
 use crate::sample::{DatasetKind, DepthMap, Image, MultiViewSample, SampleId, ViewId};
@@ -259,27 +259,30 @@ impl UnrealStereo4k {
         let e1 = read_unreal_camera(&self.file(scene, "Extrinsics", frame(1), "txt"))?.extrinsic;
         let b = baseline(&e0, &e1);
         let fx = k[0][0];
-        let (path, w, h, raw) = match self.options.disparity {
+        let (w, h, raw) = match self.options.disparity {
             UnrealDisparity::FullResNpy => {
                 let path = self.file(scene, "Disp", v, "npy");
                 let array = read_npy(&path)?;
                 let (w, h) = array.image_size(&path)?;
+                check_depth_size(&path, (w, h), &self.file(scene, "Image", v, "png"), image_wh)?;
                 let d = depth_from_disparity(&array.to_f32(), fx, b);
-                (path, w, h, d)
+                (w, h, d)
             }
             UnrealDisparity::QuarterPng => {
                 let path = self.file(scene, "Disp", v, "png");
-                let (w, h, raw) = read_png_u16(&path)?;
-                (path.clone(), w, h, depth_from_png_disparity(&raw, fx, b))
+                let image = self.file(scene, "Image", v, "png");
+                let (w, h, raw) = read_png_u16_checked(&path, |w, h| check_depth_size(&path, (w, h), &image, image_wh))?;
+                (w, h, depth_from_png_disparity(&raw, fx, b))
             }
         };
-        check_depth_size(&path, (w, h), &self.file(scene, "Image", v, "png"), image_wh)?;
         let (pw, ph) = self.padded(w, h);
         Ok(window_depth(&DepthMap::from_raw(w, h, raw), 0, 0, pw, ph))
     }
 
-    fn image(&self, scene: &str, v: ViewId) -> Result<Image> {
-        let img = read_image(&self.file(scene, "Image", v, "png"))?;
+    /// A view's image, padded; its header must say `image_wh`.
+    fn image(&self, scene: &str, v: ViewId, image_wh: (usize, usize)) -> Result<Image> {
+        let path = self.file(scene, "Image", v, "png");
+        let img = read_image_checked(&path, |w, h| same_size(&path, (w, h), image_wh))?;
         let (pw, ph) = self.padded(img.width, img.height);
         Ok(if (pw, ph) == (img.width, img.height) { img } else { window_image(&img, 0, 0, pw, ph) })
     }
@@ -297,23 +300,20 @@ impl MultiViewDataset for UnrealStereo4k {
 
     fn sample(&self, index: usize) -> Result<MultiViewSample> {
         let e = &self.entries[index];
-        let image_wh = super::image_size(&self.file(&e.scene, "Image", e.views[0], "png"))?;
+        // Sizes from the headers first: the depth map is checked against the
+        // reference's, every source's against it, and only then is any
+        // image decoded.
+        let image_wh = image_size(&self.file(&e.scene, "Image", e.views[0], "png"))?;
+        let (k0, _) = self.camera(&e.scene, e.views[0], image_wh)?;
+        let depth = self.depth(&e.scene, e.views[0], &k0, image_wh)?;
         let mut images: Vec<Image> = Vec::with_capacity(e.views.len());
         let (mut intrinsics, mut extrinsics) = (Vec::new(), Vec::new());
         for &v in &e.views {
-            let img = self.image(&e.scene, v)?;
-            if let Some(first) = images.first() {
-                if (img.width, img.height) != (first.width, first.height) {
-                    let path = self.file(&e.scene, "Image", v, "png");
-                    return Err(DataError::format(&path, format!("image is {}×{}, reference {}×{}", img.width, img.height, first.width, first.height)));
-                }
-            }
-            images.push(img);
+            images.push(self.image(&e.scene, v, image_wh)?);
             let (k, ext) = self.camera(&e.scene, v, image_wh)?;
             intrinsics.push(k);
             extrinsics.push(ext);
         }
-        let depth = self.depth(&e.scene, e.views[0], &intrinsics[0], image_wh)?;
         let reference = images.remove(0);
         Ok(MultiViewSample { reference, sources: images, intrinsics, extrinsics, depth, scale: 1.0, id: self.sample_id(index) })
     }
@@ -321,7 +321,7 @@ impl MultiViewDataset for UnrealStereo4k {
     fn view_depth(&self, index: usize, view: usize) -> Result<DepthMap> {
         let e = &self.entries[index];
         let v = e.views[view];
-        let image_wh = super::image_size(&self.file(&e.scene, "Image", v, "png"))?;
+        let image_wh = image_size(&self.file(&e.scene, "Image", v, "png"))?;
         let (k, _) = self.camera(&e.scene, v, image_wh)?;
         self.depth(&e.scene, v, &k, image_wh)
     }

@@ -1,10 +1,14 @@
 //! Single-channel float depth in OpenEXR, via the `exr` crate.
 
+use std::io::Cursor;
 use std::path::Path;
 
-use exr::prelude::{read_first_flat_layer_from_file, Image, SpecificChannels, Vec2, WritableImage};
+use exr::meta::MetaData;
+use exr::prelude::traits::{ReadChannels, ReadLayers};
+use exr::prelude::{read, Image, SpecificChannels, Vec2, WritableImage};
 
-use crate::error::{DataError, Result};
+use crate::error::{read_bytes, DataError, Result};
+use crate::formats::raster::check_claimed_size;
 
 /// Channel names tried in order when a file has several channels.
 const DEPTH_CHANNELS: [&str; 4] = ["Z", "Y", "R", "depth"];
@@ -12,10 +16,30 @@ const DEPTH_CHANNELS: [&str; 4] = ["Z", "Y", "R", "depth"];
 /// Reads the depth channel of an EXR (the only channel, else the first of
 /// `Z`, `Y`, `R`, `depth`): (width, height, row-major values).
 pub fn read_exr_depth(path: &Path) -> Result<(usize, usize, Vec<f32>)> {
-    if !path.exists() {
-        return Err(DataError::MissingFile { path: path.to_path_buf() });
+    decode_exr_depth(&read_bytes(path)?, path)
+}
+
+/// Decodes EXR bytes as [`read_exr_depth`] does; `path` only names the file
+/// in errors. Every layer's claimed size is checked (as an image's is,
+/// [`check_claimed_size`]) before any pixel is read.
+pub fn decode_exr_depth(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<f32>)> {
+    let bad = |e: exr::error::Error| DataError::format(path, format!("bad EXR: {e}"));
+    let meta = MetaData::read_from_buffered(Cursor::new(bytes), false).map_err(bad)?;
+    for header in &meta.headers {
+        let (w, h) = (header.layer_size.width() as u64, header.layer_size.height() as u64);
+        let per_pixel: u64 = header.channels.list.iter().map(|c| c.sample_type.bytes_per_sample() as u64).sum();
+        let decoded = w.saturating_mul(h).saturating_mul(per_pixel);
+        check_claimed_size(path, w, h, decoded, bytes.len() as u64)?;
     }
-    let image = read_first_flat_layer_from_file(path).map_err(|e| DataError::format(path, format!("bad EXR: {e}")))?;
+    let image = read()
+        .no_deep_data()
+        .largest_resolution_level()
+        .all_channels()
+        .first_valid_layer()
+        .all_attributes()
+        .non_parallel()
+        .from_buffered(Cursor::new(bytes))
+        .map_err(bad)?;
     let layer = image.layer_data;
     let (width, height) = (layer.size.x(), layer.size.y());
     let list = &layer.channel_data.list;
@@ -31,7 +55,7 @@ pub fn read_exr_depth(path: &Path) -> Result<(usize, usize, Vec<f32>)> {
             })?
     };
     let values: Vec<f32> = channel.sample_data.values_as_f32().collect();
-    if values.len() != width * height {
+    if Some(values.len()) != width.checked_mul(height) {
         return Err(DataError::format(path, format!("channel has {} values for {width}×{height}", values.len())));
     }
     Ok((width, height, values))

@@ -140,3 +140,47 @@ fn nan_and_infinite_depth_is_invalid_not_propagated() {
     assert!(depth.iter().all(|d| d.is_finite()));
     assert_eq!(batch.valid.to_data().convert::<f32>().try_to_vec::<f32>().unwrap()[..5], [0.0, 0.0, 0.0, 0.0, 1.0]);
 }
+
+/// Rewrites the frame size in a baseline JPEG's SOF0 header.
+fn patch_jpeg_size(path: &std::path::Path, w: u16, h: u16) {
+    let mut bytes = std::fs::read(path).unwrap();
+    let sof = bytes.windows(2).position(|m| m == [0xFF, 0xC0]).expect("baseline JPEG");
+    bytes[sof + 5..sof + 7].copy_from_slice(&h.to_be_bytes());
+    bytes[sof + 7..sof + 9].copy_from_slice(&w.to_be_bytes());
+    std::fs::write(path, &bytes).unwrap();
+}
+
+#[test]
+fn image_claiming_another_size_is_refused_before_decoding() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scan, ds) = blendedmvs(dir.path());
+    let id = ds.sample_id(0);
+    let jpg = |v: usize| dir.path().join(&scan).join("blended_images").join(format!("{v:08}.jpg"));
+    // The reference against its depth map, from the header.
+    let image = jpg(id.reference.index);
+    patch_jpeg_size(&image, 33, 24);
+    match ds.sample(0) {
+        Err(DataError::SizeMismatch { depth_size, image_size, image: path, .. }) => {
+            assert_eq!((depth_size, image_size, path), ((32, 24), (33, 24), image.clone()));
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(matches!(ds.view_depth(0, 0), Err(DataError::SizeMismatch { image_size: (33, 24), .. })));
+    // A header claiming more pixels than the limit, or than the file can
+    // hold, names the image and the claim.
+    patch_jpeg_size(&image, 12000, 9000);
+    match ds.sample(0) {
+        Err(DataError::ImageTooLarge { path, width: 12000, height: 9000, .. }) => assert_eq!(path, image),
+        other => panic!("{other:?}"),
+    }
+    patch_jpeg_size(&image, 3000, 2000);
+    let msg = ds.sample(0).unwrap_err().to_string();
+    assert!(msg.contains(&image.display().to_string()) && msg.contains("3000×2000") && msg.contains("truncated or corrupt"), "{msg}");
+    // A source against the reference.
+    patch_jpeg_size(&image, 32, 24);
+    ds.sample(0).unwrap();
+    let source = jpg(id.sources[0].index);
+    patch_jpeg_size(&source, 32, 25);
+    let msg = ds.sample(0).unwrap_err().to_string();
+    assert!(msg.contains(&source.display().to_string()) && msg.contains("image is 32×25, reference 32×24"), "{msg}");
+}
