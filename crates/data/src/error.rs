@@ -73,6 +73,18 @@ pub enum DataError {
         /// The limit on width × height.
         limit: u64,
     },
+    /// A split left with no sample; `dropped` says what was left out and why.
+    #[error("split `{split}` of {dataset} at {}: no sample left ({dropped})", root.display())]
+    EmptySplit {
+        /// The dataset's name.
+        dataset: String,
+        /// The dataset root.
+        root: PathBuf,
+        /// The split's name.
+        split: String,
+        /// What the loader left out, by reason.
+        dropped: crate::datasets::DropReport,
+    },
     /// An option or argument that cannot work (e.g. a crop larger than the image).
     #[error("{0}")]
     Invalid(String),

@@ -30,7 +30,7 @@ pub use augment::{flip_horizontal, ColorJitter};
 pub use batch::{normalise_imagenet, HostBatch, MultiViewBatch, MultiViewBatcher, IMAGENET_MEAN, IMAGENET_STD};
 pub use colmap_scene::{ColmapScene, ColmapView};
 pub use datasets::{
-    BlendedMvs, BlendedMvsOptions, Dtu, DtuDepthSource, DtuLayout, DtuLight, DtuOptions, MultiViewDataset, QuarterDepth, Split,
+    BlendedMvs, BlendedMvsOptions, DropReason, DropReport, Dtu, DtuDepthSource, DtuLayout, DtuLight, DtuOptions, MultiViewDataset, QuarterDepth, Split,
     TartanAir, TartanAirOptions, UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k,
 };
 pub use error::{DataError, Result};

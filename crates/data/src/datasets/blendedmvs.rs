@@ -9,7 +9,10 @@
 
 use std::path::{Path, PathBuf};
 
-use super::{check_depth_size, check_num_sources, check_scenes, image_size, impl_burn_dataset, list_dirs, read_list, same_size, MultiViewDataset, Split};
+use super::{
+    check_depth_size, check_not_empty, check_num_sources, check_scenes, image_size, impl_burn_dataset, list_dirs, read_list, same_size, DropReason,
+    DropReport, MultiViewDataset, Split,
+};
 use crate::error::{DataError, Result};
 use crate::formats::cam::{read_cam, TwoValueDepth};
 use crate::formats::pair::read_pair;
@@ -72,10 +75,14 @@ struct Entry {
 pub struct BlendedMvs {
     options: BlendedMvsOptions,
     entries: Vec<Entry>,
+    dropped: DropReport,
 }
 
 impl BlendedMvs {
-    /// Reads the split's lists and every scan's pair.txt.
+    /// Reads the split's lists and every scan's pair.txt. References with
+    /// fewer sources than `num_sources` are left out and counted in
+    /// [`Self::dropped`]; a split left with no sample is
+    /// [`DataError::EmptySplit`].
     pub fn open(options: BlendedMvsOptions) -> Result<Self> {
         check_num_sources(options.num_sources)?;
         let root = &options.root;
@@ -88,15 +95,24 @@ impl BlendedMvs {
         };
         check_scenes(root, &options.split, &scans, |s| root.join(s).is_dir())?;
         let mut entries = Vec::new();
+        let mut dropped = DropReport::default();
         for scan in scans {
             for pair in read_pair(&root.join(&scan).join("cams").join("pair.txt"))? {
                 if pair.sources.len() >= options.num_sources {
                     let sources = pair.sources[..options.num_sources].iter().map(|s| s.0).collect();
                     entries.push(Entry { scan: scan.clone(), reference: pair.reference, sources });
+                } else {
+                    dropped.add(DropReason::FewPairSources { wanted: options.num_sources }, 1);
                 }
             }
         }
-        Ok(Self { options, entries })
+        check_not_empty(entries.len(), "BlendedMVS", root, &options.split, &dropped)?;
+        Ok(Self { options, entries, dropped })
+    }
+
+    /// What [`Self::open`] left out of the split, and why.
+    pub fn dropped(&self) -> &DropReport {
+        &self.dropped
     }
 
     /// The options it was opened with.
@@ -176,6 +192,10 @@ impl MultiViewDataset for BlendedMvs {
         let image = self.image_path(&e.scan, views[view]);
         let wh = image_size(&image)?;
         self.depth(&e.scan, views[view], &image, wh)
+    }
+
+    fn drop_report(&self) -> DropReport {
+        self.dropped.clone()
     }
 }
 

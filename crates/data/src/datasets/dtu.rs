@@ -15,7 +15,10 @@
 
 use std::path::PathBuf;
 
-use super::{check_num_sources, check_scenes, image_size, impl_burn_dataset, list_dirs, same_size, MultiViewDataset, Split};
+use super::{
+    check_not_empty, check_num_sources, check_scenes, image_size, impl_burn_dataset, list_dirs, same_size, DropReason, DropReport, MultiViewDataset,
+    Split,
+};
 use crate::error::{DataError, Result};
 use crate::formats::cam::{read_cam, Cam, TwoValueDepth};
 use crate::formats::pair::{read_pair, PairEntry};
@@ -130,6 +133,7 @@ struct Entry {
 pub struct Dtu {
     options: DtuOptions,
     entries: Vec<Entry>,
+    dropped: DropReport,
 }
 
 /// `scan12` or `12` → 12.
@@ -141,7 +145,10 @@ fn scan_number(name: &str) -> Result<u32> {
 }
 
 impl Dtu {
-    /// Reads the split and pair files.
+    /// Reads the split and pair files. References with fewer sources than
+    /// `num_sources` are left out and counted (once per scan) in
+    /// [`Self::dropped`]; a split left with no sample is
+    /// [`DataError::EmptySplit`].
     pub fn open(options: DtuOptions) -> Result<Self> {
         check_num_sources(options.num_sources)?;
         if let DtuLight::Fixed(l) = options.light {
@@ -179,12 +186,17 @@ impl Dtu {
             (DtuLayout::Training, DtuLight::All) => (0..LIGHTS).map(Some).collect(),
         };
         let mut entries = Vec::new();
+        let mut dropped = DropReport::default();
         for &scan in &scans {
             let pairs: Vec<PairEntry> = match &shared_pairs {
                 Some(p) => p.clone(),
                 None => read_pair(&root.join(format!("scan{scan}")).join("pair.txt"))?,
             };
-            for pair in pairs.iter().filter(|p| p.sources.len() >= options.num_sources) {
+            for pair in &pairs {
+                if pair.sources.len() < options.num_sources {
+                    dropped.add(DropReason::FewPairSources { wanted: options.num_sources }, 1);
+                    continue;
+                }
                 let views: Vec<usize> =
                     std::iter::once(pair.reference).chain(pair.sources[..options.num_sources].iter().map(|s| s.0)).collect();
                 for &light in &lights {
@@ -192,7 +204,13 @@ impl Dtu {
                 }
             }
         }
-        Ok(Self { options, entries })
+        check_not_empty(entries.len(), "DTU", root, &options.split, &dropped)?;
+        Ok(Self { options, entries, dropped })
+    }
+
+    /// What [`Self::open`] left out of the split, and why.
+    pub fn dropped(&self) -> &DropReport {
+        &self.dropped
     }
 
     /// The options it was opened with.
@@ -328,6 +346,10 @@ impl MultiViewDataset for Dtu {
         let wh = image_size(&path)?;
         self.depth(e.scan, e.views[view], &path, wh)
     }
+
+    fn drop_report(&self) -> DropReport {
+        self.dropped.clone()
+    }
 }
 
 impl_burn_dataset!(Dtu);
@@ -370,8 +392,14 @@ mod tests {
         let mut opts = DtuOptions::new(root, Split::Scenes(vec!["scan2".into()]));
         opts.depth = DtuDepthSource::DepthsRaw;
         opts.num_sources = 1;
+        // A reference without sources is skipped: here that leaves nothing.
+        match Dtu::open(opts.clone()) {
+            Err(DataError::EmptySplit { dropped, .. }) => assert_eq!(dropped.count(DropReason::FewPairSources { wanted: 1 }), 1),
+            other => panic!("{other:?}"),
+        }
+        std::fs::write(root.join("Cameras/pair.txt"), "2\n0\n0\n1\n1 0 1.0\n").unwrap();
         let dtu = Dtu::open(opts).unwrap();
-        assert_eq!(dtu.len(), 0, "a reference without sources is skipped");
+        assert_eq!((dtu.len(), dtu.dropped().total()), (1, 1), "a reference without sources is skipped");
         let d = dtu.depth(2, 0, &root.join("Rectified/scan2_train/rect_001_3_r5000.png"), (iw, ih)).unwrap();
         for (x, y) in [(0, 0), (7, 5), (3, 2)] {
             let want = 1.0 + (2 * (x + 80)) as f32 + 1000.0 * (2 * (y + 44)) as f32;

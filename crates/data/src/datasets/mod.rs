@@ -45,6 +45,98 @@ impl Split {
     }
 }
 
+/// Why a loader left a candidate sample out of its split.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum DropReason {
+    /// A pair.txt reference listing fewer sources than the `wanted` ones.
+    FewPairSources {
+        /// The loader's `num_sources`.
+        wanted: usize,
+    },
+    /// A TartanAir frame with an image in `image_left/` but no line in
+    /// `pose_left.txt`.
+    NoPoseLine,
+    /// A frame with fewer than `wanted` earlier frames to take its sources
+    /// from (TartanAir, UnrealStereo4K video).
+    FewPreviousFrames {
+        /// The loader's `num_sources`.
+        wanted: usize,
+    },
+    /// A listed UnrealStereo4K frame that is its scene's last, so has no
+    /// successor to target.
+    NoSuccessor,
+}
+
+impl std::fmt::Display for DropReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DropReason::FewPairSources { wanted } => write!(f, "reference(s) with fewer than {wanted} sources in pair.txt"),
+            DropReason::NoPoseLine => write!(f, "frame(s) with an image but no line in pose_left.txt"),
+            DropReason::FewPreviousFrames { wanted } => write!(f, "frame(s) with fewer than {wanted} previous frames"),
+            DropReason::NoSuccessor => write!(f, "listed frame(s) without a successor frame"),
+        }
+    }
+}
+
+/// What a loader left out of its split, counted by reason: returned by each
+/// loader's `dropped()` and [`MultiViewDataset::drop_report`], and carried
+/// by [`DataError::EmptySplit`]. Its `Display` is one line, e.g. `3
+/// reference(s) with fewer than 4 sources in pair.txt, 2 frame(s) with an
+/// image but no line in pose_left.txt`.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct DropReport {
+    /// (reason, count), each reason once, in the order first met.
+    pub dropped: Vec<(DropReason, usize)>,
+}
+
+impl DropReport {
+    /// Counts `count` more samples left out for `reason`.
+    pub fn add(&mut self, reason: DropReason, count: usize) {
+        if count == 0 {
+            return;
+        }
+        match self.dropped.iter_mut().find(|(r, _)| *r == reason) {
+            Some((_, n)) => *n += count,
+            None => self.dropped.push((reason, count)),
+        }
+    }
+
+    /// How many were left out for `reason`.
+    pub fn count(&self, reason: DropReason) -> usize {
+        self.dropped.iter().find(|(r, _)| *r == reason).map_or(0, |(_, n)| *n)
+    }
+
+    /// How many were left out in all.
+    pub fn total(&self) -> usize {
+        self.dropped.iter().map(|(_, n)| n).sum()
+    }
+
+    /// Whether nothing was left out.
+    pub fn is_empty(&self) -> bool {
+        self.dropped.is_empty()
+    }
+}
+
+impl std::fmt::Display for DropReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.dropped.is_empty() {
+            return write!(f, "nothing dropped");
+        }
+        for (i, (reason, n)) in self.dropped.iter().enumerate() {
+            write!(f, "{}{n} {reason}", if i > 0 { ", " } else { "" })?;
+        }
+        Ok(())
+    }
+}
+
+/// `Err(DataError::EmptySplit)` when a loader is left with no entry.
+pub(crate) fn check_not_empty(len: usize, dataset: &str, root: &Path, split: &Split, dropped: &DropReport) -> Result<()> {
+    if len > 0 {
+        return Ok(());
+    }
+    Err(DataError::EmptySplit { dataset: dataset.to_string(), root: root.to_path_buf(), split: split.name().to_string(), dropped: dropped.clone() })
+}
+
 /// A multi-view dataset: indexable samples, each also able to give the
 /// ground-truth depth of any of its views (used to check geometry, and for
 /// losses that need source depth).
@@ -67,6 +159,12 @@ pub trait MultiViewDataset: Send + Sync {
     /// k = k-th source) at the sample's resolution, under the same validity
     /// rules as the reference depth.
     fn view_depth(&self, index: usize, view: usize) -> Result<DepthMap>;
+
+    /// What the loader left out of its split when it was opened, and why
+    /// (empty for datasets that drop nothing).
+    fn drop_report(&self) -> DropReport {
+        DropReport::default()
+    }
 }
 
 impl<T: MultiViewDataset + ?Sized> MultiViewDataset for std::sync::Arc<T> {
@@ -81,6 +179,9 @@ impl<T: MultiViewDataset + ?Sized> MultiViewDataset for std::sync::Arc<T> {
     }
     fn view_depth(&self, index: usize, view: usize) -> Result<DepthMap> {
         (**self).view_depth(index, view)
+    }
+    fn drop_report(&self) -> DropReport {
+        (**self).drop_report()
     }
 }
 

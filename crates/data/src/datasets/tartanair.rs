@@ -8,7 +8,10 @@
 
 use std::path::PathBuf;
 
-use super::{check_depth_size, check_num_sources, check_scenes, image_size, impl_burn_dataset, join, list_dirs, same_size, MultiViewDataset, Split};
+use super::{
+    check_depth_size, check_not_empty, check_num_sources, check_scenes, image_size, impl_burn_dataset, join, list_dirs, same_size, DropReason,
+    DropReport, MultiViewDataset, Split,
+};
 use crate::error::{DataError, Result};
 use crate::formats::npy::read_npy;
 use crate::formats::raster::read_image_checked;
@@ -111,6 +114,21 @@ pub struct TartanAir {
     trajectories: Vec<Trajectory>,
     /// (trajectory, reference frame).
     entries: Vec<(usize, usize)>,
+    dropped: DropReport,
+}
+
+/// Frame indices of the `{i:06}_left.png` files of an `image_left` folder
+/// (none if the folder is missing: then samples fail on their images).
+fn image_frames(dir: &std::path::Path) -> Result<Vec<usize>> {
+    let Ok(read) = std::fs::read_dir(dir) else { return Ok(Vec::new()) };
+    let mut frames = Vec::new();
+    for entry in read {
+        let name = entry.map_err(|e| DataError::io(dir, e))?.file_name();
+        if let Some(i) = name.to_str().and_then(|n| n.strip_suffix("_left.png")).and_then(|n| n.parse().ok()) {
+            frames.push(i);
+        }
+    }
+    Ok(frames)
 }
 
 /// Every `env/Difficulty/Pnnn` under the root that has a pose file.
@@ -129,7 +147,10 @@ fn find_trajectories(root: &std::path::Path) -> Result<Vec<String>> {
 }
 
 impl TartanAir {
-    /// Finds the split's trajectories and reads their pose files.
+    /// Finds the split's trajectories and reads their pose files. Frames
+    /// with fewer than `num_sources` predecessors, and frames whose image has
+    /// no pose line, are left out and counted in [`Self::dropped`]; a split
+    /// left with no sample is [`DataError::EmptySplit`].
     pub fn open(options: TartanAirOptions) -> Result<Self> {
         check_num_sources(options.num_sources)?;
         let root = &options.root;
@@ -144,14 +165,24 @@ impl TartanAir {
         check_scenes(root, &options.split, &names, |t| root.join(t).is_dir())?;
         let mut trajectories = Vec::new();
         let mut entries = Vec::new();
+        let mut dropped = DropReport::default();
         for name in names {
             let poses = read_tartanair_poses(&root.join(&name).join("pose_left.txt"))?;
             for t in options.num_sources..poses.len() {
                 entries.push((trajectories.len(), t));
             }
+            dropped.add(DropReason::FewPreviousFrames { wanted: options.num_sources }, options.num_sources.min(poses.len()));
+            let unposed = image_frames(&root.join(&name).join("image_left"))?.into_iter().filter(|&f| f >= poses.len()).count();
+            dropped.add(DropReason::NoPoseLine, unposed);
             trajectories.push(Trajectory { name, poses });
         }
-        Ok(Self { options, trajectories, entries })
+        check_not_empty(entries.len(), "TartanAir", root, &options.split, &dropped)?;
+        Ok(Self { options, trajectories, entries, dropped })
+    }
+
+    /// What [`Self::open`] left out of the split, and why.
+    pub fn dropped(&self) -> &DropReport {
+        &self.dropped
     }
 
     /// The options it was opened with.
@@ -232,6 +263,10 @@ impl MultiViewDataset for TartanAir {
         let (traj, frames) = self.frames(index);
         let wh = image_size(&self.image_path(traj, frames[view]))?;
         self.depth(traj, frames[view], wh)
+    }
+
+    fn drop_report(&self) -> DropReport {
+        self.dropped.clone()
     }
 }
 

@@ -11,7 +11,10 @@
 
 use std::path::{Path, PathBuf};
 
-use super::{check_depth_size, check_num_sources, check_scenes, image_size, impl_burn_dataset, join, list_dirs, same_size, MultiViewDataset, Split};
+use super::{
+    check_depth_size, check_not_empty, check_num_sources, check_scenes, image_size, impl_burn_dataset, join, list_dirs, same_size, DropReason,
+    DropReport, MultiViewDataset, Split,
+};
 use crate::error::{read_text, DataError, Result};
 use crate::formats::npy::read_npy;
 use crate::formats::raster::{read_image_checked, read_png_u16_checked};
@@ -145,6 +148,7 @@ struct Entry {
 pub struct UnrealStereo4k {
     options: UnrealOptions,
     entries: Vec<Entry>,
+    dropped: DropReport,
 }
 
 /// Sorted frame indices of a scene, from its `Image0` folder.
@@ -164,7 +168,10 @@ fn scene_frames(root: &Path, scene: &str) -> Result<Vec<usize>> {
 }
 
 impl UnrealStereo4k {
-    /// Finds the split's frames.
+    /// Finds the split's frames. Video references with fewer than
+    /// `num_sources` earlier frames (or no successor) are left out and
+    /// counted in [`Self::dropped`]; a split left with no sample is
+    /// [`DataError::EmptySplit`].
     pub fn open(options: UnrealOptions) -> Result<Self> {
         let stereo = options.protocol == UnrealProtocol::Stereo;
         if !stereo {
@@ -197,6 +204,7 @@ impl UnrealStereo4k {
         let names: Vec<String> = selection.iter().map(|(s, _)| s.clone()).collect();
         check_scenes(root, &options.split, &names, |s| root.join(s).is_dir())?;
         let mut entries = Vec::new();
+        let mut dropped = DropReport::default();
         for (scene, listed) in selection {
             let frames = scene_frames(root, &scene)?;
             let targets = listed.unwrap_or_else(|| frames.clone());
@@ -209,7 +217,12 @@ impl UnrealStereo4k {
                     UnrealProtocol::Stereo => vec![ViewId { index: f, camera: cam }, ViewId { index: f, camera: 1 - cam }],
                     UnrealProtocol::Video { successor } => {
                         let r = pos + usize::from(successor);
-                        if r >= frames.len() || r < options.num_sources {
+                        if r >= frames.len() {
+                            dropped.add(DropReason::NoSuccessor, 1);
+                            continue;
+                        }
+                        if r < options.num_sources {
+                            dropped.add(DropReason::FewPreviousFrames { wanted: options.num_sources }, 1);
                             continue;
                         }
                         (0..=options.num_sources).map(|k| ViewId { index: frames[r - k], camera: cam }).collect()
@@ -218,7 +231,13 @@ impl UnrealStereo4k {
                 entries.push(Entry { scene: scene.clone(), views });
             }
         }
-        Ok(Self { options, entries })
+        check_not_empty(entries.len(), "UnrealStereo4K", root, &options.split, &dropped)?;
+        Ok(Self { options, entries, dropped })
+    }
+
+    /// What [`Self::open`] left out of the split, and why.
+    pub fn dropped(&self) -> &DropReport {
+        &self.dropped
     }
 
     /// The options it was opened with.
@@ -324,6 +343,10 @@ impl MultiViewDataset for UnrealStereo4k {
         let image_wh = image_size(&self.file(&e.scene, "Image", v, "png"))?;
         let (k, _) = self.camera(&e.scene, v, image_wh)?;
         self.depth(&e.scene, v, &k, image_wh)
+    }
+
+    fn drop_report(&self) -> DropReport {
+        self.dropped.clone()
     }
 }
 

@@ -3,7 +3,7 @@
 use crate::common::*;
 use ramdepth_data::datasets::blendedmvs::TEST_SCANS;
 use ramdepth_data::formats::pair::{read_pair, write_pair};
-use ramdepth_data::{BlendedMvs, BlendedMvsOptions, DataError, Format, MultiViewDataset, Split};
+use ramdepth_data::{BlendedMvs, BlendedMvsOptions, DataError, DropReason, Format, MultiViewDataset, Split};
 
 #[test]
 fn round_trip_gives_back_the_scene() {
@@ -170,4 +170,35 @@ fn ground_track_sources_lie_to_the_right_one_and_two_steps_away() {
             assert!(t[0] < -0.99 * baseline, "{id} source {k}: t = {t:?}");
         }
     }
+}
+
+#[test]
+fn dropped_references_are_counted_and_an_empty_split_says_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = write(Format::BlendedMvs, &small(1, 6, 48, 36), dir.path());
+    let pair_path = dir.path().join(&data.scenes[0].name).join("cams").join("pair.txt");
+    let mut pairs = read_pair(&pair_path).unwrap();
+    pairs[2].sources.truncate(3);
+    pairs[4].sources.clear();
+    write_pair(&pair_path, &pairs).unwrap();
+    let ds = BlendedMvs::open(BlendedMvsOptions::new(dir.path(), Split::All)).unwrap();
+    let few = DropReason::FewPairSources { wanted: 4 };
+    assert_eq!((ds.len(), ds.dropped().count(few), ds.dropped().total()), (4, 2, 2));
+    assert_eq!(ds.dropped().to_string(), "2 reference(s) with fewer than 4 sources in pair.txt");
+    // The same report through the trait (what the trainer holds).
+    let shared: std::sync::Arc<dyn MultiViewDataset> = std::sync::Arc::new(ds);
+    assert_eq!(shared.drop_report().dropped, vec![(few, 2)]);
+    // Nothing left: the error says why.
+    let opts = BlendedMvsOptions { num_sources: 10, ..BlendedMvsOptions::new(dir.path(), Split::All) };
+    match BlendedMvs::open(opts) {
+        Err(e @ DataError::EmptySplit { .. }) => {
+            let msg = e.to_string();
+            assert!(msg.contains("split `all` of BlendedMVS") && msg.contains("6 reference(s) with fewer than 10 sources in pair.txt"), "{msg}");
+        }
+        other => panic!("{other:?}"),
+    }
+    // A full split drops nothing.
+    write(Format::BlendedMvs, &small(1, 6, 48, 36), dir.path());
+    let ds = BlendedMvs::open(BlendedMvsOptions::new(dir.path(), Split::All)).unwrap();
+    assert!(ds.dropped().is_empty() && ds.dropped().to_string() == "nothing dropped");
 }

@@ -4,7 +4,7 @@ use crate::common::*;
 use ramdepth_data::datasets::tartanair::{tartanair_intrinsics, MAX_DEPTH};
 use ramdepth_data::geometry::{mul4, Mat4};
 use ramdepth_data::synth::tartanair::trajectory_name;
-use ramdepth_data::{DataError, Format, MultiViewDataset, SceneKind, SynthConfig, Split, TartanAir, TartanAirOptions, ViewId};
+use ramdepth_data::{DataError, DropReason, Format, MultiViewDataset, SceneKind, SynthConfig, Split, TartanAir, TartanAirOptions, ViewId};
 
 #[test]
 fn round_trip_gives_back_the_scene() {
@@ -82,4 +82,30 @@ fn splits_and_names() {
     assert!(matches!(TartanAir::open(TartanAirOptions::new(dir.path(), Split::Val)), Err(DataError::Invalid(_))));
     let fewer = TartanAirOptions { num_sources: 2, ..TartanAirOptions::new(dir.path(), Split::All) };
     assert_eq!(TartanAir::open(fewer).unwrap().len(), 2 * 3);
+}
+
+#[test]
+fn frames_without_a_pose_line_are_counted_and_an_empty_split_says_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = write(Format::TartanAir, &small(1, 8, 32, 24), dir.path());
+    let poses = dir.path().join(&data.scenes[0].name).join("pose_left.txt");
+    let text = std::fs::read_to_string(&poses).unwrap();
+    let keep = |n: usize| text.lines().take(n).map(|l| format!("{l}\n")).collect::<String>();
+    // 8 images, 6 pose lines: frames 4 and 5 are references, 6 and 7 have no pose.
+    std::fs::write(&poses, keep(6)).unwrap();
+    let ds = TartanAir::open(TartanAirOptions::new(dir.path(), Split::All)).unwrap();
+    assert_eq!(ds.len(), 2);
+    assert_eq!(ds.dropped().count(DropReason::NoPoseLine), 2);
+    assert_eq!(ds.dropped().count(DropReason::FewPreviousFrames { wanted: 4 }), 4);
+    assert_eq!(ds.drop_report(), *ds.dropped());
+    assert_eq!(ds.dropped().to_string(), "4 frame(s) with fewer than 4 previous frames, 2 frame(s) with an image but no line in pose_left.txt");
+    // 3 pose lines: nothing left, and the error says why.
+    std::fs::write(&poses, keep(3)).unwrap();
+    match TartanAir::open(TartanAirOptions::new(dir.path(), Split::All)) {
+        Err(e @ DataError::EmptySplit { .. }) => {
+            let msg = e.to_string();
+            assert!(msg.contains("TartanAir") && msg.contains("3 frame(s) with fewer than 4 previous frames, 5 frame(s) with an image but no line"), "{msg}");
+        }
+        other => panic!("{other:?}"),
+    }
 }

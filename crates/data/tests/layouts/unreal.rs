@@ -5,7 +5,7 @@ use crate::common::*;
 use ramdepth_data::formats::unreal::{depth_from_png_disparity, encode_png_disparity};
 use ramdepth_data::synth::unreal::BASELINE;
 use ramdepth_data::{
-    Format, MultiViewDataset, SynthConfig, Split, UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k, ViewId,
+    DataError, DropReason, Format, MultiViewDataset, SynthConfig, Split, UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k, ViewId,
 };
 
 const VIDEO: UnrealProtocol = UnrealProtocol::Video { successor: false };
@@ -150,4 +150,20 @@ fn geometry_is_consistent_through_the_loader() {
         let t = s.extrinsics[0][0][3] - s.extrinsics[1][0][3];
         s.extrinsics[1][0][3] += 2.0 * t;
     }));
+}
+
+#[test]
+fn video_frames_without_enough_predecessors_are_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    write(Format::UnrealStereo4k, &small(1, 6, 32, 24), dir.path());
+    let video = UnrealStereo4k::open(UnrealOptions::new(dir.path(), Split::All, VIDEO)).unwrap();
+    assert_eq!((video.len(), video.dropped().count(DropReason::FewPreviousFrames { wanted: 4 })), (2, 4));
+    let next = UnrealStereo4k::open(UnrealOptions::new(dir.path(), Split::All, UnrealProtocol::Video { successor: true })).unwrap();
+    assert_eq!((next.dropped().count(DropReason::FewPreviousFrames { wanted: 4 }), next.dropped().count(DropReason::NoSuccessor)), (3, 1));
+    let stereo = UnrealStereo4k::open(UnrealOptions::new(dir.path(), Split::All, UnrealProtocol::Stereo)).unwrap();
+    assert!(stereo.dropped().is_empty() && stereo.len() == 6);
+    let many = UnrealOptions { num_sources: 6, ..UnrealOptions::new(dir.path(), Split::All, VIDEO) };
+    let msg = UnrealStereo4k::open(many).unwrap_err().to_string();
+    assert!(msg.contains("UnrealStereo4K") && msg.contains("6 frame(s) with fewer than 6 previous frames"), "{msg}");
+    assert!(matches!(UnrealStereo4k::open(UnrealOptions { num_sources: 6, ..UnrealOptions::new(dir.path(), Split::All, VIDEO) }), Err(DataError::EmptySplit { .. })));
 }
