@@ -1,4 +1,4 @@
-//! A user's posed photos as a COLMAP text model plus its images folder:
+//! A user's posed photos as a COLMAP model (text or binary) plus its images folder:
 //! per-view pinhole cameras, undistorted images, source selection, and
 //! [`MultiViewSample`]s without ground truth for the existing transforms and
 //! batcher (what `ramdepth predict` reads).
@@ -6,7 +6,8 @@
 use std::path::{Path, PathBuf};
 
 use crate::error::{DataError, Result};
-use crate::formats::colmap::{find_model_dir, read_colmap_text, undistort_image, ColmapCamera, ColmapModel, CAMERAS_TXT};
+use crate::formats::colmap::{find_model, read_colmap_text, undistort_image, ColmapCamera, ColmapModel, ModelFormat};
+use crate::formats::colmap_binary::read_colmap_binary;
 use crate::formats::raster::read_image_checked;
 use crate::geometry::{Mat3, Mat4};
 use crate::sample::{DatasetKind, DepthMap, Image, MultiViewSample, SampleId, ViewId};
@@ -46,18 +47,23 @@ impl ColmapView {
 pub struct ColmapScene {
     name: String,
     model_dir: PathBuf,
+    format: ModelFormat,
     images_dir: PathBuf,
     model: ColmapModel,
     views: Vec<ColmapView>,
 }
 
 impl ColmapScene {
-    /// Reads the text model of `model_dir` (the folder itself, or its
-    /// `sparse/` or `sparse/0/`, see [`find_model_dir`]); image NAMEs are
-    /// relative to `images_dir`. No image is read yet.
+    /// Reads the model of `model_dir` (the folder itself, or its `sparse/`
+    /// or `sparse/0/`; text or binary, text preferred where a folder holds
+    /// both, see [`find_model`]); image NAMEs are relative to `images_dir`.
+    /// No image is read yet.
     pub fn open(model_dir: &Path, images_dir: &Path) -> Result<Self> {
-        let dir = find_model_dir(model_dir)?;
-        let model = read_colmap_text(&dir)?;
+        let (dir, format) = find_model(model_dir)?;
+        let model = match format {
+            ModelFormat::Text => read_colmap_text(&dir)?,
+            ModelFormat::Binary => read_colmap_binary(&dir)?,
+        };
         if model.images.is_empty() {
             return Err(DataError::Invalid(format!("COLMAP model {} lists no image", dir.display())));
         }
@@ -85,7 +91,7 @@ impl ColmapScene {
             .ok()
             .and_then(|p| p.parent().and_then(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()))
             .unwrap_or_else(|| "colmap".to_string());
-        Ok(Self { name, model_dir: dir, images_dir: images_dir.to_path_buf(), model, views })
+        Ok(Self { name, model_dir: dir, format, images_dir: images_dir.to_path_buf(), model, views })
     }
 
     /// Scene name used in sample ids.
@@ -96,6 +102,11 @@ impl ColmapScene {
     /// The folder the model was read from.
     pub fn model_dir(&self) -> &Path {
         &self.model_dir
+    }
+
+    /// Whether the model was read from text or binary files.
+    pub fn model_format(&self) -> ModelFormat {
+        self.format
     }
 
     /// The images folder.
@@ -173,7 +184,7 @@ impl ColmapScene {
                 format!(
                     "image is {w}×{h} but its camera {} in {} is {}×{} (resized after reconstruction?)",
                     cam.id,
-                    self.model_dir.join(CAMERAS_TXT).display(),
+                    self.model_dir.join(self.format.cameras_file()).display(),
                     cam.width,
                     cam.height
                 ),
@@ -425,5 +436,35 @@ mod tests {
         assert_eq!(img, undistort_image(&cam, &raw));
         assert_ne!(img, raw);
         assert_eq!(scene.views()[0].k, [[30.0, 0.0, 19.5], [0.0, 30.0, 14.5], [0.0, 0.0, 1.0]]);
+    }
+
+    #[test]
+    fn colmap_binary_model_of_the_synthetic_scene_loads_as_the_text_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let data = generate(Format::Colmap, &small()).unwrap();
+        write(&data, dir.path()).unwrap();
+        let root = dir.path().join(&data.scenes[0].name);
+        let text = ColmapScene::open(&root, &root.join("images")).unwrap();
+        assert_eq!(text.model_format(), ModelFormat::Text);
+        // The same scene with only a binary model (COLMAP's default output).
+        let bin_root = dir.path().join("binary");
+        crate::formats::colmap_binary::write_colmap_binary(&bin_root.join("sparse/0"), &crate::synth::colmap::model(&data.scenes[0])).unwrap();
+        let binary = ColmapScene::open(&bin_root, &root.join("images")).unwrap();
+        assert_eq!((binary.model_format(), binary.model_dir()), (ModelFormat::Binary, bin_root.join("sparse/0").as_path()));
+        assert_eq!(binary.model(), text.model());
+        assert_eq!(binary.views(), text.views());
+        assert_eq!(binary.load_image(1).unwrap(), text.load_image(1).unwrap());
+        // Where one folder holds both, the text model is read.
+        let mut other = text.model().clone();
+        other.points.clear();
+        crate::formats::colmap_binary::write_colmap_binary(&root.join("sparse"), &other).unwrap();
+        let both = ColmapScene::open(&root, &root.join("images")).unwrap();
+        assert_eq!((both.model_format(), both.model()), (ModelFormat::Text, text.model()));
+        // A binary camera file's size error names that file.
+        let mut small_cam = other.clone();
+        small_cam.cameras[0].width -= 1;
+        crate::formats::colmap_binary::write_colmap_binary(&bin_root, &small_cam).unwrap();
+        let msg = ColmapScene::open(&bin_root, &root.join("images")).unwrap().load_image(0).unwrap_err().to_string();
+        assert!(msg.contains("cameras.bin") && msg.contains("47×36"), "{msg}");
     }
 }

@@ -61,6 +61,17 @@ pub enum DataError {
         /// Its width × height.
         image_size: (usize, usize),
     },
+    /// A record of a binary file without lines (COLMAP's `*.bin`) that is
+    /// malformed or truncated; `offset` is where the record starts.
+    #[error("{} at byte {offset}: {message}", path.display())]
+    Binary {
+        /// The file.
+        path: PathBuf,
+        /// Byte offset of the record (or field) at fault.
+        offset: u64,
+        /// What was wrong.
+        message: String,
+    },
     /// An image whose header claims more pixels than [`crate::formats::raster::MAX_IMAGE_PIXELS`].
     #[error("{}: the header claims {width}×{height} pixels, above the limit of {limit} pixels", path.display())]
     ImageTooLarge {
@@ -106,6 +117,11 @@ impl DataError {
     /// A malformed binary file.
     pub fn format(path: &Path, message: impl Into<String>) -> Self {
         DataError::Format { path: path.to_path_buf(), message: message.into() }
+    }
+
+    /// A malformed record of a binary file, at byte `offset`.
+    pub fn binary(path: &Path, offset: usize, message: impl Into<String>) -> Self {
+        DataError::Binary { path: path.to_path_buf(), offset: offset as u64, message: message.into() }
     }
 
     /// A malformed line of a text file.

@@ -2,7 +2,7 @@
 //! DTU, TartanAir and UnrealStereo4K (`shared/DATASETS.md`), a common
 //! multi-view sample, transforms, batching into burn tensors, seeded
 //! multi-threaded loading, and a synthetic writer of all four layouts; and
-//! for depth of a user's own photos, COLMAP text models, source selection by
+//! for depth of a user's own photos, COLMAP models (text or binary), source selection by
 //! pose overlap, depth fusion into PLY point clouds and depth previews.
 //!
 //! Conventions: images RGB in [0, 1] until batching normalises them;
@@ -34,7 +34,11 @@ pub use datasets::{
     TartanAir, TartanAirOptions, UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k,
 };
 pub use error::{DataError, Result};
-pub use formats::colmap::{read_colmap_text, undistort_image, write_colmap_text, CameraModel, ColmapCamera, ColmapImage, ColmapModel, ColmapPoint};
+pub use formats::colmap::{
+    find_model, read_colmap, read_colmap_text, undistort_image, write_colmap_text, CameraModel, ColmapCamera, ColmapImage, ColmapModel, ColmapPoint,
+    ModelFormat,
+};
+pub use formats::colmap_binary::{read_colmap_binary, write_colmap_binary};
 pub use formats::colormap::{colorize_depth, write_depth_png};
 pub use formats::ply::{read_ply_header, write_ply, PlyHeader};
 pub use fusion::{fuse, FusionOptions, PointCloud};

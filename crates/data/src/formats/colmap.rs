@@ -18,6 +18,9 @@
 //! same focal lengths and principal point. Fisheye and the other models are
 //! refused with a pointer to `colmap image_undistorter`.
 //!
+//! The binary format (COLMAP's default) is read and written by
+//! [`super::colmap_binary`]; [`read_colmap`] reads whichever a folder holds.
+//!
 //! COLMAP puts the centre of the top-left pixel at (0.5, 0.5); this crate puts
 //! it at (0, 0). [`ColmapCamera`] keeps COLMAP's parameters untouched, and
 //! [`ColmapCamera::pinhole_k`] / [`ColmapCamera::from_pinhole_k`] convert.
@@ -50,6 +53,23 @@ const UNSUPPORTED_MODELS: &[&str] = &[
     "RADIAL_FISHEYE",
     "THIN_PRISM_FISHEYE",
     "RAD_TAN_THIN_PRISM_FISHEYE",
+];
+
+/// Every `CameraModelId` COLMAP defines: (id, name, number of parameters).
+/// The binary format needs the counts to lay out a camera record.
+pub const COLMAP_MODEL_IDS: [(i32, &str, usize); 12] = [
+    (0, "SIMPLE_PINHOLE", 3),
+    (1, "PINHOLE", 4),
+    (2, "SIMPLE_RADIAL", 4),
+    (3, "RADIAL", 5),
+    (4, "OPENCV", 8),
+    (5, "OPENCV_FISHEYE", 8),
+    (6, "FULL_OPENCV", 12),
+    (7, "FOV", 5),
+    (8, "SIMPLE_RADIAL_FISHEYE", 4),
+    (9, "RADIAL_FISHEYE", 5),
+    (10, "THIN_PRISM_FISHEYE", 12),
+    (11, "RAD_TAN_THIN_PRISM_FISHEYE", 16),
 ];
 
 /// The COLMAP camera models this crate reads.
@@ -97,6 +117,22 @@ impl CameraModel {
             CameraModel::Radial => "f, cx, cy, k1, k2",
             CameraModel::OpenCv => "fx, fy, cx, cy, k1, k2, p1, p2",
         }
+    }
+
+    /// COLMAP's `CameraModelId` of the model (the binary format's model id).
+    pub fn id(self) -> i32 {
+        match self {
+            CameraModel::SimplePinhole => 0,
+            CameraModel::Pinhole => 1,
+            CameraModel::SimpleRadial => 2,
+            CameraModel::Radial => 3,
+            CameraModel::OpenCv => 4,
+        }
+    }
+
+    /// The model of a `CameraModelId`, `None` if unsupported or unknown.
+    pub fn from_id(id: i32) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.id() == id)
     }
 
     /// Number of parameters.
@@ -392,6 +428,60 @@ pub fn find_model_dir(dir: &Path) -> Result<PathBuf> {
     )))
 }
 
+/// The two encodings of a COLMAP model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ModelFormat {
+    /// cameras.txt, images.txt, points3D.txt.
+    Text,
+    /// cameras.bin, images.bin, points3D.bin (what COLMAP writes by default).
+    Binary,
+}
+
+impl ModelFormat {
+    /// The camera file's name in this format.
+    pub fn cameras_file(self) -> &'static str {
+        match self {
+            ModelFormat::Text => CAMERAS_TXT,
+            ModelFormat::Binary => super::colmap_binary::CAMERAS_BIN,
+        }
+    }
+}
+
+/// The folder and format of the model of `dir`: the first of `dir`,
+/// `dir/sparse` and `dir/sparse/0` that holds a text (cameras.txt or
+/// images.txt) or binary (cameras.bin or images.bin) model; where one folder
+/// holds both, the text one, as `colmap model_converter` leaves the binary
+/// original next to the text it wrote (and a text model may have been edited).
+pub fn find_model(dir: &Path) -> Result<(PathBuf, ModelFormat)> {
+    use super::colmap_binary::{CAMERAS_BIN, IMAGES_BIN};
+    let candidates = [dir.to_path_buf(), dir.join("sparse"), dir.join("sparse").join("0")];
+    for c in &candidates {
+        if c.join(CAMERAS_TXT).is_file() || c.join(IMAGES_TXT).is_file() {
+            return Ok((c.clone(), ModelFormat::Text));
+        }
+        if c.join(CAMERAS_BIN).is_file() || c.join(IMAGES_BIN).is_file() {
+            return Ok((c.clone(), ModelFormat::Binary));
+        }
+    }
+    Err(DataError::Invalid(format!(
+        "no COLMAP model ({CAMERAS_TXT} and {IMAGES_TXT}, or {CAMERAS_BIN} and {IMAGES_BIN}) in {}, {} or {}",
+        candidates[0].display(),
+        candidates[1].display(),
+        candidates[2].display()
+    )))
+}
+
+/// Reads a model, text or binary, from `dir` or its `sparse/` or
+/// `sparse/0/` subfolder ([`find_model`]: text preferred where a folder holds
+/// both); the 3D points are optional.
+pub fn read_colmap(dir: &Path) -> Result<ColmapModel> {
+    let (dir, format) = find_model(dir)?;
+    match format {
+        ModelFormat::Text => read_colmap_text(&dir),
+        ModelFormat::Binary => super::colmap_binary::read_colmap_binary(&dir),
+    }
+}
+
 /// Reads a text model from `dir` or its `sparse/` or `sparse/0/` subfolder
 /// ([`find_model_dir`]); points3D.txt is optional.
 pub fn read_colmap_text(dir: &Path) -> Result<ColmapModel> {
@@ -454,17 +544,7 @@ pub fn parse_cameras_txt(text: &str, path: &Path) -> Result<Vec<ColmapCamera>> {
         let id: u32 = uint(path, line, f[0], "CAMERA_ID")?;
         let model = match CameraModel::from_name(f[1]) {
             Some(m) => m,
-            None if UNSUPPORTED_MODELS.contains(&f[1]) => {
-                return Err(DataError::parse(
-                    path,
-                    line,
-                    format!(
-                        "camera {id}: camera model {} is not supported (only SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL and OPENCV); \
-                         undistort the images first with `colmap image_undistorter`, which writes PINHOLE cameras",
-                        f[1]
-                    ),
-                ))
-            }
+            None if UNSUPPORTED_MODELS.contains(&f[1]) => return Err(DataError::parse(path, line, unsupported_model(id, f[1]))),
             None => {
                 return Err(DataError::parse(
                     path,
@@ -476,7 +556,7 @@ pub fn parse_cameras_txt(text: &str, path: &Path) -> Result<Vec<ColmapCamera>> {
         let width: usize = uint(path, line, f[2], "WIDTH")?;
         let height: usize = uint(path, line, f[3], "HEIGHT")?;
         if width == 0 || height == 0 {
-            return Err(DataError::parse(path, line, format!("camera {id}: size {width}×{height} is empty")));
+            return Err(DataError::parse(path, line, empty_camera(id, width as u64, height as u64)));
         }
         let params = f[4..].iter().enumerate().map(|(k, t)| real(path, line, t, &format!("parameter {}", k + 1))).collect::<Result<Vec<f64>>>()?;
         if params.len() != model.num_params() {
@@ -493,16 +573,48 @@ pub fn parse_cameras_txt(text: &str, path: &Path) -> Result<Vec<ColmapCamera>> {
             ));
         }
         let camera = ColmapCamera { id, model, width, height, params };
-        let (fx, fy, _, _) = camera.focal_principal();
-        if fx <= 0.0 || fy <= 0.0 {
-            return Err(DataError::parse(path, line, format!("camera {id}: focal length must be positive, found {fx}, {fy}")));
-        }
+        check_focal(&camera).map_err(|m| DataError::parse(path, line, m))?;
         if let Some(first) = lines_of.insert(id, line) {
             return Err(DataError::parse(path, line, format!("duplicate CAMERA_ID {id} (first defined on line {first})")));
         }
         cameras.push(camera);
     }
     Ok(cameras)
+}
+
+/// The refusal of a camera model COLMAP defines but ramdepth does not undistort.
+pub(crate) fn unsupported_model(id: u32, name: &str) -> String {
+    format!(
+        "camera {id}: camera model {name} is not supported (only SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL and OPENCV); \
+         undistort the images first with `colmap image_undistorter`, which writes PINHOLE cameras"
+    )
+}
+
+pub(crate) fn empty_camera(id: u32, width: u64, height: u64) -> String {
+    format!("camera {id}: size {width}×{height} is empty")
+}
+
+/// Errors unless both focal lengths are positive (a zero or negative focal
+/// length projects nothing).
+pub(crate) fn check_focal(camera: &ColmapCamera) -> std::result::Result<(), String> {
+    let (fx, fy, _, _) = camera.focal_principal();
+    if fx <= 0.0 || fy <= 0.0 {
+        return Err(format!("camera {}: focal length must be positive, found {fx}, {fy}", camera.id));
+    }
+    Ok(())
+}
+
+/// The quaternion normalised, or why it is not a rotation: non-finite, of
+/// norm 0, or too far from unit norm to be one written by COLMAP.
+pub(crate) fn unit_quaternion(id: u32, qvec: [f64; 4]) -> std::result::Result<[f64; 4], String> {
+    if !qvec.iter().all(|v| v.is_finite()) {
+        return Err(format!("image {id}: quaternion (QW QX QY QZ) {qvec:?} is not finite"));
+    }
+    let norm = qvec.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if !((norm - 1.0).abs() <= 1e-3) {
+        return Err(format!("image {id}: quaternion (QW QX QY QZ) has norm {norm}, expected a unit quaternion"));
+    }
+    Ok(qvec.map(|v| v / norm))
 }
 
 /// The first `n` whitespace-separated tokens of a line and the rest, trimmed.
@@ -551,11 +663,7 @@ pub fn parse_images_txt(text: &str, path: &Path, cameras: &[ColmapCamera]) -> Re
         for k in 0..3 {
             tvec[k] = real(path, line, f[5 + k], t[k])?;
         }
-        let norm = qvec.iter().map(|v| v * v).sum::<f64>().sqrt();
-        if !((norm - 1.0).abs() <= 1e-3) {
-            return Err(DataError::parse(path, line, format!("image {id}: quaternion (QW QX QY QZ) has norm {norm}, expected a unit quaternion")));
-        }
-        let qvec = qvec.map(|v| v / norm);
+        let qvec = unit_quaternion(id, qvec).map_err(|m| DataError::parse(path, line, m))?;
         let camera_id: u32 = uint(path, line, f[8], "CAMERA_ID")?;
         if !cameras.iter().any(|c| c.id == camera_id) {
             return Err(DataError::parse(path, line, format!("image {id} refers to camera {camera_id}, which {CAMERAS_TXT} does not define")));

@@ -2,6 +2,7 @@
 
 pub mod cam;
 pub mod colmap;
+pub mod colmap_binary;
 pub mod colormap;
 pub mod exr;
 pub mod npy;
