@@ -61,6 +61,41 @@ pub enum DataError {
         /// Its width × height.
         image_size: (usize, usize),
     },
+    /// A record of a binary file without lines (COLMAP's `*.bin`) that is
+    /// malformed or truncated; `offset` is where the record starts.
+    #[error("{} at byte {offset}: {message}", path.display())]
+    Binary {
+        /// The file.
+        path: PathBuf,
+        /// Byte offset of the record (or field) at fault.
+        offset: u64,
+        /// What was wrong.
+        message: String,
+    },
+    /// An image whose header claims more pixels than [`crate::formats::raster::MAX_IMAGE_PIXELS`].
+    #[error("{}: the header claims {width}×{height} pixels, above the limit of {limit} pixels", path.display())]
+    ImageTooLarge {
+        /// The image file.
+        path: PathBuf,
+        /// Claimed width.
+        width: u64,
+        /// Claimed height.
+        height: u64,
+        /// The limit on width × height.
+        limit: u64,
+    },
+    /// A split left with no sample; `dropped` says what was left out and why.
+    #[error("split `{split}` of {dataset} at {}: no sample left ({dropped})", root.display())]
+    EmptySplit {
+        /// The dataset's name.
+        dataset: String,
+        /// The dataset root.
+        root: PathBuf,
+        /// The split's name.
+        split: String,
+        /// What the loader left out, by reason.
+        dropped: crate::datasets::DropReport,
+    },
     /// An option or argument that cannot work (e.g. a crop larger than the image).
     #[error("{0}")]
     Invalid(String),
@@ -82,6 +117,11 @@ impl DataError {
     /// A malformed binary file.
     pub fn format(path: &Path, message: impl Into<String>) -> Self {
         DataError::Format { path: path.to_path_buf(), message: message.into() }
+    }
+
+    /// A malformed record of a binary file, at byte `offset`.
+    pub fn binary(path: &Path, offset: usize, message: impl Into<String>) -> Self {
+        DataError::Binary { path: path.to_path_buf(), offset: offset as u64, message: message.into() }
     }
 
     /// A malformed line of a text file.
