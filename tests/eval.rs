@@ -63,7 +63,8 @@ fn stereo_metrics_are_in_disparity_pixels() {
     let root = dir.path().join("unreal");
     write_dataset(Format::UnrealStereo4k, &SynthConfig { scenes: 1, views: 3, width: 80, height: 64, ..SynthConfig::default() }, &root).unwrap();
     let model = RamDepthConfig::tiny().init(&Device::flex());
-    let depth = run_eval(&config("unreal", &root, &dir.path().join("a"), "protocol = \"stereo\"\nnormalize_poses = false"), &model, Path::new("m"), true).unwrap();
+    let depth =
+        run_eval(&config("unreal", &root, &dir.path().join("a"), "protocol = \"stereo\"\nnormalize_poses = false"), &model, Path::new("m"), true).unwrap();
     let cfg = config("unreal", &root, &dir.path().join("b"), "protocol = \"stereo\"\nnormalize_poses = false");
     let ds = cfg.open().unwrap();
     let sample = ds.sample(0).unwrap();

@@ -9,7 +9,7 @@ use burn::module::Module;
 use burn::tensor::Device;
 use ramdepth_apps::interchange::{export, load_model, recorded_config};
 use ramdepth_model::{RamDepth, RamDepthConfig};
-use ramdepth_tests::{fixture_model, fixture_views, host, max_abs_error, state_dict, training_config, train_quietly, write_pth, Fixture};
+use ramdepth_tests::{fixture_model, fixture_views, host, max_abs_error, state_dict, train_quietly, training_config, write_pth, Fixture};
 use ramdepth_train::trainer::StartOptions;
 
 const EVAL_TOL: f32 = 1e-4;
@@ -95,12 +95,8 @@ fn trained_model_survives_export_bit_for_bit() {
 
     let out = dir.path().join("export").join("trained.safetensors");
     export(&trained, &config, &out).unwrap();
-    let val = ramdepth_train::data::validation_samples(
-        &*ramdepth_train::data::open_dataset(&cfg.data, &cfg.data.val_split).unwrap(),
-        &cfg.data,
-        &device,
-    )
-    .unwrap();
+    let val =
+        ramdepth_train::data::validation_samples(&*ramdepth_train::data::open_dataset(&cfg.data, &cfg.data.val_split).unwrap(), &cfg.data, &device).unwrap();
     let predict = |m: &RamDepth| host(&m.valid().infer(&val[0].views, 4).depth());
     let expected = predict(&trained);
     // Training moved the BatchNorm statistics off their initial values, so

@@ -43,8 +43,12 @@ fn identity_pose_maps_every_pixel_to_itself() {
         for v in 0..h {
             for u in 0..w {
                 let p = 2 * (v * w + u);
-                assert!((uv[p] - u as f32).abs() < 1e-4 && (uv[p + 1] - v as f32).abs() < 1e-4,
-                    "depth {depth}: pixel ({u},{v}) went to ({}, {})", uv[p], uv[p + 1]);
+                assert!(
+                    (uv[p] - u as f32).abs() < 1e-4 && (uv[p + 1] - v as f32).abs() < 1e-4,
+                    "depth {depth}: pixel ({u},{v}) went to ({}, {})",
+                    uv[p],
+                    uv[p + 1]
+                );
             }
         }
     }
@@ -66,8 +70,7 @@ fn fronto_parallel_plane_under_translation_lands_on_the_analytic_pixel() {
             let zz = z + t[2];
             let (eu, ev) = (fx * x / zz + cx, fy * y / zz + cy);
             let p = 2 * (v * w + u);
-            assert!((uv[p] - eu).abs() < 1e-4 && (uv[p + 1] - ev).abs() < 1e-4,
-                "({u},{v}): got ({}, {}), expected ({eu}, {ev})", uv[p], uv[p + 1]);
+            assert!((uv[p] - eu).abs() < 1e-4 && (uv[p + 1] - ev).abs() < 1e-4, "({u},{v}): got ({}, {}), expected ({eu}, {ev})", uv[p], uv[p + 1]);
         }
     }
 }
@@ -106,20 +109,20 @@ fn lookup_at_integer_coordinates_reads_the_volume() {
     let uv = uv_after_projection(1.0, [0.0; 3], h, w);
     let coords = Tensor::from_data(TensorData::new(uv, [1, h, w, 2]), &d);
     for ops in Ops::available(&d, DType::F32) {
-    let corr = host(&volume.lookup(coords.clone(), None, 4, &ops));
-    for (v, u) in [(0usize, 0usize), (3, 5), (7, 11)] {
-        for z in 0..81 {
-            let (qx, qy) = (u as i64 + (z % 9) as i64 - 4, v as i64 + (z / 9) as i64 - 4);
-            let expected = if (0..w as i64).contains(&qx) && (0..h as i64).contains(&qy) {
-                let q = qy as usize * w + qx as usize;
-                (0..f).map(|c| a[c * h * w + v * w + u] * b[c * h * w + q]).sum::<f32>() / (f as f32).sqrt()
-            } else {
-                0.0
-            };
-            let got = corr[z * h * w + v * w + u];
-            assert!((got - expected).abs() < 1e-4, "{:?}: pixel ({u},{v}) sample {z}: {got} vs {expected}", ops.path());
+        let corr = host(&volume.lookup(coords.clone(), None, 4, &ops));
+        for (v, u) in [(0usize, 0usize), (3, 5), (7, 11)] {
+            for z in 0..81 {
+                let (qx, qy) = (u as i64 + (z % 9) as i64 - 4, v as i64 + (z / 9) as i64 - 4);
+                let expected = if (0..w as i64).contains(&qx) && (0..h as i64).contains(&qy) {
+                    let q = qy as usize * w + qx as usize;
+                    (0..f).map(|c| a[c * h * w + v * w + u] * b[c * h * w + q]).sum::<f32>() / (f as f32).sqrt()
+                } else {
+                    0.0
+                };
+                let got = corr[z * h * w + v * w + u];
+                assert!((got - expected).abs() < 1e-4, "{:?}: pixel ({u},{v}) sample {z}: {got} vs {expected}", ops.path());
+            }
         }
-    }
     }
 }
 
@@ -144,9 +147,7 @@ fn flop_count_matches_the_published_work() {
 fn random_views(n: usize, h: usize, w: usize, scale: f32, d: &Device) -> Views {
     let k = intrinsics(60.0, 60.0, w as f32 / 2.0 - 0.5, h as f32 / 2.0 - 0.5);
     let ks: Vec<&[f32]> = (0..=n).map(|_| &k[..]).collect();
-    let poses: Vec<[f32; 16]> = (0..n)
-        .map(|i| pose([0.2 * scale * (i as f32 + 1.0), -0.05 * scale, 0.03 * scale * i as f32]))
-        .collect();
+    let poses: Vec<[f32; 16]> = (0..n).map(|i| pose([0.2 * scale * (i as f32 + 1.0), -0.05 * scale, 0.03 * scale * i as f32])).collect();
     let ps: Vec<&[f32]> = poses.iter().map(|p| &p[..]).collect();
     let seeded = |seed: u64, shape: [usize; 4]| {
         let mut state = seed;

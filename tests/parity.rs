@@ -9,7 +9,7 @@
 use burn::tensor::{DType, Device, Tensor};
 use ramdepth_model::geometry::{project, source_geometries};
 use ramdepth_model::{Ops, RamDepth, Upsampling, Views};
-use ramdepth_tests::{fixture_model, for_each_device, fixture_views, host, max_abs_error, relative_l2, Fixture};
+use ramdepth_tests::{fixture_model, fixture_views, for_each_device, host, max_abs_error, relative_l2, Fixture};
 
 const EVAL_TOL: f32 = 1e-4;
 const LOSS_TOL: f32 = 1e-5;

@@ -35,7 +35,8 @@ fn bf16_training_runs_in_bf16_and_learns() {
     let views = ramdepth_tests::random_views(2, 128, 160, &f32_device);
     let on = |t: &burn::tensor::Tensor<5>| burn::tensor::Tensor::<5>::from_data(t.to_data(), &device);
     let on4 = |t: &burn::tensor::Tensor<4>| burn::tensor::Tensor::<4>::from_data(t.to_data(), &device);
-    let half_views = ramdepth_model::Views { reference: on4(&views.reference), sources: on(&views.sources), intrinsics: on4(&views.intrinsics), poses: on4(&views.poses) };
+    let half_views =
+        ramdepth_model::Views { reference: on4(&views.reference), sources: on(&views.sources), intrinsics: on4(&views.intrinsics), poses: on4(&views.poses) };
     let a = ramdepth_tests::host(&half.infer(&half_views, 4).depth());
     let b = ramdepth_tests::host(&full.infer(&views, 4).depth());
     let err = ramdepth_tests::relative_l2(&a, &b);

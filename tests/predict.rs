@@ -78,7 +78,8 @@ fn relative_error(out: &Path, scene: &Path, names: &[String]) -> f64 {
             let pred = read_pfm(&out.join("depth").join(&stem).with_extension("pfm")).unwrap();
             let gt = read_pfm(&scene.join("depth_gt").join(&stem).with_extension("pfm")).unwrap();
             assert_eq!((pred.width, pred.height), (gt.width, gt.height), "{n}: predicted at another size");
-            let (err, sum) = pred.data.iter().zip(&gt.data).filter(|(_, g)| **g > 0.0).fold((0.0, 0.0), |(e, s), (p, g)| (e + (p - g).abs() as f64, s + *g as f64));
+            let (err, sum) =
+                pred.data.iter().zip(&gt.data).filter(|(_, g)| **g > 0.0).fold((0.0, 0.0), |(e, s), (p, g)| (e + (p - g).abs() as f64, s + *g as f64));
             err / sum
         })
         .collect();
@@ -215,12 +216,8 @@ fn a_blurred_source_moves_its_own_score() {
                 change(t.blurred)
             );
             let clear = change(t.blurred) > 3.0 * others && change(t.blurred) > 1e-3 * t.clean[t.blurred].0.abs();
-            let line = format!(
-                "reference {}, blurred source {}: its score moved by {:.2e}, another's by {others:.2e}",
-                t.reference,
-                t.blurred,
-                change(t.blurred)
-            );
+            let line =
+                format!("reference {}, blurred source {}: its score moved by {:.2e}, another's by {others:.2e}", t.reference, t.blurred, change(t.blurred));
             (clear, line)
         })
         .collect();
@@ -256,8 +253,7 @@ fn bad_inputs_are_clear_errors() {
     let images_txt = scene_dir.join("sparse/images.txt");
     let text = std::fs::read_to_string(&images_txt).unwrap();
     let first_image_line = text.lines().position(|l| !l.starts_with('#')).unwrap() + 1;
-    let broken: Vec<String> =
-        text.lines().enumerate().map(|(i, l)| if i + 1 == first_image_line { l.replacen(' ', " x", 2) } else { l.to_string() }).collect();
+    let broken: Vec<String> = text.lines().enumerate().map(|(i, l)| if i + 1 == first_image_line { l.replacen(' ', " x", 2) } else { l.to_string() }).collect();
     std::fs::write(&images_txt, broken.join("\n") + "\n").unwrap();
     let e = ColmapScene::open(&scene_dir, &scene_dir.join("images")).unwrap_err().to_string();
     assert!(e.contains("images.txt") && e.contains(&format!(":{first_image_line}")), "{e}");
@@ -303,4 +299,3 @@ fn bad_inputs_are_clear_errors() {
         .to_string();
     assert!(e.contains(&first) && e.contains("no usable source"), "{e}");
 }
-

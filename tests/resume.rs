@@ -10,8 +10,8 @@
 use burn::module::Module;
 use burn::tensor::Device;
 use ramdepth_model::RamDepth;
-use ramdepth_train::checkpoint::{load_checkpoint_average, load_checkpoint_model, step_checkpoints};
 use ramdepth_tests::{logged_losses, train_quietly, training_config};
+use ramdepth_train::checkpoint::{load_checkpoint_average, load_checkpoint_model, step_checkpoints};
 use ramdepth_train::trainer::{train, StartOptions};
 
 fn parameters(model: &RamDepth) -> Vec<(String, Vec<f32>)> {
@@ -64,7 +64,11 @@ fn killed_and_resumed_run_matches_an_uninterrupted_one() {
         }
     }
     // The average lags the weights (decay 0.8 over 12 steps).
-    let lag = parameters(&a).iter().zip(parameters(&a_avg).iter()).map(|((_, x), (_, y))| x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max)).fold(0.0f32, f32::max);
+    let lag = parameters(&a)
+        .iter()
+        .zip(parameters(&a_avg).iter())
+        .map(|((_, x), (_, y))| x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max))
+        .fold(0.0f32, f32::max);
     assert!(lag > 1e-4, "the averaged weights equal the weights");
     assert_eq!(logged_losses(&whole.run_dir()), logged_losses(&split.run_dir()), "the same losses step by step");
     // Resuming a finished run does nothing more; starting over an existing run is refused.

@@ -99,7 +99,11 @@ pub fn max_abs_error<const D: usize>(actual: &Tensor<D>, expected: &[f32], shape
         .zip(expected)
         .map(|(a, b)| {
             let e = (a - b).abs() / b.abs().max(1.0);
-            if e.is_nan() { f32::INFINITY } else { e }
+            if e.is_nan() {
+                f32::INFINITY
+            } else {
+                e
+            }
         })
         .fold(0.0, f32::max)
 }
@@ -199,7 +203,6 @@ pub fn logged_losses(run_dir: &Path) -> Vec<f64> {
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?["loss"].as_f64())
         .collect()
 }
-
 
 /// The tiny model with the fixture's `weights.*`.
 pub fn fixture_model(fx: &Fixture, device: &Device) -> ramdepth_model::RamDepth {

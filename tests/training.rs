@@ -1,7 +1,7 @@
 //! End-to-end training on generated data: the loss falls.
 
-use ramdepth_tests::{logged_losses, train_quietly, training_config};
 use burn::tensor::Device;
+use ramdepth_tests::{logged_losses, train_quietly, training_config};
 use ramdepth_train::trainer::{validate, StartOptions};
 
 #[test]

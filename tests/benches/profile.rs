@@ -166,13 +166,7 @@ fn conv_profile() {
         let s2 = start.elapsed().as_secs_f64() / reps as f64;
         let diff = (conv.forward(x.clone()) - ops.conv(conv, x.clone(), Activation::Identity)).abs().max().into_scalar::<f32>();
         let flops = 2.0 * (b * cin * cout * kh * kw * h * w) as f64;
-        println!(
-            "| {name} | {:.2} ms | {:.1} GFLOP/s | {:.2} ms | {:.1} GFLOP/s | {diff:.2e} |",
-            1e3 * s,
-            flops / s / 1e9,
-            1e3 * s2,
-            flops / s2 / 1e9
-        );
+        println!("| {name} | {:.2} ms | {:.1} GFLOP/s | {:.2} ms | {:.1} GFLOP/s | {diff:.2e} |", 1e3 * s, flops / s / 1e9, 1e3 * s2, flops / s2 / 1e9);
     }
 }
 
@@ -408,8 +402,6 @@ fn main() {
         "weight_grad" => weight_grad_profile(),
         "lookup_backward" => lookup_backward_profile(),
         "upsample_train" => upsample_train_profile(),
-        other => eprintln!(
-            "unknown profile `{other}`: expected stage, conv, matmul, conv_backward, weight_grad, lookup_backward or upsample_train"
-        ),
+        other => eprintln!("unknown profile `{other}`: expected stage, conv, matmul, conv_backward, weight_grad, lookup_backward or upsample_train"),
     }
 }

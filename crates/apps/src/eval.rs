@@ -14,8 +14,8 @@ use serde::{Deserialize, Serialize};
 pub use ramdepth_train::config::Protocol;
 use ramdepth_train::config::{default_device, DatasetKind, GenerateSection, ModelSection};
 use ramdepth_train::data::{self, DatasetSpec};
-use ramdepth_train::metrics::{image_metrics, oracle_constant_metrics, table, DepthMetrics, MetricsMean};
 use ramdepth_train::error::{ConfigError, InvalidValue, TrainError};
+use ramdepth_train::metrics::{image_metrics, oracle_constant_metrics, table, DepthMetrics, MetricsMean};
 
 use crate::error::AppError;
 
@@ -105,8 +105,11 @@ impl EvalConfig {
         }
         let d = &config.data;
         match (d.height, d.width) {
-            (Some(h), Some(w)) => ramdepth_model::model::check_input_size(h, w)
-                .map_err(|source| ConfigError::Model { path: path.to_path_buf(), key: "data.height/width", source })?,
+            (Some(h), Some(w)) => ramdepth_model::model::check_input_size(h, w).map_err(|source| ConfigError::Model {
+                path: path.to_path_buf(),
+                key: "data.height/width",
+                source,
+            })?,
             (None, None) => {}
             _ => return Err(err("data.height and data.width go together".into())),
         }
@@ -274,10 +277,7 @@ pub fn evaluate(model: &RamDepth, dataset: &dyn MultiViewDataset, settings: &Eva
 /// Stereo protocol: depth → disparity in pixels, fx·baseline / max(d, 0.1)
 /// for d > 0 (0 elsewhere, which stays invalid).
 pub fn depth_to_disparity(depth: &[f32], fx: f64, baseline: f64) -> Vec<f32> {
-    depth
-        .iter()
-        .map(|&d| if d > 0.0 { (fx * baseline / (d as f64).max(0.1)) as f32 } else { 0.0 })
-        .collect()
+    depth.iter().map(|&d| if d > 0.0 { (fx * baseline / (d as f64).max(0.1)) as f32 } else { 0.0 }).collect()
 }
 
 /// Overall and per-scene means of per-image results.

@@ -40,11 +40,7 @@ pub fn weights_kind(path: &Path) -> Result<WeightsKind, AppError> {
         return Err(AppError::NoWeights { path: path.to_path_buf() });
     }
     if path.is_dir() {
-        return if path.join("model.bpk").is_file() {
-            Ok(WeightsKind::Checkpoint)
-        } else {
-            Err(AppError::NotACheckpoint { path: path.to_path_buf() })
-        };
+        return if path.join("model.bpk").is_file() { Ok(WeightsKind::Checkpoint) } else { Err(AppError::NotACheckpoint { path: path.to_path_buf() }) };
     }
     match path.extension().and_then(|e| e.to_str()).unwrap_or("") {
         "safetensors" => Ok(WeightsKind::Safetensors),
@@ -61,8 +57,7 @@ pub fn recorded_config(path: &Path) -> Result<Option<RamDepthConfig>, AppError> 
         WeightsKind::Pytorch => return Ok(None),
         WeightsKind::Safetensors => {
             let bytes = std::fs::read(path).map_err(AppError::io("reading", path))?;
-            let (_, meta) =
-                safetensors::SafeTensors::read_metadata(&bytes).map_err(|source| AppError::NotSafetensors { path: path.to_path_buf(), source })?;
+            let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|source| AppError::NotSafetensors { path: path.to_path_buf(), source })?;
             meta.metadata().as_ref().and_then(|m| m.get(CONFIG_KEY).cloned())
         }
         WeightsKind::Burnpack => {

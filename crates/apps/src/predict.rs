@@ -137,7 +137,8 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
         let name = scene.views()[r].name.clone();
         bar.set_message(name.clone());
         let selection = ViewSelectionOptions::default();
-        let candidates: Vec<_> = scene.select_sources(r, &selection).into_iter().filter(|c| c.score > 0.0).take(options.candidates.max(options.sources)).collect();
+        let candidates: Vec<_> =
+            scene.select_sources(r, &selection).into_iter().filter(|c| c.score > 0.0).take(options.candidates.max(options.sources)).collect();
         if candidates.is_empty() {
             let error = AppError::NoUsableSource { name: name.clone() };
             if !options.references.is_empty() {
@@ -167,10 +168,7 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
         let mut sorted: Vec<f32> = depth.values.iter().copied().filter(|d| *d > 0.0).collect();
         sorted.sort_by(f32::total_cmp);
         let median_depth = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0);
-        let sources = ranked
-            .into_iter()
-            .map(|s| RankedSource { view: scene.views()[chosen[s.source]].name.clone(), ..s })
-            .collect();
+        let sources = ranked.into_iter().map(|s| RankedSource { view: scene.views()[chosen[s.source]].name.clone(), ..s }).collect();
         let candidates = candidates.iter().map(|c| (scene.views()[c.index].name.clone(), c.score)).collect();
         views.push(ViewReport { name, candidates, sources, files, median_depth });
         predicted.push(Predicted { camera, depth, image });

@@ -5,11 +5,11 @@
 
 use burn::module::Module;
 use burn::tensor::Device;
+use ramdepth_data::{MultiViewDataset, MultiViewSample, Pipeline};
+use ramdepth_model::RamDepth;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
-use ramdepth_data::{MultiViewDataset, MultiViewSample, Pipeline};
-use ramdepth_model::RamDepth;
 use serde::Serialize;
 
 use ramdepth_train::data::{prepare_sample, Prepared};
@@ -60,11 +60,8 @@ pub fn infer_ranked(model: &RamDepth, p: &Prepared, iterations: usize) -> (Vec<f
         p.sample.id.sources.iter().map(|v| if v.camera == 0 { v.index.to_string() } else { format!("{}c{}", v.index, v.camera) }).collect();
     let prediction = model.valid().infer(&p.views, iterations);
     let scores = prediction.scores.try_to_vec_as::<f32>().expect("f32 scores");
-    let ranked = prediction.ranking()[0]
-        .iter()
-        .enumerate()
-        .map(|(r, &i)| RankedSource { rank: r + 1, source: i, view: names[i].clone(), score: scores[i] })
-        .collect();
+    let ranked =
+        prediction.ranking()[0].iter().enumerate().map(|(r, &i)| RankedSource { rank: r + 1, source: i, view: names[i].clone(), score: scores[i] }).collect();
     let depth = prediction.depth().try_to_vec_as::<f32>().expect("f32 depth").iter().map(|d| d * p.scale).collect();
     (depth, ranked)
 }

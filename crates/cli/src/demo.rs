@@ -33,16 +33,12 @@ fn generated_views(args: &Args, device: &burn::tensor::Device) -> Views {
         let c = c as f32;
         ((x * 0.37 + c).sin() * (y * 0.23 - c).cos() + (x * 0.11 + y * 0.17 + c).sin()) * 0.8
     };
-    let image = |shift: f32| -> Vec<f32> {
-        (0..3).flat_map(|c| (0..h).flat_map(move |y| (0..w).map(move |x| texture(x as f32 + shift, y as f32, c)))).collect()
-    };
+    let image =
+        |shift: f32| -> Vec<f32> { (0..3).flat_map(|c| (0..h).flat_map(move |y| (0..w).map(move |x| texture(x as f32 + shift, y as f32, c)))).collect() };
     let baselines: Vec<f32> = (0..n).map(|i| 0.05 * (i as f32 + 1.0) * if i % 2 == 0 { 1.0 } else { -1.0 }).collect();
     let k = [f, 0.0, w as f32 / 2.0, 0.0, f, h as f32 / 2.0, 0.0, 0.0, 1.0];
     let sources: Vec<f32> = baselines.iter().flat_map(|&b| image(-f * b / z)).collect();
-    let poses: Vec<f32> = baselines
-        .iter()
-        .flat_map(|&b| [1.0, 0.0, 0.0, b, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0])
-        .collect();
+    let poses: Vec<f32> = baselines.iter().flat_map(|&b| [1.0, 0.0, 0.0, b, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]).collect();
     Views {
         reference: Tensor::from_data(TensorData::new(image(0.0), [1, 3, h, w]), device),
         sources: Tensor::from_data(TensorData::new(sources, [1, n, 3, h, w]), device),

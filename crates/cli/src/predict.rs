@@ -106,7 +106,12 @@ pub fn run(args: Args) -> Result<()> {
         }),
         quiet: args.quiet,
     };
-    println!("predicting {} view(s) of {} with {} sources each", if args.reference.is_empty() { scene.len() } else { args.reference.len() }, scene.name(), args.sources);
+    println!(
+        "predicting {} view(s) of {} with {} sources each",
+        if args.reference.is_empty() { scene.len() } else { args.reference.len() },
+        scene.name(),
+        args.sources
+    );
     let report = predict_scene(&model, &scene, &options, &args.out, &device).with_context(|| format!("predicting {}", scene.name()))?;
     println!("| view | sources (by keyframe score) | median depth |\n|---|---|---|");
     for v in &report.views {

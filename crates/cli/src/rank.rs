@@ -72,7 +72,11 @@ pub fn run(args: Args) -> Result<()> {
         if args.prune {
             let rows = pruning_experiment(&model, &*dataset, &eval.pipeline(), args.cycles, args.prune_samples, args.draws, 0, &device)
                 .context("the view-pruning experiment")?;
-            println!("view pruning over {} samples ({}):\n\n| views | RMSE by rank | RMSE random |\n|---|---|---|", rows.first().map_or(0, |r| r.samples), eval.unit());
+            println!(
+                "view pruning over {} samples ({}):\n\n| views | RMSE by rank | RMSE random |\n|---|---|---|",
+                rows.first().map_or(0, |r| r.samples),
+                eval.unit()
+            );
             for r in &rows {
                 println!("| {} | {:.4} | {:.4} |", r.views, r.rmse_ranked, r.rmse_random);
             }
@@ -88,8 +92,13 @@ pub fn run(args: Args) -> Result<()> {
         let name = args.reference.as_ref().context("--colmap needs --reference NAME")?;
         let scene = ColmapScene::open(colmap, &images_dir(colmap, args.images.as_deref())?).context("opening the COLMAP model")?;
         let r = scene.index_of(name).with_context(|| format!("{}: no image named `{name}` in images.txt", colmap.display()))?;
-        let candidates: Vec<usize> =
-            scene.select_sources(r, &ViewSelectionOptions::default()).into_iter().filter(|c| c.score > 0.0).take(args.sources.unwrap_or(8)).map(|c| c.index).collect();
+        let candidates: Vec<usize> = scene
+            .select_sources(r, &ViewSelectionOptions::default())
+            .into_iter()
+            .filter(|c| c.score > 0.0)
+            .take(args.sources.unwrap_or(8))
+            .map(|c| c.index)
+            .collect();
         if candidates.is_empty() {
             bail!("{name}: no usable source (no other view overlaps it)");
         }

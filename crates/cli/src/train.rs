@@ -31,8 +31,7 @@ pub fn run(args: Args) -> Result<()> {
     if ramdepth_train::data::ensure_generated(&config.data).context("generating the synthetic dataset")? {
         println!("generated a synthetic {:?} dataset at {}", config.data.kind, config.data.root.display());
     }
-    let (mut source, val) =
-        ramdepth_train::data::prepare(&config.data, config.train.batch_size, config.seed, &inner).context("opening the training data")?;
+    let (mut source, val) = ramdepth_train::data::prepare(&config.data, config.train.batch_size, config.seed, &inner).context("opening the training data")?;
     println!(
         "training {} ({} parameters) on {} ({}) for {} steps; {} validation samples; run folder {}",
         config.model.preset,

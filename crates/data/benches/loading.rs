@@ -8,8 +8,7 @@ use std::time::Instant;
 
 use burn::tensor::Device;
 use ramdepth_data::{
-    BlendedMvs, BlendedMvsOptions, Format, LoaderConfig, MultiViewBatcher, MultiViewDataset, Pipeline, SampleLoader, SceneKind, Split,
-    SynthConfig,
+    BlendedMvs, BlendedMvsOptions, Format, LoaderConfig, MultiViewBatcher, MultiViewDataset, Pipeline, SampleLoader, SceneKind, Split, SynthConfig,
 };
 
 fn main() {

@@ -163,13 +163,7 @@ mod tests {
             extrinsics: vec![e0, e1],
             depth,
             scale: 1.0,
-            id: SampleId {
-                dataset: DatasetKind::BlendedMvs,
-                scene: "s".into(),
-                reference: ViewId::new(0),
-                sources: vec![ViewId::new(1)],
-                light: None,
-            },
+            id: SampleId { dataset: DatasetKind::BlendedMvs, scene: "s".into(), reference: ViewId::new(0), sources: vec![ViewId::new(1)], light: None },
         }
     }
 
@@ -223,7 +217,11 @@ mod tests {
         // Contrast 0 turns the image into its mean gray.
         let flat = with(1.0, 0.0, 1.0, [1.0; 3]);
         let n = (img.width * img.height) as f32;
-        let mean: f32 = (0..img.height).flat_map(|y| (0..img.width).map(move |x| (x, y))).map(|(x, y)| 0.299 * img.at(0, x, y) + 0.587 * img.at(1, x, y) + 0.114 * img.at(2, x, y)).sum::<f32>() / n;
+        let mean: f32 = (0..img.height)
+            .flat_map(|y| (0..img.width).map(move |x| (x, y)))
+            .map(|(x, y)| 0.299 * img.at(0, x, y) + 0.587 * img.at(1, x, y) + 0.114 * img.at(2, x, y))
+            .sum::<f32>()
+            / n;
         assert!(flat.data.iter().all(|v| (v - mean).abs() < 1e-5));
         // A white-balance gain touches its own channel only.
         let red = with(1.0, 1.0, 1.0, [0.5, 1.0, 1.0]);

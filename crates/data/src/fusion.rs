@@ -232,7 +232,11 @@ mod tests {
             .map(|i| {
                 let d = cam.ray(&k_inv, (i % cam.width) as f64, (i / cam.width) as f64);
                 let t = -o[2] / d[2];
-                if t > 0.0 { t as f32 } else { 0.0 }
+                if t > 0.0 {
+                    t as f32
+                } else {
+                    0.0
+                }
             })
             .collect();
         DepthMap::from_raw(cam.width, cam.height, raw)
@@ -256,10 +260,7 @@ mod tests {
                 let world = transform_point(&to_world, backproject(&k_inv, (i % r.width) as f64, (i / r.width) as f64, d));
                 let seen = (0..cams.len())
                     .filter(|&j| j != reference)
-                    .filter(|&j| {
-                        project(&cams[j].k, transform_point(&cams[j].e, world))
-                            .is_some_and(|(u, v)| u >= 0.0 && v >= 0.0 && u <= 63.0 && v <= 47.0)
-                    })
+                    .filter(|&j| project(&cams[j].k, transform_point(&cams[j].e, world)).is_some_and(|(u, v)| u >= 0.0 && v >= 0.0 && u <= 63.0 && v <= 47.0))
                     .count();
                 seen >= n
             })

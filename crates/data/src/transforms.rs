@@ -153,12 +153,7 @@ pub fn window(sample: &MultiViewSample, x0: i64, y0: i64, width: usize, height: 
 /// A random `width × height` crop (training augmentation).
 pub fn random_crop(sample: &MultiViewSample, width: usize, height: usize, rng: &mut impl Rng) -> Result<MultiViewSample> {
     if width > sample.width() || height > sample.height() {
-        return Err(DataError::Invalid(format!(
-            "{}: crop {width}×{height} larger than the sample's {}×{}",
-            sample.id,
-            sample.width(),
-            sample.height()
-        )));
+        return Err(DataError::Invalid(format!("{}: crop {width}×{height} larger than the sample's {}×{}", sample.id, sample.width(), sample.height())));
     }
     let x0 = rng.random_range(0..=sample.width() - width) as i64;
     let y0 = rng.random_range(0..=sample.height() - height) as i64;
@@ -339,7 +334,8 @@ mod tests {
         assert_eq!(z, f64::from(s.depth.values[4 * v * 64 + 4 * u]));
         let pose = r.poses()[0];
         let p_small = project(&r.intrinsics[1], transform_point(&pose, backproject(&invert3(&r.intrinsics[0]).unwrap(), u as f64, v as f64, z))).unwrap();
-        let p_big = project(&s.intrinsics[1], transform_point(&pose, backproject(&invert3(&s.intrinsics[0]).unwrap(), 4.0 * u as f64, 4.0 * v as f64, z))).unwrap();
+        let p_big =
+            project(&s.intrinsics[1], transform_point(&pose, backproject(&invert3(&s.intrinsics[0]).unwrap(), 4.0 * u as f64, 4.0 * v as f64, z))).unwrap();
         assert!((p_small.0 * 4.0 - p_big.0).abs() < 1e-9 && (p_small.1 * 4.0 - p_big.1).abs() < 1e-9);
     }
 

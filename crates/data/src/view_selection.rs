@@ -172,11 +172,8 @@ pub fn score_source(cameras: &[Camera], reference: usize, candidate: usize, dept
 /// by index); empty when no view overlaps, which callers report as "no
 /// usable source".
 pub fn select_sources(cameras: &[Camera], reference: usize, depth: f64, options: &ViewSelectionOptions) -> Vec<SourceCandidate> {
-    let mut out: Vec<SourceCandidate> = (0..cameras.len())
-        .filter(|&j| j != reference)
-        .map(|j| score_source(cameras, reference, j, depth, options))
-        .filter(|s| s.score > 0.0)
-        .collect();
+    let mut out: Vec<SourceCandidate> =
+        (0..cameras.len()).filter(|&j| j != reference).map(|j| score_source(cameras, reference, j, depth, options)).filter(|s| s.score > 0.0).collect();
     out.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.index.cmp(&b.index)));
     out
 }
@@ -265,7 +262,14 @@ mod tests {
         assert!((d - 5.0).abs() < 1e-9, "{d}");
         assert_eq!(representative_depth(&cams, 0, &[]), Some(d));
         // Parallel axes (a stereo pair, baseline 0.5): baseline / tan 10°.
-        let right = Camera { e: { let mut e = IDENTITY4; e[0][3] = -0.5; e }, ..reference.clone() };
+        let right = Camera {
+            e: {
+                let mut e = IDENTITY4;
+                e[0][3] = -0.5;
+                e
+            },
+            ..reference.clone()
+        };
         let d = depth_from_centres(&[reference.clone(), right], 0).unwrap();
         assert!((d - 0.5 / 10f64.to_radians().tan()).abs() < 1e-12);
         assert_eq!(depth_from_centres(&[reference.clone(), reference], 0), None);

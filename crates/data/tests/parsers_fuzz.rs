@@ -31,9 +31,14 @@ use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
 use std::sync::Mutex;
 
+use ramdepth_data::datasets::unreal::parse_frame_list;
 use ramdepth_data::formats::cam::{format_cam, parse_cam, DepthLine, TwoValueDepth};
-use ramdepth_data::formats::colmap::{format_cameras_txt, format_images_txt, format_points3d_txt, parse_cameras_txt, parse_images_txt, parse_points3d_txt, ColmapCamera, ColmapImage, ColmapPoint};
-use ramdepth_data::formats::colmap_binary::{decode_cameras_bin, decode_images_bin, decode_points3d_bin, encode_cameras_bin, encode_images_bin, encode_points3d_bin};
+use ramdepth_data::formats::colmap::{
+    format_cameras_txt, format_images_txt, format_points3d_txt, parse_cameras_txt, parse_images_txt, parse_points3d_txt, ColmapCamera, ColmapImage, ColmapPoint,
+};
+use ramdepth_data::formats::colmap_binary::{
+    decode_cameras_bin, decode_images_bin, decode_points3d_bin, encode_cameras_bin, encode_images_bin, encode_points3d_bin,
+};
 use ramdepth_data::formats::exr::{decode_exr_depth, write_exr_depth};
 use ramdepth_data::formats::npy::{decode_npy, encode_npy_f32};
 use ramdepth_data::formats::pair::{format_pair, parse_pair, PairEntry};
@@ -42,7 +47,6 @@ use ramdepth_data::formats::ply::{decode_ply, decode_ply_header, encode_ply};
 use ramdepth_data::formats::raster::{decode_image, decode_png_u16, encode_png, write_jpeg, write_png_u16, MAX_EXPANSION};
 use ramdepth_data::formats::tartanair_pose::parse_tartanair_poses;
 use ramdepth_data::formats::unreal::parse_unreal_camera;
-use ramdepth_data::datasets::unreal::parse_frame_list;
 use ramdepth_data::{CameraModel, Image};
 
 /// Live and peak heap bytes of the whole process.
@@ -319,7 +323,8 @@ fn text_formats() {
 
     let e = [[0.5, -0.25, 0.1, 12.5], [0.0, 1.0, 0.0, -3.0], [0.125, 0.0, 0.75, 600.0], [0.0, 0.0, 0.0, 1.0]];
     let k = [[361.54, 0.0, 82.9], [0.0, 360.39, 66.38], [0.0, 0.0, 1.0]];
-    let cams = [format_cam(&e, &k, DepthLine::Full { min: 1.5, interval: 0.25, planes: 128.0, max: 33.5 }), format_cam(&e, &k, DepthLine::MinInterval(425.0, 2.5))];
+    let cams =
+        [format_cam(&e, &k, DepthLine::Full { min: 1.5, interval: 0.25, planes: 128.0, max: 33.5 }), format_cam(&e, &k, DepthLine::MinInterval(425.0, 2.5))];
     fuzz_text("cam.txt", &cams, |t| {
         drop(parse_cam(t, p(), TwoValueDepth::MVSNET));
         drop(parse_cam(t, p(), TwoValueDepth::MinMax));
@@ -330,9 +335,7 @@ fn text_formats() {
 
     let unreal = "1920 0 960 0 1920 540 0 0 1\n1 0 0 0.1 0 1 0 0 0 0 1 0\n".to_string();
     fuzz_text("unreal camera", &[unreal], |t| drop(parse_unreal_camera(t, p())));
-    fuzz_text("unreal frame list", &["00000/Image0/00990.png\r\n3 17\n\n00008\\Disp0\\00005.npy\n".into()], |t| {
-        drop(parse_frame_list(t, p()))
-    });
+    fuzz_text("unreal frame list", &["00000/Image0/00990.png\r\n3 17\n\n00008\\Disp0\\00005.npy\n".into()], |t| drop(parse_frame_list(t, p())));
 
     let (cameras, images, points) = model();
     fuzz_text("cameras.txt", &[format_cameras_txt(&cameras)], |t| drop(parse_cameras_txt(t, p())));

@@ -23,7 +23,6 @@
 //! half of the offset head's work per iteration. The model's tests check it
 //! against its composition of burn's operations.
 
-
 use std::ops::Range;
 
 use rayon::prelude::*;
@@ -335,12 +334,14 @@ impl ChannelsLastStep {
     /// calls them: then no step can fail half-way.
     fn plans(&self) -> bool {
         let (g, nhwc, nchw) = (self.grid, Layout::Nhwc, Layout::Nchw);
-        let offsets = self.offsets.as_ref().is_none_or(|(conv, out, _)| {
-            conv.rest.plans(g, nhwc, Activation::Relu, nhwc, true) && out.plans(g, nhwc, Activation::Identity, nchw, false)
-        });
-        let grus = self.gru.iter().all(|(gru, _)| {
-            gru.zr.rest.plans(g, nhwc, Activation::Sigmoid, nhwc, true) && gru.q.rest.plans(g, nhwc, Activation::Tanh, nhwc, true)
-        });
+        let offsets = self
+            .offsets
+            .as_ref()
+            .is_none_or(|(conv, out, _)| conv.rest.plans(g, nhwc, Activation::Relu, nhwc, true) && out.plans(g, nhwc, Activation::Identity, nchw, false));
+        let grus = self
+            .gru
+            .iter()
+            .all(|(gru, _)| gru.zr.rest.plans(g, nhwc, Activation::Sigmoid, nhwc, true) && gru.q.rest.plans(g, nhwc, Activation::Tanh, nhwc, true));
         offsets
             && grus
             && self.corr[0].plans(g, nchw, Activation::Relu, nhwc, false)

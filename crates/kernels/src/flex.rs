@@ -16,7 +16,11 @@ pub fn read_flex<const D: usize>(t: Tensor<D>) -> FlexTensor {
 
 /// `t` itself where its f32 storage is already contiguous, else a copy.
 pub fn contiguous(t: FlexTensor) -> FlexTensor {
-    if t.as_slice::<f32>().is_some() { t } else { t.to_contiguous() }
+    if t.as_slice::<f32>().is_some() {
+        t
+    } else {
+        t.to_contiguous()
+    }
 }
 
 pub fn f32s(t: &FlexTensor) -> &[f32] {

@@ -61,9 +61,10 @@ impl Gates {
 
 /// out[i] = f(a[i], b[i]), in parallel chunks.
 fn map2(out: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) {
-    out.par_chunks_mut(ELEMENTWISE_CHUNK).zip(a.par_chunks(ELEMENTWISE_CHUNK)).zip(b.par_chunks(ELEMENTWISE_CHUNK)).for_each(
-        |((o, a), b)| o.iter_mut().zip(a).zip(b).for_each(|((o, &a), &b)| *o = f(a, b)),
-    );
+    out.par_chunks_mut(ELEMENTWISE_CHUNK)
+        .zip(a.par_chunks(ELEMENTWISE_CHUNK))
+        .zip(b.par_chunks(ELEMENTWISE_CHUNK))
+        .for_each(|((o, a), b)| o.iter_mut().zip(a).zip(b).for_each(|((o, &a), &b)| *o = f(a, b)));
 }
 
 fn chunks(s: &[f32]) -> rayon::slice::Chunks<'_, f32> {
@@ -72,9 +73,11 @@ fn chunks(s: &[f32]) -> rayon::slice::Chunks<'_, f32> {
 
 /// out[i] = f(a[i], b[i], c[i]), in parallel chunks.
 fn map3(out: &mut [f32], a: &[f32], b: &[f32], c: &[f32], f: impl Fn(f32, f32, f32) -> f32 + Sync) {
-    out.par_chunks_mut(ELEMENTWISE_CHUNK).zip(chunks(a)).zip(chunks(b)).zip(chunks(c)).for_each(|(((o, a), b), c)| {
-        o.iter_mut().zip(a).zip(b).zip(c).for_each(|(((o, &a), &b), &c)| *o = f(a, b, c))
-    });
+    out.par_chunks_mut(ELEMENTWISE_CHUNK)
+        .zip(chunks(a))
+        .zip(chunks(b))
+        .zip(chunks(c))
+        .for_each(|(((o, a), b), c)| o.iter_mut().zip(a).zip(b).zip(c).for_each(|(((o, &a), &b), &c)| *o = f(a, b, c)));
 }
 
 fn tensor(data: Vec<f32>, shape: Vec<usize>) -> FlexTensor {

@@ -105,10 +105,7 @@ impl Backward<Flex, 3> for LookupBackward {
         }
         if let Some(node) = node_coords {
             // x = coords + window + offset: the window's samples summed.
-            let d_coords = d_position
-                .chunks_exact(2 * z)
-                .flat_map(|d| [d.iter().step_by(2).sum::<f32>(), d.iter().skip(1).step_by(2).sum::<f32>()])
-                .collect();
+            let d_coords = d_position.chunks_exact(2 * z).flat_map(|d| [d.iter().step_by(2).sum::<f32>(), d.iter().skip(1).step_by(2).sum::<f32>()]).collect();
             grads.register::<Flex>(node.id, tensor(d_coords, vec![b, h, w, 2]));
         }
         if let Some(node) = node_offsets {

@@ -165,12 +165,7 @@ impl Geometry {
         let [b, _, h, w] = self.input;
         let [cout, _, kh, kw] = self.weight;
         let size = |n: usize, (lo, hi): (usize, usize), k: usize, s: usize, d: usize| (n + lo + hi - d * (k - 1) - 1) / s + 1;
-        [
-            b,
-            cout,
-            size(h, self.padding[0], kh, self.stride[0], self.dilation[0]),
-            size(w, self.padding[1], kw, self.stride[1], self.dilation[1]),
-        ]
+        [b, cout, size(h, self.padding[0], kh, self.stride[0], self.dilation[0]), size(w, self.padding[1], kw, self.stride[1], self.dilation[1])]
     }
 
     /// Multiply-adds × 2 of the forward.

@@ -15,16 +15,16 @@ use burn::tensor::{Tensor, TensorData};
 use burn_autodiff::checkpoint::base::Checkpointer;
 use burn_autodiff::checkpoint::strategy::NoCheckpointing;
 use burn_autodiff::grads::Gradients;
-use burn_autodiff::NodeId;
 use burn_autodiff::ops::{Backward, Ops, OpsKind};
 use burn_autodiff::Autodiff;
+use burn_autodiff::NodeId;
 use burn_flex::{Flex, FlexTensor};
 
 use rayon::prelude::*;
 
+use crate::flex::{contiguous, f32s, read_flex, ELEMENTWISE_CHUNK};
 pub use crate::onednn::Activation;
 use crate::onednn::{self, Epilogue, Geometry, Layout};
-use crate::flex::{contiguous, f32s, read_flex, ELEMENTWISE_CHUNK};
 
 type Backend = Autodiff<Flex, NoCheckpointing>;
 
@@ -254,11 +254,9 @@ mod tests {
     use burn::tensor::{Distribution, Tensor};
 
     use super::*;
+    use crate::shifted_conv::TEST_GEOMETRIES;
     use crate::test_util::{onednn_loaded as loaded, relative_l2 as rel};
     use burn::tensor::Device;
-    use crate::shifted_conv::TEST_GEOMETRIES;
-
-
 
     /// (batch, C_in, C_out, h, w, kernel, stride, padding, dilation).
     type Case = (usize, usize, usize, usize, usize, [usize; 2], [usize; 2], [(usize, usize); 2], [usize; 2]);

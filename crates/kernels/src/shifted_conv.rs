@@ -44,14 +44,8 @@ pub fn conv2d_shifted(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, 
     let x = read_flex(x);
     let weight = read_flex(weight);
     let bias = bias.map(read_flex);
-    let (out, shape) = conv_parts(
-        &[Part::whole(f32s(&x), cin, h * w)],
-        [b, h, w],
-        f32s(&weight),
-        &weight.layout().shape().dims::<4>(),
-        bias.as_ref().map(f32s),
-        padding,
-    );
+    let (out, shape) =
+        conv_parts(&[Part::whole(f32s(&x), cin, h * w)], [b, h, w], f32s(&weight), &weight.layout().shape().dims::<4>(), bias.as_ref().map(f32s), padding);
     Tensor::from_data(TensorData::new(out, shape), &device)
 }
 
@@ -134,9 +128,7 @@ pub(crate) fn conv_parts(
             }
             acc.resize(cout * q, 0.0);
             fill_bias(acc, q);
-            let tap_list: Vec<Tap> = (0..taps)
-                .map(|t| Tap { input_offset: ((t / kw) * wp + t % kw) as isize, weight_tap: t, pixels: 0..q })
-                .collect();
+            let tap_list: Vec<Tap> = (0..taps).map(|t| Tap { input_offset: ((t / kw) * wp + t % kw) as isize, weight_tap: t, pixels: 0..q }).collect();
             convolve(acc, q, cout, padded, plane, weight, cin, cin, taps, &tap_list);
             output.par_chunks_exact_mut(ho * wo).zip(acc.par_chunks_exact(q)).for_each(|(dst, src)| {
                 for (d, s) in dst.chunks_exact_mut(wo).zip(src.chunks_exact(wp)) {
@@ -196,10 +188,7 @@ fn convolve(
     for t in tap_list {
         let (start, end) = (t.pixels.start as isize + t.input_offset, t.pixels.end as isize + t.input_offset);
         assert!(t.weight_tap < taps && t.pixels.end <= pixels, "tap out of bounds");
-        assert!(
-            t.pixels.is_empty() || (start >= 0 && (cin - 1) * input_stride + end as usize <= input.len()),
-            "GEMM input out of bounds"
-        );
+        assert!(t.pixels.is_empty() || (start >= 0 && (cin - 1) * input_stride + end as usize <= input.len()), "GEMM input out of bounds");
     }
     let chunk = CHUNK_PIXELS.min(pixels.div_ceil(rayon::current_num_threads())).max(1);
     let dst = SharedMut(dst.as_mut_ptr());
@@ -267,7 +256,6 @@ fn with_scratch<R>(f: impl FnOnce(&mut (Vec<f32>, Vec<f32>)) -> R) -> R {
         Err(_) => f(&mut (Vec::new(), Vec::new())),
     })
 }
-
 
 /// The geometries both convolutions' tests cover, (batch, C_in, C_out, h,
 /// w, kernel, padding): same padding, the GRU's separable kernels, no

@@ -53,8 +53,7 @@ pub fn conv2d_shifted_autodiff(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>,
     let (x, weight, bias) = (contiguous(x.into_primitive()), contiguous(weight.into_primitive()), contiguous(bias.into_primitive()));
     let [b, cin, h, w] = x.layout().shape().dims::<4>();
     let weight_shape = weight.layout().shape().dims::<4>();
-    let (out, shape) =
-        conv_parts(&[Part::whole(f32s(&x), cin, h * w)], [b, h, w], f32s(&weight), &weight_shape, Some(f32s(&bias)), padding);
+    let (out, shape) = conv_parts(&[Part::whole(f32s(&x), cin, h * w)], [b, h, w], f32s(&weight), &weight_shape, Some(f32s(&bias)), padding);
     let out = FlexTensor::from_data(TensorData::new(out, shape));
     let out = match prep {
         OpsKind::Tracked(prep) => prep.finish(Saved { x, weight, padding }, out),
@@ -232,9 +231,8 @@ mod tests {
     use burn::tensor::{Device, Distribution, Tensor};
 
     use super::*;
-    use crate::test_util::relative_l2 as rel;
     use crate::shifted_conv::TEST_GEOMETRIES;
-
+    use crate::test_util::relative_l2 as rel;
 
     /// Output and all three gradients against burn's convolution on the same
     /// autodiff device: output within 1e-4 of max(1, |value|) per element,

@@ -40,7 +40,11 @@ impl BatchNorm2d {
             return ops.batch_norm_inference(self, x, then_relu);
         }
         let y = self.forward_train(x, ops);
-        if then_relu { relu(y) } else { y }
+        if then_relu {
+            relu(y)
+        } else {
+            y
+        }
     }
 
     /// Inference as an affine map per channel, y = a·x + d, with
@@ -63,10 +67,8 @@ impl BatchNorm2d {
         let unbiased = batch_var.detach().mul_scalar(n / (n - 1.0).max(1.0));
         let mean = self.running_mean.value_sync().to_device(&device);
         let var = self.running_var.value_sync().to_device(&device);
-        self.running_mean
-            .update(mean.mul_scalar(1.0 - m).add(batch_mean.detach().mul_scalar(m)).detach());
-        self.running_var
-            .update(var.mul_scalar(1.0 - m).add(unbiased.mul_scalar(m)).detach());
+        self.running_mean.update(mean.mul_scalar(1.0 - m).add(batch_mean.detach().mul_scalar(m)).detach());
+        self.running_var.update(var.mul_scalar(1.0 - m).add(unbiased.mul_scalar(m)).detach());
         output
     }
 }

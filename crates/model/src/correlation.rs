@@ -70,9 +70,7 @@ impl CorrelationVolume {
         let fy = y - y0.clone();
         let x1 = x0.clone().add_scalar(1.0);
         let y1 = y0.clone().add_scalar(1.0);
-        let within = |t: &Tensor<2>, last: usize| {
-            t.clone().greater_equal_elem(0.0).bool_and(t.clone().lower_equal_elem(last as f32))
-        };
+        let within = |t: &Tensor<2>, last: usize| t.clone().greater_equal_elem(0.0).bool_and(t.clone().lower_equal_elem(last as f32));
         let (in_x0, in_x1, in_y0, in_y1) = (within(&x0, w - 1), within(&x1, w - 1), within(&y0, h - 1), within(&y1, h - 1));
         let col = |t: Tensor<2>| t.clamp(0.0, (w - 1) as f32);
         let row = |t: Tensor<2>| t.clamp(0.0, (h - 1) as f32).mul_scalar(w as f32);

@@ -20,10 +20,7 @@ pub struct ConvBn {
 
 impl ConvBn {
     pub fn new(cin: usize, cout: usize, k: usize, stride: usize, cfg: &RamDepthConfig, device: &Device) -> Self {
-        Self {
-            conv: conv_k(cin, cout, k, stride, device),
-            bn: BatchNorm2d::new(cout, cfg.bn_epsilon, cfg.bn_momentum, device),
-        }
+        Self { conv: conv_k(cin, cout, k, stride, device), bn: BatchNorm2d::new(cout, cfg.bn_epsilon, cfg.bn_momentum, device) }
     }
 
     pub fn forward(&self, x: Tensor<4>, ops: &Ops) -> Tensor<4> {
@@ -87,19 +84,12 @@ impl Encoder {
             .iter()
             .zip(STAGE_STRIDES)
             .map(|(&cout, stride)| {
-                let blocks = vec![
-                    ResidualBlock::new(cin, cout, stride, cfg, device),
-                    ResidualBlock::new(cout, cout, 1, cfg, device),
-                ];
+                let blocks = vec![ResidualBlock::new(cin, cout, stride, cfg, device), ResidualBlock::new(cout, cout, 1, cfg, device)];
                 cin = cout;
                 blocks
             })
             .collect();
-        Self {
-            stem: ConvBn::new(3, cfg.stem_channels, 7, 2, cfg, device),
-            stages,
-            out: conv_k(cin, out_dim, 1, 1, device),
-        }
+        Self { stem: ConvBn::new(3, cfg.stem_channels, 7, 2, cfg, device), stages, out: conv_k(cin, out_dim, 1, 1, device) }
     }
 
     /// `[B, 3, H, W]` normalised images → `[B, out_dim, H/8, W/8]`

@@ -28,14 +28,7 @@ fn encoder(cfg: &RamDepthConfig, height: usize, width: usize, out: usize) -> u64
 
 /// FLOPs of one forward at `height × width` with `sources` views and
 /// `iterations` updates, upsampling `upsampled` of them.
-pub fn forward_flops(
-    cfg: &RamDepthConfig,
-    height: usize,
-    width: usize,
-    sources: usize,
-    iterations: usize,
-    upsampled: usize,
-) -> u64 {
+pub fn forward_flops(cfg: &RamDepthConfig, height: usize, width: usize, sources: usize, iterations: usize, upsampled: usize) -> u64 {
     let (h, w) = (height / SCALE, width / SCALE);
     let hw = (h * w) as u64;
     let z = cfg.samples();
@@ -54,13 +47,11 @@ pub fn forward_flops(
         + conv(cfg.hidden_dim, cfg.head_dim, 3, 3, h, w)
         + conv(cfg.head_dim, 1, 3, 3, h, w);
     if cfg.deformable {
-        step += conv(cfg.context_dim + cfg.hidden_dim + 1, cfg.offset_dim, 3, 3, h, w)
-            + conv(cfg.offset_dim, 2 * z, 1, 1, h, w);
+        step += conv(cfg.context_dim + cfg.hidden_dim + 1, cfg.offset_dim, 3, 3, h, w) + conv(cfg.offset_dim, 2 * z, 1, 1, h, w);
     }
     flops += iterations as u64 * step;
     if cfg.convex_upsampling {
-        let up = conv(cfg.hidden_dim + cfg.reference_dim(), cfg.upsample_dim, 3, 3, h, w)
-            + conv(cfg.upsample_dim, 9 * SCALE * SCALE, 1, 1, h, w);
+        let up = conv(cfg.hidden_dim + cfg.reference_dim(), cfg.upsample_dim, 3, 3, h, w) + conv(cfg.upsample_dim, 9 * SCALE * SCALE, 1, 1, h, w);
         flops += upsampled as u64 * up;
     }
     flops

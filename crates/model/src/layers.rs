@@ -6,18 +6,9 @@ use burn::nn::PaddingConfig2d;
 use burn::tensor::Device;
 
 /// A biased convolution with "same" padding for odd kernels (k/2 each side).
-pub fn conv(
-    channels_in: usize,
-    channels_out: usize,
-    kernel: [usize; 2],
-    stride: usize,
-    device: &Device,
-) -> Conv2d {
+pub fn conv(channels_in: usize, channels_out: usize, kernel: [usize; 2], stride: usize, device: &Device) -> Conv2d {
     let (ph, pw) = (kernel[0] / 2, kernel[1] / 2);
-    Conv2dConfig::new([channels_in, channels_out], kernel)
-        .with_stride([stride, stride])
-        .with_padding(PaddingConfig2d::Explicit(ph, pw, ph, pw))
-        .init(device)
+    Conv2dConfig::new([channels_in, channels_out], kernel).with_stride([stride, stride]).with_padding(PaddingConfig2d::Explicit(ph, pw, ph, pw)).init(device)
 }
 
 /// Square-kernel shorthand for [`conv`].

@@ -249,10 +249,7 @@ impl Refine for PaperStep<'_> {
 
 /// `[B, N]` scores, −∞ for a source no iteration visited.
 fn collect_scores(scores: Vec<Option<Tensor<1>>>, b: usize, device: &Device) -> Tensor<2> {
-    let scores = scores
-        .into_iter()
-        .map(|s| s.unwrap_or_else(|| Tensor::<1>::full([b], f32::NEG_INFINITY, device).cast(FloatDType::F32)))
-        .collect();
+    let scores = scores.into_iter().map(|s| s.unwrap_or_else(|| Tensor::<1>::full([b], f32::NEG_INFINITY, device).cast(FloatDType::F32))).collect();
     Tensor::stack(scores, 1)
 }
 

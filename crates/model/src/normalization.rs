@@ -20,7 +20,11 @@ pub fn pose_scales(poses: &Tensor<4>) -> Vec<f32> {
                 })
                 .sum::<f32>()
                 / n as f32;
-            if s > 0.0 && s.is_finite() { s } else { 1.0 }
+            if s > 0.0 && s.is_finite() {
+                s
+            } else {
+                1.0
+            }
         })
         .collect()
 }

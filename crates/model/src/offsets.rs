@@ -20,10 +20,7 @@ pub struct OffsetHead {
 impl OffsetHead {
     pub fn new(cfg: &RamDepthConfig, device: &Device) -> Self {
         let cin = cfg.context_dim + cfg.hidden_dim + 1;
-        Self {
-            conv: ConvBn::new(cin, cfg.offset_dim, 3, 1, cfg, device),
-            out: conv_k(cfg.offset_dim, 2 * cfg.samples(), 1, 1, device),
-        }
+        Self { conv: ConvBn::new(cin, cfg.offset_dim, 3, 1, cfg, device), out: conv_k(cfg.offset_dim, 2 * cfg.samples(), 1, 1, device) }
     }
 
     /// The context's share of the first convolution (its input is

@@ -93,7 +93,11 @@ pub fn onednn_required() -> bool {
 }
 
 fn is_flex(device: &Device) -> bool {
-    if device.is_autodiff() { device.clone().inner() == Device::flex() } else { *device == Device::flex() }
+    if device.is_autodiff() {
+        device.clone().inner() == Device::flex()
+    } else {
+        *device == Device::flex()
+    }
 }
 
 impl Ops {
@@ -217,8 +221,7 @@ impl Ops {
         let (weight, bias, s) = stacked(convs);
         let cin = weight.dims()[1];
         let share = self.conv_tensors(x_part, weight.clone().slice_dim(1, part.clone()), Some(bias.clone()), s, Activation::Identity);
-        let pieces: Vec<Tensor<4>> =
-            [0..part.start, part.end..cin].into_iter().filter(|r| !r.is_empty()).map(|r| weight.clone().slice_dim(1, r)).collect();
+        let pieces: Vec<Tensor<4>> = [0..part.start, part.end..cin].into_iter().filter(|r| !r.is_empty()).map(|r| weight.clone().slice_dim(1, r)).collect();
         let rest_weight = if pieces.len() == 1 { pieces.into_iter().next().expect("one piece") } else { Tensor::cat(pieces, 1) };
         Split { rest_weight, zero_bias: bias.zeros_like(), share, shape: s }
     }
@@ -264,7 +267,11 @@ impl Ops {
         let mean = bn.running_mean.value_sync().to_device(&device);
         let var = bn.running_var.value_sync().to_device(&device);
         let y = batch_norm(x, bn.weight.val(), bn.bias.val(), mean, var, bn.epsilon);
-        if then_relu { relu(y) } else { y }
+        if then_relu {
+            relu(y)
+        } else {
+            y
+        }
     }
 
     /// ReLU(x + y), the residual join.
@@ -773,7 +780,11 @@ mod tests {
         for device in [Device::flex(), Device::flex().autodiff()] {
             let leaf = |shape: [usize; 4], std: f64| {
                 let t = Tensor::<4>::random(shape, Distribution::Normal(0.0, std), &device);
-                if device.is_autodiff() { t.require_grad() } else { t }
+                if device.is_autodiff() {
+                    t.require_grad()
+                } else {
+                    t
+                }
             };
             let (mask, depth) = (leaf([2, 9 * 64, 5, 7], 10.0), leaf([2, 1, 5, 7], 2.0));
             let burn = Ops::new(&device, DType::F32, Path::Burn).unwrap();
@@ -832,7 +843,10 @@ mod tests {
             }
             // conv(h ‖ c) = split: c's response once, h's per call.
             let conv = crate::layers::conv(40, 24, [1, 5], 1, &device);
-            let (h, c) = (Tensor::<4>::random([2, 24, 7, 9], Distribution::Normal(0.0, 1.0), &device), Tensor::<4>::random([2, 16, 7, 9], Distribution::Normal(0.0, 1.0), &device));
+            let (h, c) = (
+                Tensor::<4>::random([2, 24, 7, 9], Distribution::Normal(0.0, 1.0), &device),
+                Tensor::<4>::random([2, 16, 7, 9], Distribution::Normal(0.0, 1.0), &device),
+            );
             let whole = burn.conv(&conv, Tensor::cat(vec![h.clone(), c.clone()], 1), Activation::Tanh);
             for ops in Ops::available(&device, DType::F32) {
                 let split = ops.split(&[&conv], 24..40, c.clone());

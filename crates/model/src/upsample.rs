@@ -23,10 +23,7 @@ pub struct ConvexUpsampler {
 impl ConvexUpsampler {
     pub fn new(cfg: &RamDepthConfig, device: &Device) -> Self {
         let cin = cfg.hidden_dim + cfg.reference_dim();
-        Self {
-            conv0: conv_k(cin, cfg.upsample_dim, 3, 1, device),
-            conv1: conv_k(cfg.upsample_dim, 9 * SCALE * SCALE, 1, 1, device),
-        }
+        Self { conv0: conv_k(cin, cfg.upsample_dim, 3, 1, device), conv1: conv_k(cfg.upsample_dim, 9 * SCALE * SCALE, 1, 1, device) }
     }
 
     /// conv0 split by input channels: conv0(h ‖ ref) = conv0ₕ(h) +
@@ -58,9 +55,7 @@ pub fn convex_combination_composed(mask: Tensor<4>, depth: Tensor<4>) -> Tensor<
     // channel k·64 + 8a + b → [B, k, a·8+b, h, w], softmax over k
     let mask = softmax(mask.reshape([b, 9, s * s, h, w]), 1);
     let padded = depth.pad([(1, 1), (1, 1)], PadMode::Constant(0.0));
-    let neighbours: Vec<Tensor<4>> = (0..9)
-        .map(|k| padded.clone().slice_dim(2, k / 3..k / 3 + h).slice_dim(3, k % 3..k % 3 + w))
-        .collect();
+    let neighbours: Vec<Tensor<4>> = (0..9).map(|k| padded.clone().slice_dim(2, k / 3..k / 3 + h).slice_dim(3, k % 3..k % 3 + w)).collect();
     let neighbours = Tensor::cat(neighbours, 1).reshape([b, 9, 1, h, w]);
     let up: Tensor<5> = (mask * neighbours).sum_dim(1).reshape([b, s, s, h, w]);
     // [B, a, b, y, x] → [B, y, a, x, b] → [B, 1, 8h, 8w]

@@ -25,11 +25,7 @@ pub enum WeightsError {
 
 /// Shapes of every tensor the model stores, by interchange name.
 pub fn state_shapes(model: &RamDepth) -> BTreeMap<String, Vec<usize>> {
-    model
-        .collect(None, None, false)
-        .into_iter()
-        .map(|t| (t.name.clone(), t.shape.to_vec()))
-        .collect()
+    model.collect(None, None, false).into_iter().map(|t| (t.name.clone(), t.shape.to_vec())).collect()
 }
 
 /// Loads a safetensors state dict into `model`. `prefix` selects keys that
@@ -55,26 +51,17 @@ pub fn load_safetensors_bytes(model: &mut RamDepth, bytes: Vec<u8>, name: &str) 
 
 fn apply(model: &mut RamDepth, store: &mut SafetensorsStore, file: String) -> Result<(), WeightsError> {
     let expected = state_shapes(model);
-    let result = model
-        .load_from(store)
-        .map_err(|e| WeightsError::Read { file: file.clone(), message: e.to_string() })?;
+    let result = model.load_from(store).map_err(|e| WeightsError::Read { file: file.clone(), message: e.to_string() })?;
     if let Some(err) = result.errors.first() {
         return Err(match err {
-            burn::store::ApplyError::ShapeMismatch { path, expected, found } => WeightsError::Shape {
-                file,
-                key: path.clone(),
-                expected: expected.to_vec(),
-                found: found.to_vec(),
-            },
+            burn::store::ApplyError::ShapeMismatch { path, expected, found } => {
+                WeightsError::Shape { file, key: path.clone(), expected: expected.to_vec(), found: found.to_vec() }
+            }
             other => WeightsError::Other { file, key: String::new(), message: other.to_string() },
         });
     }
     if let Some((key, _)) = result.missing.first() {
-        return Err(WeightsError::Missing {
-            file,
-            expected: expected.get(key).cloned().unwrap_or_default(),
-            key: key.clone(),
-        });
+        return Err(WeightsError::Missing { file, expected: expected.get(key).cloned().unwrap_or_default(), key: key.clone() });
     }
     Ok(())
 }

@@ -34,7 +34,6 @@ const STATE: &str = "state.json";
 const MODEL_CONFIG: &str = "model_config.json";
 const RUN_CONFIG: &str = "config.toml";
 
-
 /// Writes `dir/<name>` atomically: into `dir/.<name>.tmp`, then rename.
 /// An existing checkpoint of that name is replaced.
 pub fn save_checkpoint(

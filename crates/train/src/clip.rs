@@ -74,10 +74,7 @@ mod tests {
     #[test]
     fn global_clipping_matches_a_hand_computation() {
         let device = Device::flex().autodiff();
-        let model = TwoParams {
-            a: Param::from_tensor(Tensor::zeros([2], &device)),
-            b: Param::from_tensor(Tensor::zeros([1, 2], &device)),
-        };
+        let model = TwoParams { a: Param::from_tensor(Tensor::zeros([2], &device)), b: Param::from_tensor(Tensor::zeros([1, 2], &device)) };
         // loss = 3·a₀ + 4·b₀₁: gradients (3, 0) and ((0, 4)), global norm 5.
         let ca = Tensor::<1>::from_data(TensorData::new(vec![3.0f32, 0.0], [2]), &device);
         let cb = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 4.0], [1, 2]), &device);

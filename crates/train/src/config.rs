@@ -293,8 +293,11 @@ impl RunConfig {
         let config: RunConfig = toml::from_str(text).map_err(|source| ConfigError::Parse { path: path.to_path_buf(), source })?;
         config.model.resolve().map_err(&invalid)?;
         let d = &config.data;
-        ramdepth_model::model::check_input_size(d.height, d.width)
-            .map_err(|source| ConfigError::Model { path: path.to_path_buf(), key: "data.height/width", source })?;
+        ramdepth_model::model::check_input_size(d.height, d.width).map_err(|source| ConfigError::Model {
+            path: path.to_path_buf(),
+            key: "data.height/width",
+            source,
+        })?;
         if d.sources == 0 || d.iterations == 0 {
             return Err(err("data.sources and data.iterations must be at least 1".into()));
         }

@@ -9,9 +9,8 @@ use std::sync::Arc;
 use burn::tensor::Device;
 use ramdepth_data::loader::sample_rng;
 use ramdepth_data::{
-    BlendedMvs, BlendedMvsOptions, Dtu, DtuDepthSource, DtuOptions, EpochIter, Fit, Format, HostBatch, LoaderConfig, MultiViewBatcher,
-    ColorJitter, MultiViewDataset, MultiViewSample, Pipeline, SampleLoader, Split, SynthConfig, TartanAir, TartanAirOptions, UnrealOptions,
-    UnrealProtocol, UnrealStereo4k,
+    BlendedMvs, BlendedMvsOptions, ColorJitter, Dtu, DtuDepthSource, DtuOptions, EpochIter, Fit, Format, HostBatch, LoaderConfig, MultiViewBatcher,
+    MultiViewDataset, MultiViewSample, Pipeline, SampleLoader, Split, SynthConfig, TartanAir, TartanAirOptions, UnrealOptions, UnrealProtocol, UnrealStereo4k,
 };
 use ramdepth_model::Views;
 
@@ -108,8 +107,7 @@ pub fn open_spec(spec: &DatasetSpec) -> Result<Arc<dyn MultiViewDataset>, TrainE
         DatasetKind::Tartanair => Arc::new(TartanAir::open(TartanAirOptions { num_sources: n, ..TartanAirOptions::new(root, s) })?),
         DatasetKind::Unreal => {
             let protocol = if spec.stereo { UnrealProtocol::Stereo } else { UnrealProtocol::Video { successor: spec.successor } };
-            let options =
-                if spec.quarter_png { UnrealOptions::ramdepth_quarter(root, s, protocol) } else { UnrealOptions::new(root, s, protocol) };
+            let options = if spec.quarter_png { UnrealOptions::ramdepth_quarter(root, s, protocol) } else { UnrealOptions::new(root, s, protocol) };
             Arc::new(UnrealStereo4k::open(UnrealOptions { num_sources: n, ..options })?)
         }
     })

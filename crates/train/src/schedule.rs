@@ -13,9 +13,17 @@ pub enum Schedule {
     Step { milestones: Vec<usize>, factor: f64 },
     /// Linear warm-up from 0 over `warmup` steps, then cosine decay to
     /// `final_fraction` of the base rate at the last step.
-    WarmupCosine { warmup: usize, #[serde(default)] final_fraction: f64 },
+    WarmupCosine {
+        warmup: usize,
+        #[serde(default)]
+        final_fraction: f64,
+    },
     /// Linear warm-up, then linear decay to `final_fraction`.
-    WarmupLinear { warmup: usize, #[serde(default)] final_fraction: f64 },
+    WarmupLinear {
+        warmup: usize,
+        #[serde(default)]
+        final_fraction: f64,
+    },
 }
 
 impl Default for Schedule {
@@ -34,9 +42,7 @@ impl Schedule {
         };
         match self {
             Schedule::Constant => base,
-            Schedule::Step { milestones, factor } => {
-                base * factor.powi(milestones.iter().filter(|&&m| step >= m).count() as i32)
-            }
+            Schedule::Step { milestones, factor } => base * factor.powi(milestones.iter().filter(|&&m| step >= m).count() as i32),
             Schedule::WarmupCosine { warmup, final_fraction } => {
                 if step < *warmup {
                     return base * warm(*warmup);

@@ -17,8 +17,8 @@ use serde::Serialize;
 
 use crate::checkpoint::{self, TrainState};
 use crate::clip::clip_global_norm;
-use crate::ema::WeightAverage;
 use crate::config::RunConfig;
+use crate::ema::WeightAverage;
 use crate::error::TrainError;
 use crate::metrics::{image_metrics, oracle_constant_metrics, DepthMetrics, MetricsMean};
 use crate::plot::plot_curves;
@@ -126,12 +126,7 @@ fn validate_views(model: &RamDepth, samples: &[ValSample], iterations: usize, vi
 
 fn optimizer(config: &RunConfig) -> ModuleOptimizer {
     let o = &config.optim;
-    AdamWConfig::new()
-        .with_beta_1(o.beta1 as f32)
-        .with_beta_2(o.beta2 as f32)
-        .with_epsilon(o.eps as f32)
-        .with_weight_decay(o.weight_decay as f32)
-        .init()
+    AdamWConfig::new().with_beta_1(o.beta1 as f32).with_beta_2(o.beta2 as f32).with_epsilon(o.eps as f32).with_weight_decay(o.weight_decay as f32).init()
 }
 
 /// Trains as `config` says. Validation samples are inferred on the inner

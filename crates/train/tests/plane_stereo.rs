@@ -29,8 +29,9 @@ fn the_models_projection_at_the_true_depth_reads_the_same_texture() {
     let source: Vec<f32> = views.sources.to_data().try_to_vec::<f32>().unwrap();
     let d = (0.5 * 96.0 / z as f64).round() as usize;
     // Integer part of the shift: source pixel x shows reference x + d (up to the fraction).
-    let mismatch: f32 = (0..64 * (96 - d)).map(|i| (source[(i / (96 - d)) * 96 + i % (96 - d)] - reference[(i / (96 - d)) * 96 + i % (96 - d) + d]).abs()).sum::<f32>()
-        / (64 * (96 - d)) as f32;
+    let mismatch: f32 =
+        (0..64 * (96 - d)).map(|i| (source[(i / (96 - d)) * 96 + i % (96 - d)] - reference[(i / (96 - d)) * 96 + i % (96 - d) + d]).abs()).sum::<f32>()
+            / (64 * (96 - d)) as f32;
     let unrelated: f32 = (0..64 * 96).map(|i| (source[i] - reference[i]).abs()).sum::<f32>() / (64 * 96) as f32;
     assert!(mismatch < 0.3 * unrelated, "shifted {mismatch} vs unshifted {unrelated}");
 }

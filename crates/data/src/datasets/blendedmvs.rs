@@ -10,8 +10,8 @@
 use std::path::{Path, PathBuf};
 
 use super::{
-    check_depth_size, check_not_empty, check_num_sources, check_scenes, image_size, impl_burn_dataset, list_dirs, read_list, same_size, DropReason,
-    DropReport, MultiViewDataset, Split,
+    check_depth_size, check_not_empty, check_num_sources, check_scenes, image_size, impl_burn_dataset, list_dirs, read_list, same_size, DropReason, DropReport,
+    MultiViewDataset, Split,
 };
 use crate::error::{DataError, Result};
 use crate::formats::cam::{read_cam, TwoValueDepth};

@@ -16,8 +16,7 @@
 use std::path::PathBuf;
 
 use super::{
-    check_not_empty, check_num_sources, check_scenes, image_size, impl_burn_dataset, list_dirs, same_size, DropReason, DropReport, MultiViewDataset,
-    Split,
+    check_not_empty, check_num_sources, check_scenes, image_size, impl_burn_dataset, list_dirs, same_size, DropReason, DropReport, MultiViewDataset, Split,
 };
 use crate::error::{DataError, Result};
 use crate::formats::cam::{read_cam, Cam, TwoValueDepth};
@@ -30,9 +29,9 @@ use crate::transforms::{resize_depth, resize_image};
 
 /// Training scans.
 pub const TRAIN_SCANS: [u32; 79] = [
-    2, 6, 7, 8, 14, 16, 18, 19, 20, 22, 30, 31, 36, 39, 41, 42, 44, 45, 46, 47, 50, 51, 52, 53, 55, 57, 58, 60, 61, 63, 64, 65, 68,
-    69, 70, 71, 72, 74, 76, 83, 84, 85, 87, 88, 89, 90, 91, 92, 93, 94, 95, 96, 97, 98, 99, 100, 101, 102, 103, 104, 105, 107, 108,
-    109, 111, 112, 113, 115, 116, 119, 120, 121, 122, 123, 124, 125, 126, 127, 128,
+    2, 6, 7, 8, 14, 16, 18, 19, 20, 22, 30, 31, 36, 39, 41, 42, 44, 45, 46, 47, 50, 51, 52, 53, 55, 57, 58, 60, 61, 63, 64, 65, 68, 69, 70, 71, 72, 74, 76, 83,
+    84, 85, 87, 88, 89, 90, 91, 92, 93, 94, 95, 96, 97, 98, 99, 100, 101, 102, 103, 104, 105, 107, 108, 109, 111, 112, 113, 115, 116, 119, 120, 121, 122, 123,
+    124, 125, 126, 127, 128,
 ];
 /// Validation scans.
 pub const VAL_SCANS: [u32; 18] = [3, 5, 17, 21, 28, 35, 37, 38, 40, 43, 56, 59, 66, 67, 82, 86, 106, 117];
@@ -138,10 +137,7 @@ pub struct Dtu {
 
 /// `scan12` or `12` → 12.
 fn scan_number(name: &str) -> Result<u32> {
-    name.trim_start_matches("scan")
-        .trim_end_matches("_train")
-        .parse()
-        .map_err(|_| DataError::Invalid(format!("`{name}` is not a DTU scan name (scan{{N}})")))
+    name.trim_start_matches("scan").trim_end_matches("_train").parse().map_err(|_| DataError::Invalid(format!("`{name}` is not a DTU scan name (scan{{N}})")))
 }
 
 impl Dtu {
@@ -172,13 +168,18 @@ impl Dtu {
             Split::Scenes(names) => names.iter().map(|n| scan_number(n)).collect::<Result<_>>()?,
         };
         let names: Vec<String> = scans.iter().map(|n| format!("scan{n}")).collect();
-        check_scenes(root, &options.split, &names, |s| {
-            if training {
-                root.join("Rectified").join(format!("{s}_train")).is_dir()
-            } else {
-                root.join(s).is_dir()
-            }
-        })?;
+        check_scenes(
+            root,
+            &options.split,
+            &names,
+            |s| {
+                if training {
+                    root.join("Rectified").join(format!("{s}_train")).is_dir()
+                } else {
+                    root.join(s).is_dir()
+                }
+            },
+        )?;
         let shared_pairs = if training { Some(read_pair(&root.join("Cameras").join("pair.txt"))?) } else { None };
         let lights: Vec<Option<usize>> = match (options.layout, options.light) {
             (DtuLayout::Test, _) => vec![None],
@@ -197,8 +198,7 @@ impl Dtu {
                     dropped.add(DropReason::FewPairSources { wanted: options.num_sources }, 1);
                     continue;
                 }
-                let views: Vec<usize> =
-                    std::iter::once(pair.reference).chain(pair.sources[..options.num_sources].iter().map(|s| s.0)).collect();
+                let views: Vec<usize> = std::iter::once(pair.reference).chain(pair.sources[..options.num_sources].iter().map(|s| s.0)).collect();
                 for &light in &lights {
                     entries.push(Entry { scan, views: views.clone(), light });
                 }
@@ -220,12 +220,9 @@ impl Dtu {
 
     fn image_path(&self, scan: u32, view: usize, light: Option<usize>) -> PathBuf {
         match self.options.layout {
-            DtuLayout::Training => self
-                .options
-                .root
-                .join("Rectified")
-                .join(format!("scan{scan}_train"))
-                .join(format!("rect_{:03}_{}_r5000.png", view + 1, light.unwrap_or(0))),
+            DtuLayout::Training => {
+                self.options.root.join("Rectified").join(format!("scan{scan}_train")).join(format!("rect_{:03}_{}_r5000.png", view + 1, light.unwrap_or(0)))
+            }
             DtuLayout::Test => self.options.root.join(format!("scan{scan}")).join("images").join(format!("{view:08}.jpg")),
         }
     }

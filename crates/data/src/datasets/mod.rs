@@ -191,10 +191,7 @@ impl<T: MultiViewDataset + ?Sized> MultiViewDataset for std::sync::Arc<T> {
 macro_rules! impl_burn_dataset {
     ($t:ty) => {
         impl burn::data::dataset::Dataset<$crate::sample::MultiViewSample> for $t {
-            fn get(
-                &self,
-                index: usize,
-            ) -> std::result::Result<$crate::sample::MultiViewSample, burn::data::dataset::DatasetError> {
+            fn get(&self, index: usize) -> std::result::Result<$crate::sample::MultiViewSample, burn::data::dataset::DatasetError> {
                 $crate::datasets::MultiViewDataset::sample(self, index).map_err(burn::data::dataset::DatasetError::new)
             }
             fn len(&self) -> usize {

@@ -9,8 +9,8 @@
 use std::path::PathBuf;
 
 use super::{
-    check_depth_size, check_not_empty, check_num_sources, check_scenes, image_size, impl_burn_dataset, join, list_dirs, same_size, DropReason,
-    DropReport, MultiViewDataset, Split,
+    check_depth_size, check_not_empty, check_num_sources, check_scenes, image_size, impl_burn_dataset, join, list_dirs, same_size, DropReason, DropReport,
+    MultiViewDataset, Split,
 };
 use crate::error::{DataError, Result};
 use crate::formats::npy::read_npy;

@@ -12,8 +12,8 @@
 use std::path::{Path, PathBuf};
 
 use super::{
-    check_depth_size, check_not_empty, check_num_sources, check_scenes, image_size, impl_burn_dataset, join, list_dirs, same_size, DropReason,
-    DropReport, MultiViewDataset, Split,
+    check_depth_size, check_not_empty, check_num_sources, check_scenes, image_size, impl_burn_dataset, join, list_dirs, same_size, DropReason, DropReport,
+    MultiViewDataset, Split,
 };
 use crate::error::{read_text, DataError, Result};
 use crate::formats::npy::read_npy;
@@ -125,8 +125,7 @@ pub fn parse_frame_list(text: &str, path: &Path) -> Result<Vec<(String, usize)>>
         if line.is_empty() {
             continue;
         }
-        let numbers: Vec<&str> =
-            line.split(|c: char| !c.is_ascii_alphanumeric()).filter(|t| !t.is_empty() && t.chars().all(|c| c.is_ascii_digit())).collect();
+        let numbers: Vec<&str> = line.split(|c: char| !c.is_ascii_alphanumeric()).filter(|t| !t.is_empty() && t.chars().all(|c| c.is_ascii_digit())).collect();
         if numbers.len() < 2 {
             return Err(DataError::parse(path, i + 1, format!("`{line}` does not name a scene and a frame")));
         }

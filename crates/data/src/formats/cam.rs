@@ -129,9 +129,7 @@ pub fn parse_cam(text: &str, path: &Path, two_value: TwoValueDepth) -> Result<Ca
         Some((n, l)) => {
             let v = numbers(l, path, n)?;
             Some(match (v.len(), two_value) {
-                (2, TwoValueDepth::MinInterval { planes }) => {
-                    DepthRange { min: v[0], max: v[0] + v[1] * planes, interval: Some(v[1]), planes: None }
-                }
+                (2, TwoValueDepth::MinInterval { planes }) => DepthRange { min: v[0], max: v[0] + v[1] * planes, interval: Some(v[1]), planes: None },
                 (2, TwoValueDepth::MinMax) => DepthRange { min: v[0], max: v[1], interval: None, planes: None },
                 (3, _) => DepthRange { min: v[0], max: v[0] + v[1] * v[2], interval: Some(v[1]), planes: Some(v[2]) },
                 (4, _) => DepthRange { min: v[0], max: v[3], interval: Some(v[1]), planes: Some(v[2]) },

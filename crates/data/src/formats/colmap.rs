@@ -45,15 +45,8 @@ pub const POINTS3D_TXT: &str = "points3D.txt";
 /// Camera models COLMAP defines that ramdepth does not undistort, with their
 /// parameter counts (the names are refused with a clear error rather than
 /// reported as unknown).
-const UNSUPPORTED_MODELS: &[&str] = &[
-    "OPENCV_FISHEYE",
-    "FULL_OPENCV",
-    "FOV",
-    "SIMPLE_RADIAL_FISHEYE",
-    "RADIAL_FISHEYE",
-    "THIN_PRISM_FISHEYE",
-    "RAD_TAN_THIN_PRISM_FISHEYE",
-];
+const UNSUPPORTED_MODELS: &[&str] =
+    &["OPENCV_FISHEYE", "FULL_OPENCV", "FOV", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "THIN_PRISM_FISHEYE", "RAD_TAN_THIN_PRISM_FISHEYE"];
 
 /// Every `CameraModelId` COLMAP defines: (id, name, number of parameters).
 /// The binary format needs the counts to lay out a camera record.
@@ -89,8 +82,7 @@ pub enum CameraModel {
 
 impl CameraModel {
     /// Every supported model.
-    pub const ALL: [CameraModel; 5] =
-        [CameraModel::SimplePinhole, CameraModel::Pinhole, CameraModel::SimpleRadial, CameraModel::Radial, CameraModel::OpenCv];
+    pub const ALL: [CameraModel; 5] = [CameraModel::SimplePinhole, CameraModel::Pinhole, CameraModel::SimpleRadial, CameraModel::Radial, CameraModel::OpenCv];
 
     /// COLMAP's name of the model.
     pub fn name(self) -> &'static str {
@@ -321,14 +313,7 @@ impl ColmapImage {
         let r = Matrix3::from_fn(|i, j| e[i][j]);
         let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
         let s = if q.w < 0.0 { -1.0 } else { 1.0 };
-        Self {
-            id,
-            qvec: [s * q.w, s * q.i, s * q.j, s * q.k],
-            tvec: [e[0][3], e[1][3], e[2][3]],
-            camera_id,
-            name: name.into(),
-            points2d: Vec::new(),
-        }
+        Self { id, qvec: [s * q.w, s * q.i, s * q.j, s * q.k], tvec: [e[0][3], e[1][3], e[2][3]], camera_id, name: name.into(), points2d: Vec::new() }
     }
 
     /// World-to-camera rotation of the quaternion.
@@ -535,11 +520,7 @@ pub fn parse_cameras_txt(text: &str, path: &Path) -> Result<Vec<ColmapCamera>> {
         }
         let f: Vec<&str> = raw.split_whitespace().collect();
         if f.len() < 4 {
-            return Err(DataError::parse(
-                path,
-                line,
-                format!("expected `CAMERA_ID MODEL WIDTH HEIGHT PARAMS...`, found {} field(s)", f.len()),
-            ));
+            return Err(DataError::parse(path, line, format!("expected `CAMERA_ID MODEL WIDTH HEIGHT PARAMS...`, found {} field(s)", f.len())));
         }
         let id: u32 = uint(path, line, f[0], "CAMERA_ID")?;
         let model = match CameraModel::from_name(f[1]) {
@@ -563,13 +544,7 @@ pub fn parse_cameras_txt(text: &str, path: &Path) -> Result<Vec<ColmapCamera>> {
             return Err(DataError::parse(
                 path,
                 line,
-                format!(
-                    "camera {id}: {} takes {} parameters ({}), found {}",
-                    model.name(),
-                    model.num_params(),
-                    model.param_names(),
-                    params.len()
-                ),
+                format!("camera {id}: {} takes {} parameters ({}), found {}", model.name(), model.num_params(), model.param_names(), params.len()),
             ));
         }
         let camera = ColmapCamera { id, model, width, height, params };
@@ -715,11 +690,7 @@ pub fn parse_points3d_txt(text: &str, path: &Path) -> Result<Vec<ColmapPoint>> {
         }
         let f: Vec<&str> = raw.split_whitespace().collect();
         if f.len() < 8 || (f.len() - 8) % 2 != 0 {
-            return Err(DataError::parse(
-                path,
-                line,
-                format!("expected `POINT3D_ID X Y Z R G B ERROR (IMAGE_ID POINT2D_IDX)...`, found {} field(s)", f.len()),
-            ));
+            return Err(DataError::parse(path, line, format!("expected `POINT3D_ID X Y Z R G B ERROR (IMAGE_ID POINT2D_IDX)...`, found {} field(s)", f.len())));
         }
         let id: u64 = uint(path, line, f[0], "POINT3D_ID")?;
         let xyz = [real(path, line, f[1], "X")?, real(path, line, f[2], "Y")?, real(path, line, f[3], "Z")?];
@@ -764,11 +735,8 @@ pub fn format_images_txt(images: &[ColmapImage]) -> String {
         let [qw, qx, qy, qz] = im.qvec;
         let [tx, ty, tz] = im.tvec;
         let _ = writeln!(s, "{} {qw} {qx} {qy} {qz} {tx} {ty} {tz} {} {}", im.id, im.camera_id, im.name);
-        let obs: Vec<String> = im
-            .points2d
-            .iter()
-            .map(|p| format!("{} {} {}", p.xy[0], p.xy[1], p.point3d_id.map_or("-1".to_string(), |id| id.to_string())))
-            .collect();
+        let obs: Vec<String> =
+            im.points2d.iter().map(|p| format!("{} {} {}", p.xy[0], p.xy[1], p.point3d_id.map_or("-1".to_string(), |id| id.to_string()))).collect();
         s.push_str(&obs.join(" "));
         s.push('\n');
     }
@@ -779,9 +747,7 @@ pub fn format_images_txt(images: &[ColmapImage]) -> String {
 pub fn format_points3d_txt(points: &[ColmapPoint]) -> String {
     let track: usize = points.iter().map(|p| p.track.len()).sum();
     let mean = if points.is_empty() { 0.0 } else { track as f64 / points.len() as f64 };
-    let mut s = String::from(
-        "# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n",
-    );
+    let mut s = String::from("# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n");
     let _ = writeln!(s, "# Number of points: {}, mean track length: {mean}", points.len());
     for p in points {
         let [x, y, z] = p.xyz;
@@ -819,7 +785,7 @@ mod tests {
          10.5 3.25 -1 11 12 7\n\
          2 0.7071067811865476 0 0.7071067811865476 0 1 2 3 2 sub dir/b c.png\n\
          \n"
-            .to_string()
+        .to_string()
     }
 
     fn parse_err(text: &str, file: &str) -> (usize, String) {

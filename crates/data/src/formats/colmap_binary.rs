@@ -24,8 +24,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use super::colmap::{
-    check_focal, empty_camera, unit_quaternion, unsupported_model, CameraModel, ColmapCamera, ColmapImage, ColmapModel, ColmapPoint, Point2D,
-    COLMAP_MODEL_IDS,
+    check_focal, empty_camera, unit_quaternion, unsupported_model, CameraModel, ColmapCamera, ColmapImage, ColmapModel, ColmapPoint, Point2D, COLMAP_MODEL_IDS,
 };
 use crate::error::{read_bytes, write_bytes, DataError, Result};
 
@@ -115,10 +114,9 @@ impl<'a> Reader<'a> {
         let n = self.u64(&format!("the number of {what}"))?;
         let most = self.left() / min_size;
         if n > most as u64 {
-            return Err(self.err(
-                at,
-                format!("truncated or corrupt: {n} {what} need at least {min_size} bytes each, {} bytes left hold at most {most}", self.left()),
-            ));
+            return Err(
+                self.err(at, format!("truncated or corrupt: {n} {what} need at least {min_size} bytes each, {} bytes left hold at most {most}", self.left()))
+            );
         }
         Ok(n as usize)
     }
@@ -361,7 +359,9 @@ mod tests {
     use crate::formats::colmap::{parse_cameras_txt, parse_images_txt, read_colmap, read_colmap_text, write_colmap_text};
 
     fn model() -> ColmapModel {
-        let cameras = parse_cameras_txt("1 PINHOLE 64 48 50 52 32 24\n2 SIMPLE_RADIAL 64 48 55 32 24 0.01\n3 OPENCV 8 6 5 6 4 3 0.1 -0.01 0.001 0.002\n", Path::new("c")).unwrap();
+        let cameras =
+            parse_cameras_txt("1 PINHOLE 64 48 50 52 32 24\n2 SIMPLE_RADIAL 64 48 55 32 24 0.01\n3 OPENCV 8 6 5 6 4 3 0.1 -0.01 0.001 0.002\n", Path::new("c"))
+                .unwrap();
         let images = parse_images_txt(
             "1 1 0 0 0 0.5 0 0 1 a.png\n10.5 3.25 -1 11 12 7\n2 0.7071067811865476 0 0.7071067811865476 0 1 2 3 2 sub dir/b c.png\n\n",
             Path::new("i"),

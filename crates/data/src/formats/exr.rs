@@ -46,13 +46,10 @@ pub fn decode_exr_depth(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<
     let channel = if list.len() == 1 {
         &list[0]
     } else {
-        DEPTH_CHANNELS
-            .iter()
-            .find_map(|name| list.iter().find(|c| c.name.to_string() == *name))
-            .ok_or_else(|| {
-                let names: Vec<String> = list.iter().map(|c| c.name.to_string()).collect();
-                DataError::format(path, format!("no depth channel among {names:?}"))
-            })?
+        DEPTH_CHANNELS.iter().find_map(|name| list.iter().find(|c| c.name.to_string() == *name)).ok_or_else(|| {
+            let names: Vec<String> = list.iter().map(|c| c.name.to_string()).collect();
+            DataError::format(path, format!("no depth channel among {names:?}"))
+        })?
     };
     let values: Vec<f32> = channel.sample_data.values_as_f32().collect();
     if Some(values.len()) != width.checked_mul(height) {
@@ -67,13 +64,8 @@ pub fn write_exr_depth(path: &Path, width: usize, height: usize, data: &[f32]) -
     if let Some(parent) = path.parent() {
         std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
     }
-    let channels = SpecificChannels::build()
-        .with_channel("Z")
-        .with_pixel_fn(|p: Vec2<usize>| (data[p.y() * width + p.x()],));
-    Image::from_channels((width, height), channels)
-        .write()
-        .to_file(path)
-        .map_err(|e| DataError::format(path, format!("cannot write EXR: {e}")))
+    let channels = SpecificChannels::build().with_channel("Z").with_pixel_fn(|p: Vec2<usize>| (data[p.y() * width + p.x()],));
+    Image::from_channels((width, height), channels).write().to_file(path).map_err(|e| DataError::format(path, format!("cannot write EXR: {e}")))
 }
 
 #[cfg(test)]

@@ -119,12 +119,7 @@ pub fn encode_npy_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
     assert_eq!(shape.iter().product::<usize>(), data.len(), "npy shape and data disagree");
     let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
     let mut out = Vec::new();
-    let mut w = npyz::WriteOptions::new()
-        .default_dtype()
-        .shape(&shape)
-        .writer(&mut out)
-        .begin_nd()
-        .expect("writing to memory");
+    let mut w = npyz::WriteOptions::new().default_dtype().shape(&shape).writer(&mut out).begin_nd().expect("writing to memory");
     w.extend(data.iter().copied()).expect("writing to memory");
     w.finish().expect("writing to memory");
     out
@@ -225,7 +220,9 @@ mod tests {
     #[test]
     fn huge_shapes_are_refused_before_allocating() {
         // (2⁶², 4) overflows the element count; (2⁴⁰,) of f8 needs 8 TiB.
-        for (shape, word) in [("(4611686018427387904, 4)", "overflow"), ("(18446744073709551615, 18446744073709551615)", "overflow"), ("(1099511627776,)", "truncated")] {
+        for (shape, word) in
+            [("(4611686018427387904, 4)", "overflow"), ("(18446744073709551615, 18446744073709551615)", "overflow"), ("(1099511627776,)", "truncated")]
+        {
             let err = decode_npy(&raw_npy(1, "<f8", false, shape, &[0u8; 16]), path()).unwrap_err();
             assert!(matches!(err, DataError::Format { .. }), "{err:?}");
             let msg = err.to_string();

@@ -26,40 +26,23 @@ pub fn parse_pair(text: &str, path: &Path) -> Result<Vec<PairEntry>> {
     let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty());
     let last = text.lines().count().max(1);
     let (n_line, first) = lines.next().ok_or_else(|| DataError::parse(path, 1, "empty pair file"))?;
-    let count: usize = first
-        .parse()
-        .map_err(|_| DataError::parse(path, n_line, format!("expected the number of views, found `{first}`")))?;
+    let count: usize = first.parse().map_err(|_| DataError::parse(path, n_line, format!("expected the number of views, found `{first}`")))?;
     // Two lines per view: the capacity is what the rest of the file can
     // hold, not what its first line claims.
     let mut entries = Vec::with_capacity(count.min(lines.clone().count() / 2));
     for i in 0..count {
-        let (rn, rl) = lines
-            .next()
-            .ok_or_else(|| DataError::parse(path, last, format!("file ends after {i} of {count} views")))?;
-        let reference: usize =
-            rl.parse().map_err(|_| DataError::parse(path, rn, format!("expected a reference view id, found `{rl}`")))?;
-        let (sn, sl) = lines
-            .next()
-            .ok_or_else(|| DataError::parse(path, last, format!("view {reference} has no source line")))?;
+        let (rn, rl) = lines.next().ok_or_else(|| DataError::parse(path, last, format!("file ends after {i} of {count} views")))?;
+        let reference: usize = rl.parse().map_err(|_| DataError::parse(path, rn, format!("expected a reference view id, found `{rl}`")))?;
+        let (sn, sl) = lines.next().ok_or_else(|| DataError::parse(path, last, format!("view {reference} has no source line")))?;
         let tokens: Vec<&str> = sl.split_whitespace().collect();
-        let k: usize = tokens[0]
-            .parse()
-            .map_err(|_| DataError::parse(path, sn, format!("expected the number of sources, found `{}`", tokens[0])))?;
+        let k: usize = tokens[0].parse().map_err(|_| DataError::parse(path, sn, format!("expected the number of sources, found `{}`", tokens[0])))?;
         if k > (tokens.len() - 1) / 2 || tokens.len() != 1 + 2 * k {
-            return Err(DataError::parse(
-                path,
-                sn,
-                format!("{k} sources need {} values after the count, found {}", k.saturating_mul(2), tokens.len() - 1),
-            ));
+            return Err(DataError::parse(path, sn, format!("{k} sources need {} values after the count, found {}", k.saturating_mul(2), tokens.len() - 1)));
         }
         let sources = (0..k)
             .map(|j| {
-                let id = tokens[1 + 2 * j]
-                    .parse::<usize>()
-                    .map_err(|_| DataError::parse(path, sn, format!("bad source id `{}`", tokens[1 + 2 * j])))?;
-                let score = tokens[2 + 2 * j]
-                    .parse::<f64>()
-                    .map_err(|_| DataError::parse(path, sn, format!("bad score `{}`", tokens[2 + 2 * j])))?;
+                let id = tokens[1 + 2 * j].parse::<usize>().map_err(|_| DataError::parse(path, sn, format!("bad source id `{}`", tokens[1 + 2 * j])))?;
+                let score = tokens[2 + 2 * j].parse::<f64>().map_err(|_| DataError::parse(path, sn, format!("bad score `{}`", tokens[2 + 2 * j])))?;
                 Ok((id, score))
             })
             .collect::<Result<Vec<_>>>()?;
@@ -103,10 +86,7 @@ mod tests {
 
     #[test]
     fn round_trip() {
-        let entries = vec![
-            PairEntry { reference: 5, sources: vec![(3, 10.5), (1, 2.0)] },
-            PairEntry { reference: 3, sources: vec![(5, 9.25)] },
-        ];
+        let entries = vec![PairEntry { reference: 5, sources: vec![(3, 10.5), (1, 2.0)] }, PairEntry { reference: 3, sources: vec![(5, 9.25)] }];
         assert_eq!(parse_pair(&format_pair(&entries), Path::new("p")).unwrap(), entries);
     }
 

@@ -28,10 +28,7 @@ pub fn decode_pfm(bytes: &[u8], path: &Path) -> Result<Pfm> {
     // Three header lines; the binary data starts right after the third '\n'.
     let mut pos = 0;
     let mut next_line = |what: &str| -> Result<String> {
-        let end = bytes[pos..]
-            .iter()
-            .position(|&b| b == b'\n')
-            .ok_or_else(|| DataError::format(path, format!("truncated header: no {what} line")))?;
+        let end = bytes[pos..].iter().position(|&b| b == b'\n').ok_or_else(|| DataError::format(path, format!("truncated header: no {what} line")))?;
         let line = String::from_utf8_lossy(&bytes[pos..pos + end]).trim().to_string();
         pos += end + 1;
         Ok(line)
@@ -49,9 +46,7 @@ pub fn decode_pfm(bytes: &[u8], path: &Path) -> Result<Pfm> {
     }
     let (width, height) = (wh[0], wh[1]);
     let scale_line = next_line("scale")?;
-    let scale: f64 = scale_line
-        .parse()
-        .map_err(|_| DataError::format(path, format!("bad scale line `{scale_line}`")))?;
+    let scale: f64 = scale_line.parse().map_err(|_| DataError::format(path, format!("bad scale line `{scale_line}`")))?;
     if scale == 0.0 {
         return Err(DataError::format(path, "scale 0 gives no endianness"));
     }
@@ -64,10 +59,7 @@ pub fn decode_pfm(bytes: &[u8], path: &Path) -> Result<Pfm> {
         return Err(DataError::format(path, format!("header claims {width}×{height}×{channels} values: the size overflows")));
     };
     if body.len() < need {
-        return Err(DataError::format(
-            path,
-            format!("truncated: {width}×{height}×{channels} needs {need} data bytes, found {}", body.len()),
-        ));
+        return Err(DataError::format(path, format!("truncated: {width}×{height}×{channels} needs {need} data bytes, found {}", body.len())));
     }
     let n = need / 4;
     let mut data = vec![0f32; n];
@@ -165,7 +157,9 @@ mod tests {
     fn huge_header_sizes_are_refused_before_allocating() {
         // 2³¹×2³¹ fits in usize but needs far more data than the file holds;
         // 2³²×2³² and u64::MAX×2 overflow usize arithmetic.
-        for (magic, dims) in [("Pf", "2147483648 2147483648"), ("PF", "2147483648 2147483648"), ("Pf", "4294967296 4294967296"), ("PF", "18446744073709551615 2")] {
+        for (magic, dims) in
+            [("Pf", "2147483648 2147483648"), ("PF", "2147483648 2147483648"), ("Pf", "4294967296 4294967296"), ("PF", "18446744073709551615 2")]
+        {
             let bytes = format!("{magic}\n{dims}\n-1.0\n\0\0\0\0").into_bytes();
             let err = decode_pfm(&bytes, Path::new("/d/huge.pfm")).unwrap_err();
             assert!(matches!(err, DataError::Format { .. }), "{err:?}");

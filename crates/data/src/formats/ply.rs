@@ -62,10 +62,7 @@ fn scalar_size(ty: &str) -> Option<usize> {
 /// Parses a PLY header; `path` names the file in errors. For binary files
 /// with scalar vertex properties, checks that the vertex data is all there.
 pub fn decode_ply_header(bytes: &[u8], path: &Path) -> Result<PlyHeader> {
-    let end = bytes
-        .windows(11)
-        .position(|w| w == b"end_header\n")
-        .ok_or_else(|| DataError::format(path, "truncated or not a PLY: no `end_header` line"))?;
+    let end = bytes.windows(11).position(|w| w == b"end_header\n").ok_or_else(|| DataError::format(path, "truncated or not a PLY: no `end_header` line"))?;
     let header_len = end + 11;
     let text = String::from_utf8_lossy(&bytes[..end]);
     let mut lines = text.lines();
@@ -128,17 +125,19 @@ pub fn read_ply(path: &Path) -> Result<(Vec<[f32; 3]>, Vec<[u8; 3]>)> {
 /// Decodes PLY bytes as [`read_ply`] does; `path` only names the file in errors.
 pub fn decode_ply(bytes: &[u8], path: &Path) -> Result<(Vec<[f32; 3]>, Vec<[u8; 3]>)> {
     let header = decode_ply_header(bytes, path)?;
-    let expected: Vec<(String, String)> =
-        [("float", "x"), ("float", "y"), ("float", "z"), ("uchar", "red"), ("uchar", "green"), ("uchar", "blue")]
-            .iter()
-            .map(|(t, n)| (t.to_string(), n.to_string()))
-            .collect();
+    let expected: Vec<(String, String)> = [("float", "x"), ("float", "y"), ("float", "z"), ("uchar", "red"), ("uchar", "green"), ("uchar", "blue")]
+        .iter()
+        .map(|(t, n)| (t.to_string(), n.to_string()))
+        .collect();
     if header.format != "binary_little_endian" || header.properties != expected {
         return Err(DataError::format(path, "only binary little-endian PLY with float x y z and uchar red green blue is read"));
     }
     let body = &bytes[header.header_len..];
     if body.len() / 15 < header.vertex_count {
-        return Err(DataError::format(path, format!("truncated: {} vertices need {} data bytes, found {}", header.vertex_count, header.vertex_count.saturating_mul(15), body.len())));
+        return Err(DataError::format(
+            path,
+            format!("truncated: {} vertices need {} data bytes, found {}", header.vertex_count, header.vertex_count.saturating_mul(15), body.len()),
+        ));
     }
     let (mut points, mut colors) = (Vec::with_capacity(header.vertex_count), Vec::with_capacity(header.vertex_count));
     for v in body.chunks_exact(15).take(header.vertex_count) {

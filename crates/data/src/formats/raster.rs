@@ -106,10 +106,7 @@ pub fn decode_image(bytes: &[u8], path: &Path) -> Result<Image> {
 pub fn decode_image_checked(bytes: &[u8], path: &Path, check: impl FnOnce(usize, usize) -> Result<()>) -> Result<Image> {
     let img = decode_checked(bytes, path, check)?;
     let (w, h) = (img.width() as usize, img.height() as usize);
-    let sixteen = matches!(
-        img,
-        DynamicImage::ImageLuma16(_) | DynamicImage::ImageLumaA16(_) | DynamicImage::ImageRgb16(_) | DynamicImage::ImageRgba16(_)
-    );
+    let sixteen = matches!(img, DynamicImage::ImageLuma16(_) | DynamicImage::ImageLumaA16(_) | DynamicImage::ImageRgb16(_) | DynamicImage::ImageRgba16(_));
     let mut out = Image::zeros(w, h);
     let n = w * h;
     // Plain indexed loops over the raw bytes: this runs for every image
@@ -218,8 +215,7 @@ pub fn write_jpeg(path: &Path, img: &Image, quality: u8) -> Result<()> {
 
 /// Writes a single-channel 16-bit PNG.
 pub fn write_png_u16(path: &Path, width: usize, height: usize, data: &[u16]) -> Result<()> {
-    let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(width as u32, height as u32, data.to_vec())
-        .expect("16-bit PNG size");
+    let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(width as u32, height as u32, data.to_vec()).expect("16-bit PNG size");
     let mut out = Vec::new();
     DynamicImage::ImageLuma16(img).write_to(&mut Cursor::new(&mut out), ImageFormat::Png).expect("PNG encoding to memory");
     write_bytes(path, &out)

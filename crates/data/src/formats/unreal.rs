@@ -32,8 +32,7 @@ pub fn read_unreal_camera(path: &Path) -> Result<UnrealCamera> {
 
 /// Parses extrinsics-file text; `path` only names the file in errors.
 pub fn parse_unreal_camera(text: &str, path: &Path) -> Result<UnrealCamera> {
-    let lines: Vec<(usize, &str)> =
-        text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty()).collect();
+    let lines: Vec<(usize, &str)> = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty()).collect();
     if lines.len() != 2 {
         return Err(DataError::parse(path, lines.last().map_or(1, |l| l.0), format!("{} lines, expected 2 (K, then [R|t])", lines.len())));
     }
@@ -84,10 +83,7 @@ pub fn baseline(left: &Mat4, right: &Mat4) -> f64 {
 /// Depth from full-resolution disparity: fx·B/disp; non-finite or
 /// non-positive disparity is invalid (raw value NaN, mapped to invalid later).
 pub fn depth_from_disparity(disparity: &[f32], fx: f64, baseline: f64) -> Vec<f32> {
-    disparity
-        .iter()
-        .map(|&d| if d.is_finite() && d > 0.0 { (fx * baseline / f64::from(d)) as f32 } else { f32::NAN })
-        .collect()
+    disparity.iter().map(|&d| if d.is_finite() && d > 0.0 { (fx * baseline / f64::from(d)) as f32 } else { f32::NAN }).collect()
 }
 
 /// Depth from RAMDepth's quarter-resolution PNG (disparity × 256):

@@ -77,9 +77,8 @@ pub(super) fn write(dataset: &SynthDataset, out: &Path, files: &mut Files) -> Re
         }
         files.add(write_pair(&dir.join("cams").join("pair.txt"), &scene.pairs))?;
     }
-    let list = |keep: &dyn Fn(&Split) -> bool, eol: &str| -> String {
-        dataset.scenes.iter().filter(|s| keep(&s.split)).map(|s| format!("{}{eol}", s.name)).collect()
-    };
+    let list =
+        |keep: &dyn Fn(&Split) -> bool, eol: &str| -> String { dataset.scenes.iter().filter(|s| keep(&s.split)).map(|s| format!("{}{eol}", s.name)).collect() };
     files.add(write_bytes(&out.join(TRAINING_LIST), list(&|s| *s == Split::Train, "\n").as_bytes()))?;
     files.add(write_bytes(&out.join(VALIDATION_LIST), list(&|s| *s != Split::Train, "\r\n").as_bytes()))?;
     Ok(())

@@ -54,12 +54,7 @@ impl Camera {
 
     /// The same camera for an image `f` times smaller (K rows 0–1 / f).
     pub fn downscaled(&self, f: usize) -> Camera {
-        Camera {
-            k: crate::geometry::scale_intrinsics(&self.k, 1.0 / f as f64, 1.0 / f as f64),
-            width: self.width / f,
-            height: self.height / f,
-            ..self.clone()
-        }
+        Camera { k: crate::geometry::scale_intrinsics(&self.k, 1.0 / f as f64, 1.0 / f as f64), width: self.width / f, height: self.height / f, ..self.clone() }
     }
 }
 

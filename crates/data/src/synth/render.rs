@@ -114,7 +114,11 @@ pub fn pair_entries_to_the_right(cameras: &[Camera], max_sources: usize) -> Vec<
                     let d: [f64; 3] = std::array::from_fn(|k| b[k] - a[k]);
                     let along_x = (0..3).map(|k| cam.e[0][k] * d[k]).sum::<f64>();
                     let distance = d.iter().map(|x| x * x).sum::<f64>().sqrt();
-                    if along_x > 1e-9 * (1.0 + distance) { 1.0 / distance } else { 0.0 }
+                    if along_x > 1e-9 * (1.0 + distance) {
+                        1.0 / distance
+                    } else {
+                        0.0
+                    }
                 })
                 .collect()
         })

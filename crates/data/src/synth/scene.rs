@@ -271,11 +271,7 @@ pub fn build_scene(kind: SceneKind, cameras: &[V3], focus: &[V3], ground: Option
             std::array::from_fn(|i| rng.random_range(lo[i] - 1.0..hi[i] + 1.0))
         };
         let b = match ground_z {
-            None => OrientedBox {
-                centre: anchor,
-                rot: random_rotation(rng),
-                half: std::array::from_fn(|_| rng.random_range(0.08..0.8)),
-            },
+            None => OrientedBox { centre: anchor, rot: random_rotation(rng), half: std::array::from_fn(|_| rng.random_range(0.08..0.8)) },
             Some(z) => {
                 let half = [rng.random_range(0.15..0.8), rng.random_range(0.15..0.8), rng.random_range(0.1..0.9)];
                 OrientedBox { centre: [anchor[0], anchor[1], z + half[2]], rot: yaw_rotation(rng.random_range(0.0..std::f64::consts::PI)), half }

@@ -124,7 +124,13 @@ impl Texture {
             Pattern::Patches => {
                 let cell = q.map(|v| (v * 0.7).floor() as i64);
                 let pick = hash(cell[0], cell[1], cell[2], self.seed);
-                let base = if pick < 0.33 { a } else if pick < 0.66 { b } else { c };
+                let base = if pick < 0.33 {
+                    a
+                } else if pick < 0.66 {
+                    b
+                } else {
+                    c
+                };
                 let n = fbm(q.map(|x| x * 1.5), 3, self.seed ^ 0x5555);
                 base.map(|v| v * (0.55 + 0.9 * n))
             }

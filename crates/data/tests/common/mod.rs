@@ -76,10 +76,7 @@ impl Consistency {
     /// transposed pose, a wrong axis convention or a wrong K scale fails it
     /// (see the `*_is_detected` tests).
     pub fn is_consistent(&self) -> bool {
-        self.reference > 50
-            && self.agree >= (self.reference / 20).max(30)
-            && self.agreement() > 0.95
-            && self.conflict * 50 <= self.checked
+        self.reference > 50 && self.agree >= (self.reference / 20).max(30) && self.agreement() > 0.95 && self.conflict * 50 <= self.checked
     }
 
     /// Panics with the counts unless [`Consistency::is_consistent`].

@@ -125,9 +125,8 @@ fn geometry_is_consistent_through_the_loader() {
     check_dataset(&ds, 4, 4, "dtu upsampled");
     // Forgetting the ×4 of the training cams fails the check.
     assert!(passes_after(&ds, 0, 4, 4, |_| ()));
-    let quarter_k = |s: &mut ramdepth_data::MultiViewSample| {
-        s.intrinsics = s.intrinsics.iter().map(|k| ramdepth_data::geometry::scale_intrinsics(k, 0.25, 0.25)).collect()
-    };
+    let quarter_k =
+        |s: &mut ramdepth_data::MultiViewSample| s.intrinsics = s.intrinsics.iter().map(|k| ramdepth_data::geometry::scale_intrinsics(k, 0.25, 0.25)).collect();
     assert!(!passes_after(&ds, 0, 4, 4, quarter_k));
     let ds = Dtu::open(DtuOptions { quarter_depth: QuarterDepth::DownsampleImages, ..options(dir.path()) }).unwrap();
     check_dataset(&ds, 1, 1, "dtu quarter");

@@ -1,8 +1,8 @@
 //! Bad input gives typed errors naming the file (and line), never NaN.
 
 use crate::common::*;
-use ramdepth_data::formats::pfm::write_pfm;
 use burn::tensor::Device;
+use ramdepth_data::formats::pfm::write_pfm;
 use ramdepth_data::{
     BlendedMvs, BlendedMvsOptions, DataError, Dtu, DtuOptions, Format, MultiViewBatcher, MultiViewDataset, Split, TartanAir, TartanAirOptions,
 };
@@ -107,7 +107,10 @@ fn depth_of_another_size_names_both_files() {
     match ds.sample(0) {
         Err(e @ DataError::SizeMismatch { .. }) => {
             let msg = e.to_string();
-            assert!(msg.contains(&pfm.display().to_string()) && msg.contains("31×24") && msg.contains(&format!("{id:08}.jpg")) && msg.contains("32×24"), "{msg}");
+            assert!(
+                msg.contains(&pfm.display().to_string()) && msg.contains("31×24") && msg.contains(&format!("{id:08}.jpg")) && msg.contains("32×24"),
+                "{msg}"
+            );
         }
         other => panic!("{other:?}"),
     }

@@ -6,8 +6,8 @@ use crate::common::*;
 use burn::data::dataloader::DataLoaderBuilder;
 use burn::tensor::Device;
 use ramdepth_data::{
-    samples_in_order, BlendedMvs, BlendedMvsOptions, Fit, Format, LoaderConfig, MultiViewBatcher, MultiViewDataset, Pipeline,
-    SampleLoader, Split, TartanAir, TartanAirOptions,
+    samples_in_order, BlendedMvs, BlendedMvsOptions, Fit, Format, LoaderConfig, MultiViewBatcher, MultiViewDataset, Pipeline, SampleLoader, Split, TartanAir,
+    TartanAirOptions,
 };
 
 fn host<const D: usize>(t: &burn::tensor::Tensor<D>) -> Vec<f32> {

@@ -5,7 +5,8 @@ use crate::common::*;
 use ramdepth_data::formats::unreal::{depth_from_png_disparity, encode_png_disparity};
 use ramdepth_data::synth::unreal::BASELINE;
 use ramdepth_data::{
-    DataError, DropReason, Format, MultiViewDataset, SynthConfig, Split, UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k, ViewId,
+    DataError, DropReason, Format, MultiViewDataset, Split, SynthConfig, UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k,
+    ViewId,
 };
 
 const VIDEO: UnrealProtocol = UnrealProtocol::Video { successor: false };
@@ -165,5 +166,8 @@ fn video_frames_without_enough_predecessors_are_counted() {
     let many = UnrealOptions { num_sources: 6, ..UnrealOptions::new(dir.path(), Split::All, VIDEO) };
     let msg = UnrealStereo4k::open(many).unwrap_err().to_string();
     assert!(msg.contains("UnrealStereo4K") && msg.contains("6 frame(s) with fewer than 6 previous frames"), "{msg}");
-    assert!(matches!(UnrealStereo4k::open(UnrealOptions { num_sources: 6, ..UnrealOptions::new(dir.path(), Split::All, VIDEO) }), Err(DataError::EmptySplit { .. })));
+    assert!(matches!(
+        UnrealStereo4k::open(UnrealOptions { num_sources: 6, ..UnrealOptions::new(dir.path(), Split::All, VIDEO) }),
+        Err(DataError::EmptySplit { .. })
+    ));
 }

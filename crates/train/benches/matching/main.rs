@@ -74,10 +74,8 @@ log_every = 10
     println!("| trained | {:.3} | {:.3} |", rel(&report.final_validation), rel(&report.final_foreign));
     // Monocular bound: one depth for every plane, the best such constant.
     let depths: Vec<f64> = val.iter().map(|v| f64::from(v.gt[0])).collect();
-    let best = (1..=400)
-        .map(|k| k as f64 * 0.025)
-        .map(|c| depths.iter().map(|z| (c - z).abs() / z).sum::<f64>() / depths.len() as f64)
-        .fold(f64::INFINITY, f64::min);
+    let best =
+        (1..=400).map(|k| k as f64 * 0.025).map(|c| depths.iter().map(|z| (c - z).abs() / z).sum::<f64>() / depths.len() as f64).fold(f64::INFINITY, f64::min);
     println!("| best single constant (monocular bound) | {best:.3} | |");
     println!("curve: {}/metrics.jsonl", config.run_dir().display());
 }

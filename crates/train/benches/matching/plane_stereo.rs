@@ -114,10 +114,7 @@ const GRID: usize = 64;
 
 impl Texture {
     fn new(rng: &mut SplitMix) -> Self {
-        let grids = [5.0, 13.0]
-            .iter()
-            .map(|&cell| (cell, (0..3 * GRID * GRID).map(|_| (rng.unit() * 2.0 - 1.0) as f32).collect()))
-            .collect();
+        let grids = [5.0, 13.0].iter().map(|&cell| (cell, (0..3 * GRID * GRID).map(|_| (rng.unit() * 2.0 - 1.0) as f32).collect())).collect();
         Self { grids }
     }
 
