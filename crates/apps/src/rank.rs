@@ -35,19 +35,17 @@ pub fn select_sources(sample: &MultiViewSample, keep: &[usize]) -> MultiViewSamp
     out.sources = keep.iter().map(|&i| sample.sources[i].clone()).collect();
     out.intrinsics = std::iter::once(sample.intrinsics[0]).chain(keep.iter().map(|&i| sample.intrinsics[i + 1])).collect();
     out.extrinsics = std::iter::once(sample.extrinsics[0]).chain(keep.iter().map(|&i| sample.extrinsics[i + 1])).collect();
-    out.id.sources = keep.iter().map(|&i| sample.id.sources[i].clone()).collect();
+    out.id.sources = keep.iter().map(|&i| sample.id.sources[i]).collect();
     out
 }
 
+/// A sample's predicted depth (in the dataset's unit), its ground truth,
+/// and its sources ranked by score.
+pub type RankedSample = (Vec<f32>, Vec<f32>, Vec<RankedSource>);
+
 /// Runs the model on `sample` and returns its depth in the dataset's unit,
 /// the ground truth, and the sources ranked by score.
-pub fn rank_sample(
-    model: &RamDepth,
-    sample: MultiViewSample,
-    pipeline: &Pipeline,
-    iterations: usize,
-    device: &Device,
-) -> Result<(Vec<f32>, Vec<f32>, Vec<RankedSource>), AppError> {
+pub fn rank_sample(model: &RamDepth, sample: MultiViewSample, pipeline: &Pipeline, iterations: usize, device: &Device) -> Result<RankedSample, AppError> {
     let p = prepare_sample(sample, pipeline, 0, device)?;
     let (depth, ranked) = infer_ranked(model, &p, iterations);
     Ok((depth, p.gt, ranked))
@@ -83,6 +81,7 @@ pub struct PruningRow {
 /// The view-pruning experiment over the first `max_samples` samples:
 /// rank with all N sources (10 cycles), then for k = N … 1 rerun with the
 /// top-k and with random k sources (`cycles` × k iterations each).
+#[allow(clippy::too_many_arguments)]
 pub fn pruning_experiment(
     model: &RamDepth,
     dataset: &dyn MultiViewDataset,
@@ -148,6 +147,20 @@ pub fn pruning_csv(rows: &[PruningRow]) -> String {
     out
 }
 
+/// Writes `pruning.csv` and `pruning.svg` (RMSE against views kept).
+pub fn write_pruning(rows: &[PruningRow], dir: &std::path::Path) -> Result<(), AppError> {
+    std::fs::create_dir_all(dir).map_err(AppError::io("creating", dir))?;
+    let csv = dir.join("pruning.csv");
+    std::fs::write(&csv, pruning_csv(rows)).map_err(AppError::io("writing", &csv))?;
+    let series = |f: fn(&PruningRow) -> f64| rows.iter().map(|r| (r.views as f64, f(r))).collect::<Vec<_>>();
+    Ok(ramdepth_train::plot::line_chart(
+        "view pruning: RMSE keeping the best-ranked sources (blue) or random ones (orange)",
+        "views kept",
+        &[("by keyframe score", "#1f77b4", series(|r| r.rmse_ranked)), ("random", "#ff7f0e", series(|r| r.rmse_random))],
+        &dir.join("pruning.svg"),
+    )?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -184,18 +197,4 @@ mod tests {
         assert_eq!(s.id.sources, vec![ViewId::new(3), ViewId::new(1)]);
         assert!(s.check().is_ok());
     }
-}
-
-/// Writes `pruning.csv` and `pruning.svg` (RMSE against views kept).
-pub fn write_pruning(rows: &[PruningRow], dir: &std::path::Path) -> Result<(), AppError> {
-    std::fs::create_dir_all(dir).map_err(AppError::io("creating", dir))?;
-    let csv = dir.join("pruning.csv");
-    std::fs::write(&csv, pruning_csv(rows)).map_err(AppError::io("writing", &csv))?;
-    let series = |f: fn(&PruningRow) -> f64| rows.iter().map(|r| (r.views as f64, f(r))).collect::<Vec<_>>();
-    Ok(ramdepth_train::plot::line_chart(
-        "view pruning: RMSE keeping the best-ranked sources (blue) or random ones (orange)",
-        "views kept",
-        &[("by keyframe score", "#1f77b4", series(|r| r.rmse_ranked)), ("random", "#ff7f0e", series(|r| r.rmse_random))],
-        &dir.join("pruning.svg"),
-    )?)
 }

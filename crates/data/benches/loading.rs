@@ -66,7 +66,10 @@ fn main() {
     let hosts: Vec<_> = samples.iter().map(|s| batcher.prepare(std::slice::from_ref(s)).expect("prepare")).collect();
     let prep_ms = t.elapsed().as_secs_f64() * 1e3 / samples.len() as f64;
     let t = Instant::now();
-    let n_tensors = hosts.into_iter().map(|h| h.to_tensors(&device)).count();
+    let n_tensors = hosts.into_iter().fold(0, |n, h| {
+        drop(h.to_tensors(&device));
+        n + 1
+    });
     let tensor_ms = t.elapsed().as_secs_f64() * 1e3 / n_tensors as f64;
     println!("\nper sample on one thread: load {load_ms:.1} ms, host batch {prep_ms:.1} ms, to normalised tensors {tensor_ms:.1} ms");
     let default = SynthConfig::default();

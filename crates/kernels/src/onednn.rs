@@ -726,6 +726,7 @@ pub fn forward_in_layouts(
 /// convolution over a channel concatenation whose other part's response is
 /// already there. None (and `out` untouched) where oneDNN does not take it,
 /// or, accumulating, would need a layout of its own for the output.
+#[allow(clippy::too_many_arguments)]
 pub fn forward_into(
     g: &Geometry,
     x: &[f32],

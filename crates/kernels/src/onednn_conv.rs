@@ -109,6 +109,7 @@ pub fn conv2d_plus_then_training(
 /// `activation`, applied inside oneDNN's kernel. The weight and bias are
 /// plain f32 values (e.g. with a BatchNorm folded in). None where oneDNN
 /// does not take it.
+#[allow(clippy::too_many_arguments)]
 pub fn conv2d_activated(
     x: Tensor<4>,
     weight: &[f32],

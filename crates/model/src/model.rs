@@ -255,7 +255,7 @@ fn collect_scores(scores: Vec<Option<Tensor<1>>>, b: usize, device: &Device) -> 
 
 /// Input height and width must be multiples of the encoder stride.
 pub fn check_input_size(h: usize, w: usize) -> Result<(), crate::ModelError> {
-    if h % SCALE != 0 || w % SCALE != 0 || h == 0 || w == 0 {
+    if !h.is_multiple_of(SCALE) || !w.is_multiple_of(SCALE) || h == 0 || w == 0 {
         return Err(crate::ModelError::InputSize { width: w, height: h, multiple: SCALE });
     }
     Ok(())

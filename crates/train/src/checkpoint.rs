@@ -36,6 +36,7 @@ const RUN_CONFIG: &str = "config.toml";
 
 /// Writes `dir/<name>` atomically: into `dir/.<name>.tmp`, then rename.
 /// An existing checkpoint of that name is replaced.
+#[allow(clippy::too_many_arguments)]
 pub fn save_checkpoint(
     dir: &Path,
     name: &str,

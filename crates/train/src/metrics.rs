@@ -104,6 +104,24 @@ impl MetricsMean {
     }
 }
 
+/// A metrics table: one row per (label, metrics).
+pub fn table(rows: &[(String, Option<DepthMetrics>)]) -> String {
+    let mut out = String::from("| | images | MAE | RMSE | rel. MAE | >1 | >2 | >3 | >4 | >8 |\n|---|---|---|---|---|---|---|---|---|---|\n");
+    for (label, m) in rows {
+        match m {
+            Some(m) => {
+                out += &format!("| {label} | {} | {:.4} | {:.4} | {:.4} |", m.images, m.mae, m.rmse, m.rel_mae);
+                for a in m.above {
+                    out += &format!(" {:.3} |", a);
+                }
+                out += "\n";
+            }
+            None => out += &format!("| {label} | 0 | no valid pixel | | | | | | | |\n"),
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -147,22 +165,4 @@ mod tests {
         assert!((m.mae - 5.0 / 3.0).abs() < 1e-12 && (m.rel_mae - 5.0 / 9.0).abs() < 1e-12, "{m:?}");
         assert!(oracle_constant_metrics(&[0.0, f32::NAN]).is_none());
     }
-}
-
-/// A metrics table: one row per (label, metrics).
-pub fn table(rows: &[(String, Option<DepthMetrics>)]) -> String {
-    let mut out = String::from("| | images | MAE | RMSE | rel. MAE | >1 | >2 | >3 | >4 | >8 |\n|---|---|---|---|---|---|---|---|---|---|\n");
-    for (label, m) in rows {
-        match m {
-            Some(m) => {
-                out += &format!("| {label} | {} | {:.4} | {:.4} | {:.4} |", m.images, m.mae, m.rmse, m.rel_mae);
-                for a in m.above {
-                    out += &format!(" {:.3} |", a);
-                }
-                out += "\n";
-            }
-            None => out += &format!("| {label} | 0 | no valid pixel | | | | | | | |\n"),
-        }
-    }
-    out
 }

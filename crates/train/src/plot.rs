@@ -35,9 +35,12 @@ fn write(out: &Path, svg: String) -> Result<(), TrainError> {
     std::fs::write(out, svg).map_err(TrainError::io("writing", out))
 }
 
+/// One line of a chart: label, colour and (x, y) points.
+pub type Series<'a> = (&'a str, &'a str, Vec<(f64, f64)>);
+
 /// Several series on shared axes (e.g. error against number of views),
 /// each `(label, colour, points)`, with the axis ranges printed.
-pub fn line_chart(title: &str, x_label: &str, series: &[(&str, &str, Vec<(f64, f64)>)], out: &Path) -> Result<(), TrainError> {
+pub fn line_chart(title: &str, x_label: &str, series: &[Series], out: &Path) -> Result<(), TrainError> {
     let xs = range(series.iter().flat_map(|s| s.2.iter().map(|p| p.0)));
     let ys = range(series.iter().flat_map(|s| s.2.iter().map(|p| p.1)));
     let (xs, ys) = if xs.0.is_finite() { (xs, ys) } else { ((0.0, 1.0), (0.0, 1.0)) };

@@ -5,8 +5,10 @@ use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+#[derive(Default)]
 pub enum Schedule {
     /// The base learning rate throughout.
+    #[default]
     Constant,
     /// Multiply by `factor` at each listed step (paper: 200K at 1e-4, then
     /// 100K at 1e-5 is `milestones = [200000]`, `factor = 0.1`).
@@ -24,12 +26,6 @@ pub enum Schedule {
         #[serde(default)]
         final_fraction: f64,
     },
-}
-
-impl Default for Schedule {
-    fn default() -> Self {
-        Schedule::Constant
-    }
 }
 
 impl Schedule {

@@ -50,6 +50,9 @@ pub trait BatchSource {
     fn batch(&mut self, step: usize, device: &Device) -> Result<Batch, TrainError>;
     /// Samples per epoch, for the progress display.
     fn len(&self) -> usize;
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
 }
 
 /// How to start.
@@ -225,7 +228,7 @@ pub fn train(
         }
         state.step += 1;
         let elapsed = start.elapsed().as_secs_f64();
-        if state.step % config.train.log_every == 0 || !finite {
+        if state.step.is_multiple_of(config.train.log_every) || !finite {
             let line = LogLine { step: state.step, loss: finite.then_some(loss_value), lr, grad_norm: norm, seconds: elapsed, skipped: !finite };
             writeln!(log, "{}", serde_json::to_string(&line).expect("log line")).ok();
         }
@@ -237,7 +240,7 @@ pub fn train(
 
         let out_of_time = deadline.is_some_and(|d| elapsed >= d);
         let last_step = state.step == end || out_of_time;
-        if state.step % config.train.val_every == 0 || last_step {
+        if state.step.is_multiple_of(config.train.val_every) || last_step {
             let checked = validated(&model, &average);
             if let Some(m) = validate(&checked, val, val_iterations) {
                 let foreign = validate_foreign(&checked, val, val_iterations);
@@ -251,7 +254,7 @@ pub fn train(
             }
             plot_curves(&log_path, &run_dir.join("loss.svg"))?;
         }
-        if state.step % config.train.checkpoint_every == 0 || last_step {
+        if state.step.is_multiple_of(config.train.checkpoint_every) || last_step {
             let averaged = average.as_ref().map(|a| a.averaged(&model));
             checkpoint::save_checkpoint(&ckpt_dir, &checkpoint::step_name(state.step), &model, averaged.as_ref(), model_config, &optim, &state, &run_toml)?;
             checkpoint::prune(&ckpt_dir, config.train.keep_last)?;

@@ -586,6 +586,8 @@ pub(crate) fn unit_quaternion(id: u32, qvec: [f64; 4]) -> std::result::Result<[f
         return Err(format!("image {id}: quaternion (QW QX QY QZ) {qvec:?} is not finite"));
     }
     let norm = qvec.iter().map(|v| v * v).sum::<f64>().sqrt();
+    // Negated so that a NaN norm is refused too.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
     if !((norm - 1.0).abs() <= 1e-3) {
         return Err(format!("image {id}: quaternion (QW QX QY QZ) has norm {norm}, expected a unit quaternion"));
     }
@@ -655,7 +657,7 @@ pub fn parse_images_txt(text: &str, path: &Path, cameras: &[ColmapCamera]) -> Re
         if i < lines.len() {
             let pline = i + 1;
             let p: Vec<&str> = lines[i].split_whitespace().collect();
-            if p.len() % 3 != 0 {
+            if !p.len().is_multiple_of(3) {
                 return Err(DataError::parse(
                     path,
                     pline,
@@ -689,7 +691,7 @@ pub fn parse_points3d_txt(text: &str, path: &Path) -> Result<Vec<ColmapPoint>> {
             continue;
         }
         let f: Vec<&str> = raw.split_whitespace().collect();
-        if f.len() < 8 || (f.len() - 8) % 2 != 0 {
+        if f.len() < 8 || !(f.len() - 8).is_multiple_of(2) {
             return Err(DataError::parse(path, line, format!("expected `POINT3D_ID X Y Z R G B ERROR (IMAGE_ID POINT2D_IDX)...`, found {} field(s)", f.len())));
         }
         let id: u64 = uint(path, line, f[0], "POINT3D_ID")?;

@@ -116,14 +116,17 @@ pub fn read_ply_header(path: &Path) -> Result<PlyHeader> {
     decode_ply_header(&read_bytes(path)?, path)
 }
 
+/// A PLY's points and their colours.
+pub type PlyPoints = (Vec<[f32; 3]>, Vec<[u8; 3]>);
+
 /// Reads the points and colours of a PLY in the layout [`write_ply`] writes
 /// (anything else is a format error).
-pub fn read_ply(path: &Path) -> Result<(Vec<[f32; 3]>, Vec<[u8; 3]>)> {
+pub fn read_ply(path: &Path) -> Result<PlyPoints> {
     decode_ply(&read_bytes(path)?, path)
 }
 
 /// Decodes PLY bytes as [`read_ply`] does; `path` only names the file in errors.
-pub fn decode_ply(bytes: &[u8], path: &Path) -> Result<(Vec<[f32; 3]>, Vec<[u8; 3]>)> {
+pub fn decode_ply(bytes: &[u8], path: &Path) -> Result<PlyPoints> {
     let header = decode_ply_header(bytes, path)?;
     let expected: Vec<(String, String)> = [("float", "x"), ("float", "y"), ("float", "z"), ("uchar", "red"), ("uchar", "green"), ("uchar", "blue")]
         .iter()

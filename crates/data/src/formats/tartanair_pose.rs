@@ -72,6 +72,8 @@ pub fn parse_tartanair_poses(text: &str, path: &Path) -> Result<Vec<Mat4>> {
         // overflow the norm.
         let big = q.iter().fold(0.0f64, |m, x| m.max(x.abs()));
         let norm = if big > 0.0 { big * q.iter().map(|x| (x / big).powi(2)).sum::<f64>().sqrt() } else { 0.0 };
+        // Negated so that a NaN norm is refused too.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(norm > 1e-6) {
             return Err(DataError::parse(path, i + 1, format!("zero quaternion (qx qy qz qw) {q:?}: norm {norm}, expected about 1")));
         }

@@ -170,7 +170,7 @@ mod tests {
     fn non_finite_and_degenerate_cameras_name_the_line() {
         let p = Path::new("/u/Extrinsics0/00001.txt");
         let rt = "1 0 0 0 0 1 0 0 0 0 1 0";
-        let msg = parse_unreal_camera(&format!("1920 0 960 0 1920 540 0 0 1\n1 0 0 NaN 0 1 0 0 0 0 1 0\n"), p).unwrap_err().to_string();
+        let msg = parse_unreal_camera("1920 0 960 0 1920 540 0 0 1\n1 0 0 NaN 0 1 0 0 0 0 1 0\n", p).unwrap_err().to_string();
         assert!(msg.starts_with("/u/Extrinsics0/00001.txt:2:") && msg.contains("not a finite number"), "{msg}");
         let msg = parse_unreal_camera(&format!("1920 0 960 0 inf 540 0 0 1\n{rt}\n"), p).unwrap_err().to_string();
         assert!(msg.starts_with("/u/Extrinsics0/00001.txt:1:") && msg.contains("not a finite number"), "{msg}");

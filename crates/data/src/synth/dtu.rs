@@ -41,7 +41,7 @@ pub fn dtu_light(image: &Image, light: usize) -> Image {
 const PLANES: f64 = 192.0;
 
 pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl Rng) -> Result<Vec<SynthScene>> {
-    if config.width % 4 != 0 || config.height % 4 != 0 {
+    if !config.width.is_multiple_of(4) || !config.height.is_multiple_of(4) {
         return Err(DataError::Invalid(format!(
             "synthetic DTU: {}×{} must be divisible by 4 (depth maps are a quarter of the images)",
             config.width, config.height

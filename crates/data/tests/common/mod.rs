@@ -152,7 +152,7 @@ pub fn consistency(sample: &MultiViewSample, k: usize, src_depth: &DepthMap, ref
 /// returns the per-pair outcomes, asserting each.
 pub fn check_dataset(ds: &dyn MultiViewDataset, ref_stride: usize, src_stride: usize, what: &str) -> Vec<Consistency> {
     let mut out = Vec::new();
-    assert!(ds.len() > 0, "{what}: empty dataset");
+    assert!(!ds.is_empty(), "{what}: empty dataset");
     for i in 0..ds.len() {
         let s = ds.sample(i).unwrap();
         for k in 0..s.num_sources() {

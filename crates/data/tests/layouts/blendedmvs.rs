@@ -114,6 +114,7 @@ use ramdepth_data::{SceneKind, SynthConfig};
 /// sources: its number of samples and, per sample, each source's translation of
 /// `T_src_from_ref` divided by the scene's scale (‖t‖ is the distance
 /// between the centres). Also checks the rig on room scenes is refused.
+#[allow(clippy::type_complexity)]
 fn rig_samples(rig: ramdepth_data::Rig, scenes: usize, views: usize, name: &str) -> (usize, Vec<(String, [[f64; 3]; 2])>) {
     let dir = tempfile::tempdir().unwrap();
     let config = ramdepth_data::SynthConfig { kind: SceneKind::GroundBoxes, rig, ..small(scenes, views, 64, 48) };
