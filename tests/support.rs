@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use ramdepth_train::config::RunConfig;
 use ramdepth_train::trainer::{train, StartOptions, TrainReport};
 
-use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use safetensors::SafeTensors;
 
 /// The parity fixture: `$RAMDEPTH_FIXTURE`, else the repository's
@@ -70,25 +70,9 @@ pub fn host<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
     t.try_to_vec_as::<f32>().unwrap()
 }
 
-/// Random images of a fronto-parallel scene with sideways baselines: the
-/// shapes and cameras of a real input, for tests and benches that measure
-/// the network rather than its answers.
+/// [`ramdepth_model::Views::random`], under the name the tests use.
 pub fn random_views(sources: usize, height: usize, width: usize, device: &Device) -> ramdepth_model::Views {
-    let f = 0.8 * width as f32;
-    let k = [f, 0.0, width as f32 / 2.0, 0.0, f, height as f32 / 2.0, 0.0, 0.0, 1.0];
-    let poses: Vec<f32> = (0..sources)
-        .flat_map(|i| {
-            let b = 0.1 * (i as f32 + 1.0);
-            [1.0, 0.0, 0.0, b, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.02, 0.0, 0.0, 0.0, 1.0]
-        })
-        .collect();
-    let normal = Distribution::Normal(0.0, 1.0);
-    ramdepth_model::Views {
-        reference: Tensor::random([1, 3, height, width], normal, device),
-        sources: Tensor::random([1, sources, 3, height, width], normal, device),
-        intrinsics: Tensor::from_data(TensorData::new(k.repeat(sources + 1), [1, sources + 1, 3, 3]), device),
-        poses: Tensor::from_data(TensorData::new(poses, [1, sources, 4, 4]), device),
-    }
+    ramdepth_model::Views::random(sources, height, width, device)
 }
 
 /// Largest |a − b| / max(1, |b|) over all elements, after checking shapes.

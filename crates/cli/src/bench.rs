@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams};
-use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use burn::tensor::{Device, Distribution, Tensor};
 use ramdepth_model::flops::forward_flops;
 use ramdepth_model::{RamDepth, RamDepthConfig, Upsampling, Views};
 use ramdepth_train::sequence_loss;
@@ -83,25 +83,6 @@ struct BenchResult {
     peak_gib: f64,
 }
 
-/// Synthetic views of a fronto-parallel scene with sideways baselines.
-fn random_views(sources: usize, height: usize, width: usize, device: &Device) -> Views {
-    let f = 0.8 * width as f32;
-    let k = [f, 0.0, width as f32 / 2.0, 0.0, f, height as f32 / 2.0, 0.0, 0.0, 1.0];
-    let poses: Vec<f32> = (0..sources)
-        .flat_map(|i| {
-            let b = 0.1 * (i as f32 + 1.0);
-            [1.0, 0.0, 0.0, b, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.02, 0.0, 0.0, 0.0, 1.0]
-        })
-        .collect();
-    let normal = Distribution::Normal(0.0, 1.0);
-    Views {
-        reference: Tensor::random([1, 3, height, width], normal, device),
-        sources: Tensor::random([1, sources, 3, height, width], normal, device),
-        intrinsics: Tensor::from_data(TensorData::new(k.repeat(sources + 1), [1, sources + 1, 3, 3]), device),
-        poses: Tensor::from_data(TensorData::new(poses, [1, sources, 4, 4]), device),
-    }
-}
-
 /// Resets the kernel's peak-RSS counter (Linux); harmless elsewhere.
 fn reset_peak() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
@@ -136,7 +117,7 @@ fn bench_inference(
     repeats: usize,
 ) -> BenchResult {
     let model = config.init(device);
-    let views = random_views(sources, height, width, device);
+    let views = Views::random(sources, height, width, device);
     // Warm-up: first-use allocations and kernel selection.
     let _ = model.infer(&views, 1).depth().into_data();
     reset_peak();
@@ -163,7 +144,7 @@ fn bench_train_step(
     let device = device.clone().autodiff();
     let mut model = config.init(&device);
     let mut optim = AdamWConfig::new().with_weight_decay(1e-5).init();
-    let views = random_views(sources, height, width, &device);
+    let views = Views::random(sources, height, width, &device);
     let gt = Tensor::<4>::random([1, 1, height, width], Distribution::Uniform(1.0, 5.0), &device);
     let mut step = |model: RamDepth| {
         let prediction = model.forward(&views, iterations, Upsampling::EveryIteration);

@@ -31,6 +31,28 @@ impl Views {
     pub fn num_sources(&self) -> usize {
         self.sources.dims()[1]
     }
+
+    /// One reference and `sources` random images of a fronto-parallel
+    /// scene with sideways baselines: the shapes and cameras of a real
+    /// input, for benchmarks and tests that measure the network rather than
+    /// its answers.
+    pub fn random(sources: usize, height: usize, width: usize, device: &Device) -> Self {
+        let f = 0.8 * width as f32;
+        let k = [f, 0.0, width as f32 / 2.0, 0.0, f, height as f32 / 2.0, 0.0, 0.0, 1.0];
+        let poses: Vec<f32> = (0..sources)
+            .flat_map(|i| {
+                let b = 0.1 * (i as f32 + 1.0);
+                [1.0, 0.0, 0.0, b, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.02, 0.0, 0.0, 0.0, 1.0]
+            })
+            .collect();
+        let normal = burn::tensor::Distribution::Normal(0.0, 1.0);
+        Self {
+            reference: Tensor::random([1, 3, height, width], normal, device),
+            sources: Tensor::random([1, sources, 3, height, width], normal, device),
+            intrinsics: Tensor::from_data(burn::tensor::TensorData::new(k.repeat(sources + 1), [1, sources + 1, 3, 3]), device),
+            poses: Tensor::from_data(burn::tensor::TensorData::new(poses, [1, sources, 4, 4]), device),
+        }
+    }
 }
 
 /// Which iterations to upsample to full resolution.
