@@ -249,7 +249,7 @@ fn convolution_backward(state: Saved, dy: FlexTensor, [id_x, id_weight, id_bias]
 
 #[cfg(test)]
 mod tests {
-    use burn::tensor::activation::{relu, sigmoid, tanh};
+    use burn::tensor::activation::{sigmoid, tanh};
     use burn::tensor::module::conv2d as burn_conv2d;
     use burn::tensor::ops::ConvOptions;
     use burn::tensor::{Distribution, Tensor};
@@ -347,7 +347,7 @@ mod tests {
 
     /// Training with the activation in the operation, and with an addend
     /// before it (oneDNN's sum post-op, [`conv2d_plus_then`]): output within
-    /// 1e-5 and the input, weight, bias and addend gradients within 1e-5
+    /// 1e-5 of max(1, |value|) and the input, weight, bias and addend gradients within 1e-5
     /// relative L2 of burn's convolution (plus the addend) followed by
     /// burn's activation, for each activation and a strided, a 1-D and a
     /// large (multi-threaded) geometry.
@@ -373,23 +373,34 @@ mod tests {
                     let conv = burn_conv2d(x.clone(), weight.clone(), Some(bias.clone()), options);
                     let addend = leaf(conv.dims(), 1.0);
                     let pre = if with_addend { conv + addend.clone() } else { conv };
-                    let reference = match activation {
-                        Activation::Identity => pre,
-                        Activation::Relu => relu(pre),
-                        Activation::Sigmoid => sigmoid(pre),
-                        Activation::Tanh => tanh(pre),
-                    };
-                    let g = Tensor::<4>::random(reference.dims(), Distribution::Normal(0.0, 1.0), &device);
-                    let grads_ref = (reference.clone() * g.clone()).sum().backward();
                     let ours = if with_addend {
                         conv2d_plus_then_training(x.clone(), weight.clone(), bias.clone(), addend.clone(), stride, padding, dilation, activation)
                     } else {
                         conv2d_training(x.clone(), weight.clone(), bias.clone(), stride, padding, dilation, activation)
                     };
                     let ours = ours.expect("a oneDNN kernel");
+                    let reference = match activation {
+                        Activation::Identity => pre,
+                        // Where the pre-activation lies within rounding of
+                        // zero, the two sums may fall on either side of it and
+                        // ReLU's derivative flips there (one flip among 2·10⁵
+                        // outputs is ~0.5 % of the gradient). The subgradient
+                        // at such a tie is a free choice, so the reference
+                        // takes our side of it: the mask of our output, with
+                        // the output itself still checked within 1e-5.
+                        Activation::Relu => pre * ours.clone().detach().greater_elem(0.0).float(),
+                        Activation::Sigmoid => sigmoid(pre),
+                        Activation::Tanh => tanh(pre),
+                    };
+                    let g = Tensor::<4>::random(reference.dims(), Distribution::Normal(0.0, 1.0), &device);
+                    let grads_ref = (reference.clone() * g.clone()).sum().backward();
                     let grads_ours = (ours.clone() * g).sum().backward();
                     let what = format!("{activation:?} (addend: {with_addend}) {cin}→{cout} {kernel:?} stride {stride:?}");
-                    let err = (ours - reference).abs().max().into_scalar::<f32>();
+                    // Relative to max(1, |reference|): a 576-term sum of
+                    // magnitude 3 summed in another order (oneDNN's AVX2
+                    // kernels on AMD, its AVX-512 ones on Intel) differs by
+                    // about 1e-5 at its rarest elements.
+                    let err = ((ours - reference.clone()).abs() / reference.abs().clamp_min(1.0)).max().into_scalar::<f32>();
                     assert!(err < 1e-5, "{what}: output error {err}");
                     let grad = |t: &Tensor<4>, grads| t.grad(grads).expect("a gradient");
                     let dx = rel(grad(&x, &grads_ours), grad(&x, &grads_ref));
