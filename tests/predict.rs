@@ -299,3 +299,26 @@ fn bad_inputs_are_clear_errors() {
         .to_string();
     assert!(e.contains(&first) && e.contains("no usable source"), "{e}");
 }
+
+/// Large photos are scaled down to the default longest side, and a
+/// prediction estimated beyond the memory allowed is refused before any
+/// file is written.
+#[test]
+fn large_photos_are_scaled_down_and_oversized_work_refused() {
+    use ramdepth_apps::predict::{fit_longest_side, DEFAULT_MAX_SIDE};
+    assert_eq!(fit_longest_side(4000, 3000, DEFAULT_MAX_SIDE), (1600, 1200));
+    assert_eq!(fit_longest_side(3000, 4000, 1600), (1200, 1600));
+    assert_eq!(fit_longest_side(1001, 333, 500), (496, 160));
+    assert_eq!(fit_longest_side(640, 480, 1600), (640, 480));
+
+    let dir = tempfile::tempdir().unwrap();
+    let scene_dir = colmap_scene(&dir.path().join("colmap"), 12, 3);
+    let scene = ColmapScene::open(&scene_dir, &scene_dir.join("images")).unwrap();
+    let device = Device::flex();
+    let model = RamDepthConfig::tiny().init(&device);
+    let out = dir.path().join("out");
+    let options = PredictOptions { max_memory: Some(1 << 20), model_config: Some(RamDepthConfig::tiny()), fusion: None, ..options() };
+    let e = predict_scene(&model, &scene, &options, &out, &device).unwrap_err().to_string();
+    assert!(e.contains("GiB (estimate)") && e.contains("predicting at"), "{e}");
+    assert!(!out.exists(), "a refused prediction wrote {}", out.display());
+}

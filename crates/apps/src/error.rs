@@ -21,6 +21,8 @@ pub enum AppError {
     Config(#[from] ConfigError),
     #[error(transparent)]
     Data(#[from] DataError),
+    #[error(transparent)]
+    Model(#[from] ramdepth_model::ModelError),
     /// A weights file whose keys or shapes are not the model's.
     #[error(transparent)]
     Weights(#[from] WeightsError),

@@ -37,6 +37,21 @@ impl Default for Outputs {
     }
 }
 
+/// The default longest side of [`PredictOptions::max_side`].
+pub const DEFAULT_MAX_SIDE: usize = 1600;
+
+/// `width × height` scaled (aspect kept) so that its longest side is at
+/// most `max_side`, each side then a multiple of 8; unchanged if it fits.
+pub fn fit_longest_side(width: usize, height: usize, max_side: usize) -> (usize, usize) {
+    let longest = width.max(height);
+    if longest <= max_side {
+        return (width, height);
+    }
+    let scale = max_side as f64 / longest as f64;
+    let side = |v: usize| (((v as f64 * scale) as usize) / 8 * 8).max(8);
+    (side(width), side(height))
+}
+
 #[derive(Clone, Debug)]
 pub struct PredictOptions {
     /// Sources per reference in the final pass.
@@ -47,8 +62,17 @@ pub struct PredictOptions {
     /// Iterations = cycles × sources (the paper's default: 10).
     pub cycles: usize,
     /// Inference size (W, H), multiples of 8; `None`: the images' own size
-    /// cropped to a multiple of 8.
+    /// (scaled down to `max_side`) cropped to a multiple of 8.
     pub size: Option<(usize, usize)>,
+    /// Without `size`: scale images whose longest side is longer down to
+    /// this (a phone photo's 4000 px would need tens of GB).
+    pub max_side: Option<usize>,
+    /// Refuse beyond this many bytes (estimated); `None`: the memory free
+    /// on this machine.
+    pub max_memory: Option<u128>,
+    /// The weights' config, for the memory estimate; `None` estimates with
+    /// the paper's network, the larger preset.
+    pub model_config: Option<ramdepth_model::RamDepthConfig>,
     /// Must match the training setting of the weights.
     pub normalize_poses: bool,
     /// Only these references (image names); all views when empty.
@@ -66,6 +90,9 @@ impl Default for PredictOptions {
             candidates: 8,
             cycles: 10,
             size: None,
+            max_side: Some(DEFAULT_MAX_SIDE),
+            max_memory: None,
+            model_config: None,
             normalize_poses: true,
             references: Vec::new(),
             outputs: Outputs::default(),
@@ -124,11 +151,21 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
             .map(|n| scene.index_of(n).ok_or_else(|| AppError::UnknownImage { model: scene.model_dir().to_path_buf(), name: n.clone() }))
             .collect::<Result<_, _>>()?
     };
+    // One size for the scene: the largest camera's, fitted to `max_side`.
+    let (width, height) = (0..scene.len()).map(|i| scene.colmap_camera(i)).fold((0, 0), |(w, h), c| (w.max(c.width), h.max(c.height)));
+    let size = options.size.or_else(|| options.max_side.map(|m| fit_longest_side(width, height, m)).filter(|&s| s != (width, height)));
+    let (w, h) = size.unwrap_or((width, height));
+    let sources = options.sources.max(options.candidates);
+    let config = options.model_config.clone().unwrap_or_else(ramdepth_model::RamDepthConfig::paper);
+    let need =
+        ramdepth_model::memory::estimate_bytes(&config, h / 8 * 8, w / 8 * 8, sources, options.cycles * sources, 1, ramdepth_model::memory::Work::Inference);
+    ramdepth_model::memory::check(format!("predicting at {w}×{h} with {sources} sources"), need, options.max_memory)?;
     let depth_dir = out.join("depth");
     std::fs::create_dir_all(&depth_dir).map_err(AppError::io("creating", &depth_dir))?;
-    let pipeline = Pipeline { resize: options.size, fit_multiple: Some((8, Fit::Crop)), normalise_poses: options.normalize_poses, ..Pipeline::default() };
+    let pipeline = Pipeline { resize: size, fit_multiple: Some((8, Fit::Crop)), normalise_poses: options.normalize_poses, ..Pipeline::default() };
     let model = model.valid();
     let bar = if options.quiet { ProgressBar::hidden() } else { ProgressBar::new(references.len() as u64) };
+    let _shown = ramdepth_train::progress::show(&bar);
     bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("template"));
     let start = std::time::Instant::now();
     let (mut views, mut skipped, mut predicted) = (Vec::new(), Vec::new(), Vec::new());
@@ -144,7 +181,7 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
             if !options.references.is_empty() {
                 return Err(error);
             }
-            bar.println(format!("warning: {error}; skipped"));
+            tracing::warn!("{error}; skipped");
             skipped.push(name);
             bar.inc(1);
             continue;

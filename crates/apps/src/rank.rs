@@ -5,9 +5,9 @@
 
 use burn::module::Module;
 use burn::tensor::Device;
+use ramdepth_data::rng::SeededRng;
 use ramdepth_data::{MultiViewDataset, MultiViewSample, Pipeline};
 use ramdepth_model::RamDepth;
-use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::Serialize;
@@ -99,7 +99,7 @@ pub fn pruning_experiment(
     }
     let mut ranked = vec![MetricsMean::default(); n + 1];
     let mut random = vec![MetricsMean::default(); n + 1];
-    let mut rng = StdRng::seed_from_u64(seed);
+    let mut rng = SeededRng::seed_from_u64(seed);
     let model = model.valid();
     let error = |sample: MultiViewSample, k: usize| -> Result<Option<DepthMetrics>, AppError> {
         let (depth, gt, _) = rank_sample(&model, sample, pipeline, cycles * k, device)?;

@@ -23,12 +23,12 @@ pub struct Args {
     /// Model preset: paper (default) or tiny.
     #[arg(long, default_value = "paper")]
     model: String,
-    #[arg(long, default_value_t = 4)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 4)]
     sources: usize,
-    #[arg(long, default_value_t = 40)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 40)]
     iterations: usize,
     /// Timed repeats per measurement (the median is reported).
-    #[arg(long, default_value_t = 3)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 3)]
     repeats: usize,
     /// Inference sizes as HxW ("none" to skip).
     #[arg(long, value_delimiter = ',', default_value = "384x512,576x768")]

@@ -10,13 +10,13 @@ pub struct Args {
     /// Model preset: tiny or paper.
     #[arg(long, default_value = "tiny")]
     model: String,
-    #[arg(long, default_value_t = 4)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 4)]
     sources: usize,
-    #[arg(long, default_value_t = 20)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 20)]
     iterations: usize,
-    #[arg(long, default_value_t = 128)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 128)]
     height: usize,
-    #[arg(long, default_value_t = 160)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 160)]
     width: usize,
     /// Seed of the random weights: the same seed prints the same numbers.
     #[arg(long, default_value_t = 0)]

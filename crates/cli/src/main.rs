@@ -4,6 +4,7 @@ mod bench;
 mod demo;
 mod eval;
 mod export;
+mod log;
 mod predict;
 mod rank;
 mod synth;
@@ -50,6 +51,7 @@ fn main() {
         std::env::set_var("GOMP_SPINCOUNT", ramdepth_kernels::onednn::RECOMMENDED_GOMP_SPINCOUNT);
     }
     let cli = Cli::parse();
+    log::init();
     // A resumed run's optimizer state loads onto burn's default device, the
     // GPU where wgpu is built in (see `checkpoint::load_checkpoint_state`);
     // the CPU needs none and the state moves to the run's device at the next

@@ -34,17 +34,25 @@ pub struct Args {
     #[arg(long)]
     reference: Vec<String>,
     /// Sources per reference.
-    #[arg(long, default_value_t = 4)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 4)]
     sources: usize,
     /// Candidates by pose overlap, ranked by keyframe score before keeping --sources.
-    #[arg(long, default_value_t = 8)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 8)]
     candidates: usize,
     /// Iterations = cycles × sources.
-    #[arg(long, default_value_t = 10)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 10)]
     cycles: usize,
-    /// Inference size WxH (multiples of 8); default: the images' size cropped to a multiple of 8.
+    /// Inference size WxH (multiples of 8); default: the images' size,
+    /// scaled down to --max-side, cropped to a multiple of 8.
     #[arg(long)]
     size: Option<String>,
+    /// Without --size: the longest side images are scaled down to.
+    #[arg(long, default_value_t = ramdepth_apps::predict::DEFAULT_MAX_SIDE)]
+    max_side: usize,
+    /// Refuse a prediction estimated to need more than this many GiB
+    /// (default: the memory free on this machine).
+    #[arg(long)]
+    max_memory: Option<f64>,
     /// Turn pose normalisation off (only for weights trained without it).
     #[arg(long)]
     no_normalize_poses: bool,
@@ -82,7 +90,14 @@ fn outputs(formats: &[String]) -> Result<Outputs> {
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let (model, _, device) = args.weights.load()?;
+    let (model, model_config, device) = args.weights.load()?;
+    if args.max_side < 8 {
+        bail!("--max-side {}: expected at least 8 pixels", args.max_side);
+    }
+    let max_memory = args
+        .max_memory
+        .map(|g| ramdepth_model::memory::gib_to_bytes(g).with_context(|| format!("--max-memory {g}: expected a positive number of GiB")))
+        .transpose()?;
     let outputs = outputs(&args.formats)?;
     let size = args.size.as_deref().map(size).transpose().context("--size")?;
     if let Some(config) = &args.config {
@@ -95,6 +110,9 @@ pub fn run(args: Args) -> Result<()> {
         candidates: args.candidates,
         cycles: args.cycles,
         size,
+        max_side: Some(args.max_side),
+        max_memory,
+        model_config: Some(model_config),
         normalize_poses: !args.no_normalize_poses,
         references: args.reference.clone(),
         outputs,

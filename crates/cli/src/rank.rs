@@ -29,7 +29,7 @@ pub struct Args {
     #[arg(long)]
     sources: Option<usize>,
     /// Iterations = cycles × sources.
-    #[arg(long, default_value_t = 10)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 10)]
     cycles: usize,
     /// Also run the view-pruning experiment (dataset only): RMSE keeping
     /// the top-k ranked sources versus k random ones.
@@ -39,7 +39,7 @@ pub struct Args {
     #[arg(long, default_value_t = 8)]
     prune_samples: usize,
     /// Random draws per k in the pruning experiment.
-    #[arg(long, default_value_t = 3)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 3)]
     draws: usize,
     /// Output folder for rank.json, pruning.csv and pruning.svg.
     #[arg(long, default_value = "runs/rank")]

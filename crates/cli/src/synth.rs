@@ -11,13 +11,13 @@ pub struct Args {
     /// Output folder (the dataset root).
     #[arg(long)]
     out: PathBuf,
-    #[arg(long, default_value_t = 8)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 8)]
     scenes: usize,
-    #[arg(long, default_value_t = 6)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 6)]
     views: usize,
-    #[arg(long, default_value_t = 160)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 160)]
     width: usize,
-    #[arg(long, default_value_t = 128)]
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 128)]
     height: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,

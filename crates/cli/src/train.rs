@@ -3,7 +3,8 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use ramdepth_train::config::RunConfig;
 use ramdepth_train::metrics::table;
-use ramdepth_train::trainer::{train, StartOptions};
+use ramdepth_train::trainer::{train_in, RunFolder, StartOptions};
+use tracing::info;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -18,21 +19,32 @@ pub struct Args {
     /// DTU); unused with --resume.
     #[arg(long)]
     init: Option<PathBuf>,
-    /// No progress bar.
+    /// No progress bar (it draws only on a terminal in any case).
     #[arg(long)]
     quiet: bool,
+    /// Refuse a run whose training step is estimated to need more than
+    /// this many GiB (default: `train.max_memory_gib`, else the memory free).
+    #[arg(long)]
+    max_memory: Option<f64>,
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let config = RunConfig::from_file(&args.config)?;
+    let mut config = RunConfig::from_file(&args.config)?;
+    if let Some(gib) = args.max_memory {
+        anyhow::ensure!(gib.is_finite() && gib > 0.0, "--max-memory {gib}: expected a positive number of GiB");
+        config.train.max_memory_gib = Some(gib);
+    }
     let model_config = config.model.resolve().with_context(|| format!("the [model] of {}", args.config.display()))?;
     // Before anything runs on the device: a precision is set only once.
     let inner = config.inner_device().with_context(|| format!("the device and precision of {}", args.config.display()))?;
+    // Accepted and locked before anything else is written.
+    let folder = RunFolder::open(&config, args.resume).with_context(|| format!("training {}", config.run_dir().display()))?;
+    crate::log::also_to(&folder.log_path()).with_context(|| format!("opening {}", folder.log_path().display()))?;
     if ramdepth_train::data::ensure_generated(&config.data).context("generating the synthetic dataset")? {
-        println!("generated a synthetic {:?} dataset at {}", config.data.kind, config.data.root.display());
+        info!("generated a synthetic {:?} dataset at {}", config.data.kind, config.data.root.display());
     }
     let (mut source, val) = ramdepth_train::data::prepare(&config.data, config.train.batch_size, config.seed, &inner).context("opening the training data")?;
-    println!(
+    info!(
         "training {} ({} parameters) on {} ({}) for {} steps; {} validation samples; run folder {}",
         config.model.preset,
         model_config.init(&inner).parameter_count(),
@@ -43,7 +55,7 @@ pub fn run(args: Args) -> Result<()> {
         config.run_dir().display()
     );
     if config.device == "flex" {
-        println!("convolutions: {}", ramdepth_model::ops::onednn_status());
+        info!("convolutions: {}", ramdepth_model::ops::onednn_status());
     }
     // With --init the starting point is those weights, not an untrained model.
     let start = if args.init.is_some() { "at --init" } else { "untrained" };
@@ -55,7 +67,7 @@ pub fn run(args: Args) -> Result<()> {
         _ => None,
     };
     let options = StartOptions { resume: args.resume, init, stop_after: None, quiet: args.quiet };
-    let report = train(&config, &model_config, &mut source, &val, &options).with_context(|| format!("training {}", config.run_dir().display()))?;
+    let report = train_in(&folder, &config, &model_config, &mut source, &val, &options).with_context(|| format!("training {}", config.run_dir().display()))?;
     println!("\n{} steps in {:.0} s ({} skipped as non-finite)", report.steps, report.seconds, report.skipped_steps);
     println!("validation on scenes never trained on:\n");
     let mut rows = vec![(start.to_string(), report.initial_validation.clone()), ("trained".into(), report.final_validation.clone())];

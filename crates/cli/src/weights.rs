@@ -53,3 +53,12 @@ pub fn size(s: &str) -> Result<(usize, usize)> {
     ramdepth_model::model::check_input_size(h, w).with_context(|| format!("size `{s}`"))?;
     Ok((w, h))
 }
+
+/// A count that must be at least 1 (sources, iterations, cycles, sizes).
+pub fn at_least_one(s: &str) -> std::result::Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("expected at least 1".into()),
+        Ok(v) => Ok(v),
+        Err(e) => Err(e.to_string()),
+    }
+}

@@ -231,7 +231,7 @@ mod tests {
     #[test]
     fn color_jitter_changes_images_within_range_and_leaves_geometry() {
         let s = sample();
-        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let mut rng = crate::rng::SeededRng::seed_from_u64(3);
         let mut j = s.clone();
         ColorJitter::new(0.4).apply(&mut j, &mut rng);
         assert_ne!(j.reference, s.reference);

@@ -298,7 +298,7 @@ mod tests {
         let mut depths: Vec<DepthMap> = cams.iter().map(plane_depth).collect();
         let opts = FusionOptions::default();
         let clean = consistency(&cams, &depths, 0, &opts).unwrap().kept(2);
-        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let mut rng = crate::rng::SeededRng::seed_from_u64(3);
         // 5–15 % too far: no bilinear read of it can average back to the truth.
         for d in depths[2].values.iter_mut() {
             *d *= 1.05 + 0.1 * rng.random::<f32>();

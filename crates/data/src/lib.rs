@@ -21,6 +21,7 @@ pub mod formats;
 pub mod fusion;
 pub mod geometry;
 pub mod loader;
+pub mod rng;
 pub mod sample;
 pub mod synth;
 pub mod transforms;

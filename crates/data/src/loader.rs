@@ -14,8 +14,8 @@ use std::sync::mpsc::{channel, Receiver};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
+use crate::rng::SeededRng;
 use burn::tensor::Device;
-use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 
@@ -57,8 +57,8 @@ fn mix(mut z: u64) -> u64 {
 }
 
 /// The rng of sample `index` in `epoch`.
-pub fn sample_rng(seed: u64, epoch: u64, index: usize) -> StdRng {
-    StdRng::seed_from_u64(mix(mix(mix(seed) ^ epoch) ^ index as u64))
+pub fn sample_rng(seed: u64, epoch: u64, index: usize) -> SeededRng {
+    SeededRng::seed_from_u64(mix(mix(mix(seed) ^ epoch) ^ index as u64))
 }
 
 /// Loads transformed samples in batches.
@@ -89,7 +89,7 @@ impl<D: MultiViewDataset + 'static> SampleLoader<D> {
     pub fn order(&self, epoch: u64) -> Vec<usize> {
         let mut order: Vec<usize> = (0..self.dataset.len()).collect();
         if self.config.shuffle {
-            order.shuffle(&mut StdRng::seed_from_u64(mix(self.config.seed ^ mix(epoch))));
+            order.shuffle(&mut SeededRng::seed_from_u64(mix(self.config.seed ^ mix(epoch))));
         }
         order
     }

@@ -342,7 +342,7 @@ mod tests {
     #[test]
     fn crop_shifts_principal_point_and_content() {
         let s = sample(20, 10);
-        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let mut rng = crate::rng::SeededRng::seed_from_u64(3);
         let c = random_crop(&s, 8, 6, &mut rng).unwrap();
         let dx = s.intrinsics[0][0][2] - c.intrinsics[0][0][2];
         let dy = s.intrinsics[0][1][2] - c.intrinsics[0][1][2];
@@ -350,7 +350,7 @@ mod tests {
         assert_eq!(c.reference.at(2, 1, 2), s.reference.at(2, x0 + 1, y0 + 2));
         assert_eq!(c.depth.values[2 * 8 + 1], s.depth.values[(y0 + 2) * 20 + x0 + 1]);
         // Same seed, same crop.
-        let again = random_crop(&s, 8, 6, &mut rand::rngs::StdRng::seed_from_u64(3)).unwrap();
+        let again = random_crop(&s, 8, 6, &mut crate::rng::SeededRng::seed_from_u64(3)).unwrap();
         assert_eq!(again, c);
         assert!(random_crop(&s, 21, 6, &mut rng).is_err());
     }
@@ -393,8 +393,8 @@ mod tests {
             fit_multiple: Some((8, Fit::Pad)),
             normalise_poses: true,
         };
-        let a = p.apply(sample(32, 16), &mut rand::rngs::StdRng::seed_from_u64(9)).unwrap();
-        let b = p.apply(sample(32, 16), &mut rand::rngs::StdRng::seed_from_u64(9)).unwrap();
+        let a = p.apply(sample(32, 16), &mut crate::rng::SeededRng::seed_from_u64(9)).unwrap();
+        let b = p.apply(sample(32, 16), &mut crate::rng::SeededRng::seed_from_u64(9)).unwrap();
         assert_eq!(a, b);
         assert_eq!((a.width(), a.height()), (16, 8));
         assert!(a.check().is_ok());

@@ -58,6 +58,23 @@ impl BatchNorm2d {
         (a, d)
     }
 
+    /// The running mean and variance, with any pending update folded in.
+    pub fn statistics(&self) -> (Tensor<1>, Tensor<1>) {
+        (self.running_mean.value_sync(), self.running_var.value_sync())
+    }
+
+    /// Sets the running statistics back to `(mean, var)` (from
+    /// [`Self::statistics`]), discarding what forwards since then folded in:
+    /// a training step that is skipped must not leave its statistics behind.
+    pub fn restore_statistics(&self, (mean, var): (Tensor<1>, Tensor<1>)) {
+        // `update` folds the pending value in and queues this one, which
+        // `value_sync` then folds: the pending value is replaced.
+        self.running_mean.update(mean);
+        self.running_mean.value_sync();
+        self.running_var.update(var);
+        self.running_var.value_sync();
+    }
+
     fn forward_train(&self, x: Tensor<4>, ops: &Ops) -> Tensor<4> {
         let [b, _, h, w] = x.dims();
         let n = (b * h * w) as f64;
@@ -70,5 +87,34 @@ impl BatchNorm2d {
         self.running_mean.update(mean.mul_scalar(1.0 - m).add(batch_mean.detach().mul_scalar(m)).detach());
         self.running_var.update(var.mul_scalar(1.0 - m).add(unbiased.mul_scalar(m)).detach());
         output
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{DType, Distribution};
+
+    use super::*;
+
+    /// A forward on a non-finite batch poisons the running statistics;
+    /// restoring takes them back exactly, pending update included.
+    #[test]
+    fn restoring_takes_back_a_forwards_statistics() {
+        let device = Device::flex().autodiff();
+        let ops = Ops::choose(&device, DType::F32);
+        let bn = BatchNorm2d::new(3, 1e-5, 0.1, &device);
+        let x = || Tensor::<4>::random([2, 3, 4, 5], Distribution::Normal(1.0, 2.0), &device);
+        let _ = bn.forward(x(), false, &ops);
+        let before = bn.statistics();
+        let host = |t: Tensor<1>| t.try_to_vec_as::<f32>().unwrap();
+        let (mean, var) = (host(before.0.clone()), host(before.1.clone()));
+        let _ = bn.forward(x().mul_scalar(f32::NAN), false, &ops);
+        assert!(host(bn.statistics().0).iter().any(|v| v.is_nan()), "the NaN batch reached the statistics");
+        let _ = bn.forward(x().mul_scalar(f32::NAN), false, &ops);
+        bn.restore_statistics(before);
+        assert_eq!((host(bn.running_mean.value()), host(bn.running_var.value())), (mean.clone(), var.clone()));
+        // And the next forward folds in from there.
+        let _ = bn.forward(x(), false, &ops);
+        assert!(host(bn.statistics().0).iter().all(|v| v.is_finite()));
     }
 }

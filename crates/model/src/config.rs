@@ -50,6 +50,12 @@ pub struct RamDepthConfig {
     /// training fixes the sign (BENCHMARKS.md, "Learning experiments"). Weights loaded
     /// from a file replace it.
     pub initial_step: Option<f64>,
+    /// The frame of the lookup window: `None` or `Image` the paper's image
+    /// axes; `Epipolar` along the epipolar line ([`crate::window`]).
+    pub window: Option<crate::window::Window>,
+    /// With the epipolar window: the along-axis spacing as the pixel shift
+    /// of this relative depth change (e.g. 0.1); `None`: one pixel.
+    pub epipolar_step: Option<f64>,
 }
 
 impl RamDepthConfig {

@@ -17,4 +17,9 @@ pub enum ModelError {
     PathUnavailable { path: String, device: String, dtype: String },
     #[error("image size {width}×{height} is not a positive multiple of {multiple}")]
     InputSize { width: usize, height: usize, multiple: usize },
+    #[error(
+        "{what} needs about {} (estimate), more than {} {limit_from}: choose a smaller size, fewer sources or iterations, or raise the limit",
+        crate::memory::gib(*need), crate::memory::gib(*limit)
+    )]
+    TooLarge { what: String, need: u128, limit: u128, limit_from: &'static str },
 }

@@ -16,6 +16,7 @@ pub mod error;
 pub mod flops;
 pub mod geometry;
 pub mod layers;
+pub mod memory;
 pub mod model;
 pub mod normalization;
 pub mod offsets;
@@ -25,6 +26,7 @@ mod test_util;
 pub mod update;
 pub mod upsample;
 pub mod weights;
+pub mod window;
 
 pub use config::RamDepthConfig;
 pub use device::{device_by_name, join_cpu_pool};

@@ -13,6 +13,7 @@ use crate::offsets::OffsetHead;
 use crate::ops::{Ops, Split};
 use crate::update::{UpdateBlock, UpdateContext};
 use crate::upsample::{bilinear_upsample, ConvexUpsampler};
+use crate::window::{epipolar_frame, Frame, Window};
 
 /// A reference view and its posed sources, as the network consumes them.
 #[derive(Clone, Debug)]
@@ -123,6 +124,14 @@ pub struct RamDepth {
     pub upsample: Option<ConvexUpsampler>,
     pub radius: usize,
     pub hidden_dim: usize,
+    /// The frame of the lookup window ([`crate::window`]): not a parameter,
+    /// so any checkpoint loads under either.
+    #[module(skip)]
+    pub window: Window,
+    /// The epipolar window's along-axis spacing as a relative depth change
+    /// (`None`: one pixel).
+    #[module(skip)]
+    pub epipolar_step: Option<f64>,
 }
 
 impl RamDepthConfig {
@@ -134,6 +143,8 @@ impl RamDepthConfig {
             update: UpdateBlock::new(self, device),
             upsample: self.convex_upsampling.then(|| ConvexUpsampler::new(self, device)),
             radius: self.radius,
+            window: self.window.unwrap_or_default(),
+            epipolar_step: self.epipolar_step,
             hidden_dim: self.hidden_dim,
         }
     }
@@ -166,6 +177,21 @@ impl RamDepth {
     /// Inference: `iterations` refinements, only the last one upsampled.
     pub fn infer(&self, views: &Views, iterations: usize) -> Prediction {
         self.forward(views, iterations, Upsampling::LastOnly)
+    }
+
+    /// Every BatchNorm of the network, in a fixed order (the encoders', then
+    /// the offset head's).
+    pub fn batch_norms(&self) -> Vec<&crate::batch_norm::BatchNorm2d> {
+        let mut all = Vec::new();
+        for encoder in [&self.feature_encoder, &self.reference_encoder] {
+            all.push(&encoder.stem.bn);
+            for block in encoder.stages.iter().flatten() {
+                all.extend([&block.bn1, &block.bn2]);
+                all.extend(block.downsample.as_ref().map(|d| &d.bn));
+            }
+        }
+        all.extend(self.offsets.as_ref().map(|o| &o.conv.bn));
+        all
     }
 
     /// The forward on the fastest operations for the views' device and
@@ -201,7 +227,8 @@ impl RamDepth {
             let i = s % n;
             depth = depth.detach();
             let coords = project(depth.clone(), &geometry[i]);
-            let (delta, score) = step.step(&volumes[i], coords, depth.clone().cast(work));
+            let frame = (self.window == Window::Epipolar).then(|| epipolar_frame(depth.clone(), &geometry[i], self.epipolar_step));
+            let (delta, score) = step.step(&volumes[i], coords, depth.clone().cast(work), frame.as_ref());
             scores[i] = Some(score);
             depth = depth + delta.cast(FloatDType::F32);
             if upsampling == Upsampling::EveryIteration || s + 1 == iterations {
@@ -222,8 +249,9 @@ impl RamDepth {
 pub trait Refine {
     /// ΔD `[B, 1, h, w]` and the keyframe score `[B]` (the lookup's mean,
     /// detached) from the projection `coords` `[B, h, w, 2]` of the current
-    /// `depth` into the source of `volume`.
-    fn step(&mut self, volume: &CorrelationVolume, coords: Tensor<4>, depth: Tensor<4>) -> (Tensor<4>, Tensor<1>);
+    /// `depth` into the source of `volume`, the window read in `frame`
+    /// (`None`: image axes).
+    fn step(&mut self, volume: &CorrelationVolume, coords: Tensor<4>, depth: Tensor<4>, frame: Option<&Frame>) -> (Tensor<4>, Tensor<1>);
     /// The hidden state `[B, hidden, h, w]`, for the upsampler.
     fn hidden(&self) -> Tensor<4>;
 }
@@ -253,9 +281,13 @@ impl<'a> PaperStep<'a> {
 }
 
 impl Refine for PaperStep<'_> {
-    fn step(&mut self, volume: &CorrelationVolume, coords: Tensor<4>, depth: Tensor<4>) -> (Tensor<4>, Tensor<1>) {
+    fn step(&mut self, volume: &CorrelationVolume, coords: Tensor<4>, depth: Tensor<4>, frame: Option<&Frame>) -> (Tensor<4>, Tensor<1>) {
         let (m, ops) = (self.model, &self.ops);
         let offsets = m.offsets.as_ref().zip(self.offsets.as_ref()).map(|(o, share)| o.forward(share, self.hidden.clone(), depth.clone(), ops));
+        let offsets = match frame {
+            Some(f) => Some(f.offsets(offsets, m.radius).cast(depth.dtype())),
+            None => offsets,
+        };
         let corr = volume.lookup(coords, offsets, m.radius, ops);
         let [b, z, h, w] = corr.dims();
         let score = corr.clone().detach().cast(FloatDType::F32).reshape([b, z * h * w]).mean_dim(1).reshape([b]);

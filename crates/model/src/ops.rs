@@ -339,7 +339,8 @@ impl Ops {
     /// The refinement step the model's loop drives; with oneDNN in
     /// inference, channels-last in buffers kept across iterations.
     pub fn refinement<'a>(&self, model: &'a RamDepth, reference_output: Tensor<4>) -> Box<dyn Refine + 'a> {
-        if self.onednn() && !self.training {
+        // The channels-last step reads its window in image axes only.
+        if self.onednn() && !self.training && model.window == crate::window::Window::Image {
             if let Some(step) = ChannelsLast::new(model, &reference_output) {
                 return Box::new(step);
             }
@@ -524,7 +525,8 @@ impl ChannelsLast {
 }
 
 impl Refine for ChannelsLast {
-    fn step(&mut self, volume: &CorrelationVolume, coords: Tensor<4>, depth: Tensor<4>) -> (Tensor<4>, Tensor<1>) {
+    fn step(&mut self, volume: &CorrelationVolume, coords: Tensor<4>, depth: Tensor<4>, frame: Option<&crate::window::Frame>) -> (Tensor<4>, Tensor<1>) {
+        assert!(frame.is_none(), "the channels-last step reads its window in image axes only (Ops::refinement)");
         let [b, h, w] = self.grid;
         let (coords, depth, volume) = (read_flex(coords), read_flex(depth), read_flex(volume.volume.clone()));
         let (delta, scores) = self.step.step(f32s(&coords), f32s(&depth), f32s(&volume));
@@ -619,11 +621,15 @@ mod tests {
         fixed_grid.deformable = false;
         let mut bilinear = RamDepthConfig::tiny();
         bilinear.convex_upsampling = false;
+        let epipolar = RamDepthConfig::tiny().with_initial_step(Some(0.5)).with_window(Some(crate::window::Window::Epipolar));
+        let epipolar_fixed_grid = fixed_grid.clone().with_window(Some(crate::window::Window::Epipolar)).with_epipolar_step(Some(0.1));
         vec![
             ("tiny", RamDepthConfig::tiny().with_initial_step(Some(0.5))),
             ("paper", RamDepthConfig::paper()),
             ("fixed grid", fixed_grid),
             ("bilinear upsampling", bilinear),
+            ("epipolar window", epipolar.with_epipolar_step(Some(0.1))),
+            ("epipolar window, one-pixel steps, fixed grid", epipolar_fixed_grid.with_epipolar_step(None)),
         ]
     }
 

@@ -1,10 +1,13 @@
 //! Checkpoints: model (burnpack, keeps parameter ids for the optimizer),
 //! optimizer state, step and resolved config, written atomically as a
-//! directory that is renamed into place only when complete.
+//! directory that is renamed into place only when complete, with a
+//! manifest of each file's size and CRC-32 written last, so that a resume
+//! can tell an intact checkpoint from a damaged one before loading it.
 
 use std::fs;
 use std::path::{Path, PathBuf};
 
+use burn::module::Module;
 use burn::optim::ModuleOptimizer;
 use burn::store::{BurnpackStore, ModuleSnapshot};
 use burn::tensor::Device;
@@ -33,6 +36,34 @@ const OPTIMIZER: &str = "optimizer.bpk";
 const STATE: &str = "state.json";
 const MODEL_CONFIG: &str = "model_config.json";
 const RUN_CONFIG: &str = "config.toml";
+/// Size and CRC-32 of every other file, written last.
+const MANIFEST: &str = "manifest.json";
+/// Where damaged checkpoints are moved, beside the intact ones.
+pub const QUARANTINE: &str = "corrupt";
+
+/// One file of a checkpoint as its manifest records it.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Eq)]
+struct FileEntry {
+    name: String,
+    bytes: u64,
+    crc32: u32,
+}
+
+fn file_entry(path: &Path) -> Result<FileEntry, TrainError> {
+    let data = fs::read(path).map_err(TrainError::io("reading", path))?;
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string();
+    Ok(FileEntry { name, bytes: data.len() as u64, crc32: crc32fast::hash(&data) })
+}
+
+/// Folds BatchNorm's pending running statistics into the values a save
+/// reads. burn keeps each training forward's new statistics per thread and
+/// folds them in at the next read, while a save (a module visit) reads only
+/// the folded value: without this, a checkpoint would hold the statistics
+/// of the step before unless a validation happened to fold them first.
+pub fn settle_running_statistics(model: &RamDepth) {
+    // `valid()` folds every RunningState (they are shared with the copy).
+    let _ = model.valid();
+}
 
 /// Writes `dir/<name>` atomically: into `dir/.<name>.tmp`, then rename.
 /// An existing checkpoint of that name is replaced.
@@ -53,6 +84,7 @@ pub fn save_checkpoint(
         fs::remove_dir_all(&tmp).map_err(TrainError::io("removing", &tmp))?;
     }
     fs::create_dir_all(&tmp).map_err(TrainError::io("creating", &tmp))?;
+    settle_running_statistics(model);
     for (file, m) in [(MODEL, Some(model)), (AVERAGE, average)] {
         let Some(m) = m else { continue };
         let path = tmp.join(file);
@@ -68,6 +100,14 @@ pub fn save_checkpoint(
     write(STATE, serde_json::to_string_pretty(state).expect("state serialises"))?;
     write(MODEL_CONFIG, serde_json::to_string_pretty(model_config).expect("config serialises"))?;
     write(RUN_CONFIG, run_config_toml.to_string())?;
+    let mut entries = Vec::new();
+    for file in [MODEL, AVERAGE, OPTIMIZER, STATE, MODEL_CONFIG, RUN_CONFIG] {
+        let path = tmp.join(file);
+        if path.is_file() {
+            entries.push(file_entry(&path)?);
+        }
+    }
+    write(MANIFEST, serde_json::to_string_pretty(&entries).expect("manifest serialises"))?;
     let target = dir.join(name);
     if target.exists() {
         // Renaming over a non-empty directory is not atomic: move it aside first.
@@ -99,6 +139,76 @@ pub fn step_checkpoints(dir: &Path) -> Vec<PathBuf> {
         .collect();
     found.sort();
     found
+}
+
+/// Why a checkpoint cannot be trusted, or `None` when every file its
+/// manifest lists is there with its recorded size and CRC-32. A checkpoint
+/// without a manifest is checked for its files only.
+pub fn damage(ckpt: &Path) -> Option<String> {
+    let manifest = ckpt.join(MANIFEST);
+    let Ok(text) = fs::read_to_string(&manifest) else {
+        return [MODEL, OPTIMIZER, STATE, MODEL_CONFIG].iter().find(|f| !ckpt.join(f).is_file()).map(|f| format!("{f} is missing (and so is {MANIFEST})"));
+    };
+    let entries: Vec<FileEntry> = match serde_json::from_str(&text) {
+        Ok(e) => e,
+        Err(e) => return Some(format!("{MANIFEST} does not parse: {e}")),
+    };
+    for want in &entries {
+        match file_entry(&ckpt.join(&want.name)) {
+            Err(_) => return Some(format!("{} is missing", want.name)),
+            Ok(got) if got.bytes != want.bytes => return Some(format!("{} holds {} bytes, the manifest says {}", want.name, got.bytes, want.bytes)),
+            Ok(got) if got.crc32 != want.crc32 => return Some(format!("{} does not match its CRC-32", want.name)),
+            Ok(_) => {}
+        }
+    }
+    None
+}
+
+/// Moves a damaged checkpoint into `QUARANTINE/` beside it (never deletes
+/// it) and returns where it went.
+pub fn quarantine(ckpt: &Path) -> Result<PathBuf, TrainError> {
+    let parent = ckpt.parent().unwrap_or(Path::new("."));
+    let aside = parent.join(QUARANTINE);
+    fs::create_dir_all(&aside).map_err(TrainError::io("creating", &aside))?;
+    let name = ckpt.file_name().and_then(|n| n.to_str()).unwrap_or("checkpoint").to_string();
+    let mut target = aside.join(&name);
+    let mut n = 1;
+    while target.exists() {
+        target = aside.join(format!("{name}.{n}"));
+        n += 1;
+    }
+    fs::rename(ckpt, &target).map_err(TrainError::io("moving aside", ckpt))?;
+    Ok(target)
+}
+
+/// Completes a replacement of `dir/<name>` that a crash interrupted
+/// between its two renames (the old copy moved aside, the new one not yet
+/// in place): the new copy if it is intact, else the old one. Returns what
+/// it did, if anything.
+pub fn recover_interrupted(dir: &Path, name: &str) -> Result<Option<String>, TrainError> {
+    let target = dir.join(name);
+    if target.exists() {
+        return Ok(None);
+    }
+    let (tmp, old) = (dir.join(format!(".{name}.tmp")), dir.join(format!(".{name}.old")));
+    for (candidate, what) in [(&tmp, "the completed new copy"), (&old, "the previous copy")] {
+        if candidate.join(MANIFEST).is_file() && damage(candidate).is_none() {
+            fs::rename(candidate, &target).map_err(TrainError::io("renaming into place", &target))?;
+            return Ok(Some(format!("{} was missing after an interrupted save: restored {what}", target.display())));
+        }
+    }
+    if old.join(STATE).is_file() {
+        fs::rename(&old, &target).map_err(TrainError::io("renaming into place", &target))?;
+        return Ok(Some(format!("{} was missing after an interrupted save: restored the previous copy", target.display())));
+    }
+    Ok(None)
+}
+
+/// The train state a checkpoint holds.
+pub fn load_state(ckpt: &Path) -> Result<TrainState, TrainError> {
+    let path = ckpt.join(STATE);
+    let text = fs::read_to_string(&path).map_err(TrainError::io("reading", &path))?;
+    serde_json::from_str(&text).map_err(|source| TrainError::Json { path, source })
 }
 
 /// Removes all but the newest `keep` step checkpoints.
@@ -178,8 +288,5 @@ fn load_model_file(path: &Path, config: &RamDepthConfig, device: &Device) -> Res
 pub fn load_checkpoint_state(ckpt: &Path, optimizer: ModuleOptimizer) -> Result<(ModuleOptimizer, TrainState), TrainError> {
     let path = ckpt.join(OPTIMIZER);
     let optimizer = optimizer.load(&path).map_err(|source| TrainError::OptimizerRecord { action: "loading", path, source })?;
-    let path = ckpt.join(STATE);
-    let text = fs::read_to_string(&path).map_err(TrainError::io("reading", &path))?;
-    let state = serde_json::from_str(&text).map_err(|source| TrainError::Json { path, source })?;
-    Ok((optimizer, state))
+    Ok((optimizer, load_state(ckpt)?))
 }

@@ -46,6 +46,11 @@ pub struct ModelSection {
     pub radius: Option<usize>,
     /// The depth head's bias at initialisation (see `RamDepthConfig::initial_step`).
     pub initial_step: Option<f64>,
+    /// The lookup window's frame: `image` (the paper) or `epipolar`.
+    pub window: Option<ramdepth_model::window::Window>,
+    /// With `window = "epipolar"`: the along-axis spacing as the pixel shift
+    /// of this relative depth change (0 < x ≤ 1); one pixel when left out.
+    pub epipolar_step: Option<f64>,
 }
 
 impl ModelSection {
@@ -66,6 +71,18 @@ impl ModelSection {
                 return Err(InvalidValue(format!("model.initial_step is {v}, expected a finite number")));
             }
             c.initial_step = Some(v);
+        }
+        if let Some(window) = self.window {
+            c.window = Some(window);
+        }
+        if let Some(v) = self.epipolar_step {
+            if !(v.is_finite() && v > 0.0 && v <= 1.0) {
+                return Err(InvalidValue(format!("model.epipolar_step is {v}, expected 0 < x ≤ 1")));
+            }
+            if c.window != Some(ramdepth_model::window::Window::Epipolar) {
+                return Err(InvalidValue("model.epipolar_step needs window = \"epipolar\"".into()));
+            }
+            c.epipolar_step = Some(v);
         }
         Ok(c)
     }
@@ -224,6 +241,9 @@ pub struct TrainSection {
     pub log_every: usize,
     /// Stop (with a checkpoint) after this many minutes of training.
     pub max_minutes: Option<f64>,
+    /// Refuse to start a run whose training step is estimated to need more
+    /// GiB than this (default: the memory free on the machine).
+    pub max_memory_gib: Option<f64>,
     /// Consecutive non-finite steps that stop the run.
     #[serde(default = "default_max_nonfinite")]
     pub max_nonfinite: usize,
@@ -280,6 +300,37 @@ fn default_max_nonfinite() -> usize {
     20
 }
 
+/// The largest lookup radius a config may ask for.
+pub const MAX_RADIUS: usize = 16;
+/// The largest image side a config may ask for (the memory estimate
+/// refuses most sizes well below it).
+pub const MAX_SIDE: usize = 8192;
+
+/// A run name is one folder name inside `output_dir`: not empty, no path
+/// separator, not `.` or `..`.
+pub fn check_run_name(name: &str) -> Result<(), InvalidValue> {
+    if name.is_empty() || name == "." || name == ".." || name.contains(['/', '\\', '\0']) {
+        return Err(InvalidValue(format!("`{name}` is not a folder name inside output_dir (no `/`, `\\`, `.` or `..`)")));
+    }
+    Ok(())
+}
+
+fn at_least_one(values: &[(&str, usize)]) -> Result<(), InvalidValue> {
+    match values.iter().find(|(_, v)| *v == 0) {
+        Some((key, _)) => Err(InvalidValue(format!("{key} is 0, expected at least 1"))),
+        None => Ok(()),
+    }
+}
+
+/// A finite value for which `ok` holds.
+pub(crate) fn in_range(key: &str, value: f64, ok: impl Fn(f64) -> bool, expected: &str) -> Result<(), InvalidValue> {
+    if value.is_finite() && ok(value) {
+        Ok(())
+    } else {
+        Err(InvalidValue(format!("{key} is {value}, expected a finite value {expected}")))
+    }
+}
+
 impl RunConfig {
     /// Parses and checks a run config file.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
@@ -298,33 +349,13 @@ impl RunConfig {
             key: "data.height/width",
             source,
         })?;
-        if d.sources == 0 || d.iterations == 0 {
-            return Err(err("data.sources and data.iterations must be at least 1".into()));
-        }
+        check_run_name(&config.name).map_err(|e| err(format!("name: {e}")))?;
+        config.check_values().map_err(&invalid)?;
         if d.protocol == Protocol::Stereo && (d.kind != DatasetKind::Unreal || d.sources != 1) {
             return Err(err("data.protocol = \"stereo\" needs kind = \"unreal\" and sources = 1".into()));
         }
         if let Some(g) = &d.generate {
             g.kind_and_rig().map_err(&invalid)?;
-            if let Some([a, b]) = g.scale {
-                if !(a > 0.0 && a <= b && b.is_finite()) {
-                    return Err(err(format!("data.generate.scale is [{a}, {b}], expected 0 < min ≤ max")));
-                }
-            }
-        }
-        if config.train.steps == 0 || config.train.batch_size == 0 {
-            return Err(err("train.steps and train.batch_size must be at least 1".into()));
-        }
-        if d.crop_scale < 1.0 {
-            return Err(err(format!("data.crop_scale is {}, expected ≥ 1", d.crop_scale)));
-        }
-        if let Some(e) = config.train.ema_decay {
-            if !(e > 0.0 && e < 1.0) {
-                return Err(err(format!("train.ema_decay is {e}, expected 0 < d < 1")));
-            }
-        }
-        if !(0.0..1.0).contains(&d.color_jitter) {
-            return Err(err(format!("data.color_jitter is {}, expected 0 ≤ x < 1", d.color_jitter)));
         }
         if !ramdepth_model::device::DEVICE_NAMES.contains(&config.device.as_str()) {
             return Err(err(format!("device: unknown device `{}` (expected one of {:?})", config.device, ramdepth_model::device::DEVICE_NAMES)));
@@ -333,6 +364,73 @@ impl RunConfig {
             return Err(err(format!("precision: unknown precision `{}` (expected one of {:?})", config.precision, ramdepth_model::device::PRECISIONS)));
         }
         Ok(config)
+    }
+
+    /// Every numeric value within its range, each error naming its key.
+    pub fn check_values(&self) -> Result<(), InvalidValue> {
+        let (d, o, t) = (&self.data, &self.optim, &self.train);
+        at_least_one(&[
+            ("data.sources", d.sources),
+            ("data.iterations", d.iterations),
+            ("data.workers", d.workers),
+            ("train.steps", t.steps),
+            ("train.batch_size", t.batch_size),
+            ("train.val_every", t.val_every),
+            ("train.checkpoint_every", t.checkpoint_every),
+            ("train.keep_last", t.keep_last),
+            ("train.log_every", t.log_every),
+            ("train.max_nonfinite", t.max_nonfinite),
+        ])?;
+        at_least_one(&[("data.val_iterations", d.val_iterations.unwrap_or(1)), ("data.val_samples", d.val_samples.unwrap_or(1))])?;
+        in_range("data.crop_scale", d.crop_scale, |x| x >= 1.0, "≥ 1")?;
+        in_range("data.color_jitter", d.color_jitter, |x| (0.0..1.0).contains(&x), "0 ≤ x < 1")?;
+        in_range("optim.lr", o.lr, |x| x > 0.0, "> 0")?;
+        in_range("optim.weight_decay", o.weight_decay, |x| x >= 0.0, "≥ 0")?;
+        in_range("optim.beta1", o.beta1, |x| (0.0..1.0).contains(&x), "0 ≤ β₁ < 1")?;
+        in_range("optim.beta2", o.beta2, |x| (0.0..1.0).contains(&x), "0 ≤ β₂ < 1")?;
+        in_range("optim.eps", o.eps, |x| x > 0.0, "> 0")?;
+        in_range("optim.clip_norm", o.clip_norm, |x| x > 0.0, "> 0")?;
+        in_range("optim.gamma", o.gamma, |x| x > 0.0 && x <= 1.0, "0 < γ ≤ 1")?;
+        if let Some(m) = t.max_minutes {
+            in_range("train.max_minutes", m, |x| x > 0.0, "> 0")?;
+        }
+        if let Some(m) = t.max_memory_gib {
+            in_range("train.max_memory_gib", m, |x| x > 0.0, "> 0")?;
+        }
+        if let Some(e) = t.ema_decay {
+            in_range("train.ema_decay", e, |x| x > 0.0 && x < 1.0, "0 < d < 1")?;
+        }
+        self.schedule.check()?;
+        if let Some(r) = self.model.radius {
+            if r > MAX_RADIUS {
+                return Err(InvalidValue(format!("model.radius is {r}, expected at most {MAX_RADIUS} (a {0}×{0} window per pixel)", 2 * MAX_RADIUS + 1)));
+            }
+        }
+        for (key, v) in [("data.height", d.height), ("data.width", d.width)] {
+            if v > MAX_SIDE {
+                return Err(InvalidValue(format!("{key} is {v}, expected at most {MAX_SIDE} pixels")));
+            }
+        }
+        if let Some(g) = &d.generate {
+            at_least_one(&[("data.generate.scenes", g.scenes)])?;
+            if g.views < 2 {
+                return Err(InvalidValue(format!("data.generate.views is {}, expected at least 2 (a reference and a source)", g.views)));
+            }
+            for (key, v) in [("data.generate.height", g.height), ("data.generate.width", g.width)] {
+                if !(8..=MAX_SIDE).contains(&v) {
+                    return Err(InvalidValue(format!("{key} is {v}, expected 8 to {MAX_SIDE} pixels")));
+                }
+            }
+            in_range("data.generate.spread", g.spread, |x| x > 0.0 && x < std::f64::consts::FRAC_PI_2, "0 < spread < π/2")?;
+            for (key, pair) in [("data.generate.scale", g.scale), ("data.generate.stereo_baseline", g.stereo_baseline)] {
+                if let Some([a, b]) = pair {
+                    if !(a > 0.0 && a <= b && b.is_finite()) {
+                        return Err(InvalidValue(format!("{key} is [{a}, {b}], expected 0 < min ≤ max")));
+                    }
+                }
+            }
+        }
+        Ok(())
     }
 
     pub fn run_dir(&self) -> PathBuf {
@@ -442,6 +540,57 @@ checkpoint_every = 5
         let e = with("1.0").unwrap_err().to_string();
         assert!(e.contains("e.toml") && e.contains("train.ema_decay"), "{e}");
         assert!(RunConfig::from_toml(GOOD, Path::new("e.toml")).unwrap().train.ema_decay.is_none());
+    }
+
+    /// Each value that would panic (a remainder by zero, an assertion) or
+    /// train nonsense is refused, the message naming the file and the key.
+    #[test]
+    fn out_of_range_values_name_their_key() {
+        let cases: &[(&str, &str, &str)] = &[
+            ("val_every = 5", "val_every = 0", "train.val_every"),
+            ("checkpoint_every = 5", "checkpoint_every = 0", "train.checkpoint_every"),
+            ("steps = 10", "steps = 10\nlog_every = 0", "train.log_every"),
+            ("steps = 10", "steps = 10\nkeep_last = 0", "train.keep_last"),
+            ("steps = 10", "steps = 10\nmax_nonfinite = 0", "train.max_nonfinite"),
+            ("steps = 10", "steps = 10\nmax_minutes = -1.0", "train.max_minutes"),
+            ("steps = 10", "steps = 10\nmax_memory_gib = 0.0", "train.max_memory_gib"),
+            ("iterations = 4", "iterations = 4\nval_iterations = 0", "data.val_iterations"),
+            ("iterations = 4", "iterations = 4\nworkers = 0", "data.workers"),
+            ("iterations = 4", "iterations = 4\ncrop_scale = nan", "data.crop_scale"),
+            ("sources = 2", "sources = 0", "data.sources"),
+            ("height = 64", "height = 100000", "data.height"),
+            ("preset = \"tiny\"", "preset = \"tiny\"\nradius = 1000", "model.radius"),
+            ("name = \"t\"", "name = \"../x\"", "name: `../x`"),
+        ];
+        for (from, to, key) in cases {
+            let e = RunConfig::from_toml(&GOOD.replace(from, to), Path::new("r.toml")).unwrap_err().to_string();
+            assert!(e.contains("r.toml") && e.contains(key), "{to}: {e}");
+        }
+        let optim: &[(&str, &str)] = &[
+            ("lr = -1e-4", "optim.lr"),
+            ("lr = nan", "optim.lr"),
+            ("beta1 = 2.0", "optim.beta1"),
+            ("beta2 = 1.0", "optim.beta2"),
+            ("clip_norm = -1.0", "optim.clip_norm"),
+            ("eps = 0.0", "optim.eps"),
+            ("weight_decay = inf", "optim.weight_decay"),
+            ("gamma = 0.0", "optim.gamma"),
+        ];
+        for (line, key) in optim {
+            let e = RunConfig::from_toml(&format!("{GOOD}[optim]\n{line}\n"), Path::new("r.toml")).unwrap_err().to_string();
+            assert!(e.contains("r.toml") && e.contains(key), "{line}: {e}");
+        }
+        let e = RunConfig::from_toml(&format!("{GOOD}[schedule]\nkind = \"step\"\nmilestones = [5]\nfactor = -0.1\n"), Path::new("r.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("schedule.factor"), "{e}");
+        let generate = |extra: &str| format!("{GOOD}\n[data.generate]\nscenes = 2\nviews = 3\nheight = 64\nwidth = 96\n{extra}");
+        for (extra, key) in [("spread = -0.5", "data.generate.spread"), ("stereo_baseline = [0.0, 1.0]", "data.generate.stereo_baseline")] {
+            let e = RunConfig::from_toml(&generate(extra), Path::new("r.toml")).unwrap_err().to_string();
+            assert!(e.contains(key), "{extra}: {e}");
+        }
+        let e = RunConfig::from_toml(&generate("").replace("views = 3", "views = 0"), Path::new("r.toml")).unwrap_err().to_string();
+        assert!(e.contains("data.generate.views"), "{e}");
     }
 
     #[test]

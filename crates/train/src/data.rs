@@ -269,6 +269,12 @@ pub fn prepare(data: &DataSection, batch_size: usize, seed: u64, device: &Device
     }
     let train = open_dataset(data, &data.train_split)?;
     let val = open_dataset(data, &data.val_split)?;
+    for (split, set) in [(&data.train_split, &train), (&data.val_split, &val)] {
+        let dropped = set.drop_report();
+        if !dropped.is_empty() {
+            tracing::warn!("{}, split `{split}`: {} sample(s) left out: {dropped}", data.root.display(), dropped.total());
+        }
+    }
     let source = LoaderSource::new(train, data, batch_size, seed)?;
     let val = validation_samples(&*val, data, device)?;
     Ok((source, val))

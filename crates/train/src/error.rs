@@ -75,6 +75,14 @@ pub enum TrainError {
     NoBilinearBackward,
     #[error("--resume: no checkpoint in {}", dir.display())]
     NothingToResume { dir: PathBuf },
+    #[error("--resume: no intact checkpoint in {} (damaged ones moved to {}/)", dir.display(), crate::checkpoint::QUARANTINE)]
+    NoIntactCheckpoint { dir: PathBuf, set_aside: Vec<PathBuf> },
+    #[error("run name: {0}")]
+    RunName(InvalidValue),
+    #[error("{0}")]
+    Invalid(InvalidValue),
+    #[error("{} is in use by another training run (process {holder}); wait for it to end, or choose another run name", run_dir.display())]
+    RunLocked { run_dir: PathBuf, holder: String },
     #[error("{} already holds checkpoints ({}): pass --resume to continue, or choose another run name", run_dir.display(), checkpoint.display())]
     RunExists { run_dir: PathBuf, checkpoint: PathBuf },
     #[error(
@@ -135,9 +143,8 @@ impl ConfigError {
 #[error("{0}")]
 pub struct InvalidValue(pub String);
 
-/// An error and its causes, each once, as one line: what a test looks for.
-#[cfg(test)]
-pub(crate) fn chain(error: &dyn std::error::Error) -> String {
+/// An error and its causes, each once, as one line.
+pub fn one_line(error: &dyn std::error::Error) -> String {
     let mut out = error.to_string();
     let mut cause = error.source();
     while let Some(e) = cause {
@@ -145,4 +152,10 @@ pub(crate) fn chain(error: &dyn std::error::Error) -> String {
         cause = e.source();
     }
     out
+}
+
+/// [`one_line`], under the name the tests use.
+#[cfg(test)]
+pub(crate) fn chain(error: &dyn std::error::Error) -> String {
+    one_line(error)
 }

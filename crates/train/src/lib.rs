@@ -10,6 +10,7 @@ pub mod grads;
 pub mod loss;
 pub mod metrics;
 pub mod plot;
+pub mod progress;
 pub mod schedule;
 pub mod trainer;
 

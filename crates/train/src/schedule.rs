@@ -29,6 +29,18 @@ pub enum Schedule {
 }
 
 impl Schedule {
+    /// Each value within its range, the key named.
+    pub fn check(&self) -> Result<(), crate::error::InvalidValue> {
+        use crate::config::in_range;
+        match self {
+            Schedule::Constant => Ok(()),
+            Schedule::Step { factor, .. } => in_range("schedule.factor", *factor, |x| x > 0.0, "> 0"),
+            Schedule::WarmupCosine { final_fraction, .. } | Schedule::WarmupLinear { final_fraction, .. } => {
+                in_range("schedule.final_fraction", *final_fraction, |x| (0.0..=1.0).contains(&x), "0 ≤ x ≤ 1")
+            }
+        }
+    }
+
     /// Learning rate at `step` (0-based) of a run of `total` steps.
     pub fn lr(&self, base: f64, step: usize, total: usize) -> f64 {
         let warm = |warmup: usize| if warmup > 0 && step < warmup { (step + 1) as f64 / warmup as f64 } else { 1.0 };

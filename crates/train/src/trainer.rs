@@ -3,9 +3,9 @@
 //! logged, non-finite steps skipped and counted, and a resume that restores
 //! the data order from the step alone; the loop stays readable in one screen.
 
-use std::fs::OpenOptions;
-use std::io::Write;
-use std::path::PathBuf;
+use std::fs::{File, OpenOptions};
+use std::io::{Read, Seek, Write};
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use burn::module::Module;
@@ -14,6 +14,7 @@ use burn::tensor::{Device, Tensor};
 use indicatif::{ProgressBar, ProgressStyle};
 use ramdepth_model::{RamDepth, RamDepthConfig, Upsampling, Views};
 use serde::Serialize;
+use tracing::{info, warn};
 
 use crate::checkpoint::{self, TrainState};
 use crate::clip::clip_global_norm;
@@ -22,6 +23,7 @@ use crate::ema::WeightAverage;
 use crate::error::TrainError;
 use crate::metrics::{image_metrics, oracle_constant_metrics, DepthMetrics, MetricsMean};
 use crate::plot::plot_curves;
+use crate::progress;
 use crate::sequence_loss;
 
 /// A training batch as the model consumes it. With pose normalisation the
@@ -67,8 +69,123 @@ pub struct StartOptions {
     pub init: Option<RamDepth>,
     /// Stop after this step as if killed (tests of resuming).
     pub stop_after: Option<usize>,
-    /// Hide the progress bar (tests, logs).
+    /// Hide the progress bar (it draws only on a terminal in any case).
     pub quiet: bool,
+}
+
+/// A run folder taken by one run: accepted (a fresh start over no
+/// checkpoints, or a resume of a folder that has some), locked against a
+/// second run, its `config.toml` written. Nothing is written into the
+/// folder before it is accepted; the lock lasts as long as this value.
+#[derive(Debug)]
+pub struct RunFolder {
+    pub run_dir: PathBuf,
+    pub checkpoints: PathBuf,
+    resume: bool,
+    _lock: File,
+}
+
+/// The lock file of a run folder; it holds the process id of its holder.
+pub const LOCK_FILE: &str = ".lock";
+/// The human-readable log the `ramdepth` command writes in a run folder.
+pub const LOG_FILE: &str = "train.log";
+
+impl RunFolder {
+    /// Accepts and locks `config`'s run folder for a fresh start
+    /// (`resume = false`: refused where checkpoints exist) or a resume
+    /// (refused where there is no run folder).
+    pub fn open(config: &RunConfig, resume: bool) -> Result<Self, TrainError> {
+        crate::config::check_run_name(&config.name).map_err(TrainError::RunName)?;
+        check_memory(config)?;
+        let run_dir = config.run_dir();
+        let checkpoints = run_dir.join("checkpoints");
+        let refuse_fresh = || match checkpoint::step_checkpoints(&checkpoints).pop() {
+            Some(ckpt) if !resume => Err(TrainError::RunExists { run_dir: run_dir.clone(), checkpoint: ckpt }),
+            _ => Ok(()),
+        };
+        refuse_fresh()?;
+        if resume && !checkpoints.is_dir() {
+            return Err(TrainError::NothingToResume { dir: checkpoints });
+        }
+        // Accepted as far as the folder tells: from here on it may be written.
+        std::fs::create_dir_all(&run_dir).map_err(TrainError::io("creating", &run_dir))?;
+        let lock_path = run_dir.join(LOCK_FILE);
+        let mut lock =
+            OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&lock_path).map_err(TrainError::io("opening", &lock_path))?;
+        match lock.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let mut holder = String::new();
+                let _ = lock.read_to_string(&mut holder);
+                return Err(TrainError::RunLocked { run_dir, holder: holder.trim().to_string() });
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(TrainError::io("locking", &lock_path)(e)),
+        }
+        lock.set_len(0).and_then(|_| lock.rewind()).and_then(|_| write!(lock, "{}", std::process::id())).map_err(TrainError::io("writing", &lock_path))?;
+        // Another run may have written checkpoints between the check and the lock.
+        refuse_fresh()?;
+        std::fs::create_dir_all(&checkpoints).map_err(TrainError::io("creating", &checkpoints))?;
+        let config_path = run_dir.join("config.toml");
+        let tmp = run_dir.join(".config.toml.tmp");
+        std::fs::write(&tmp, config.to_toml()).map_err(TrainError::io("writing", &tmp))?;
+        std::fs::rename(&tmp, &config_path).map_err(TrainError::io("renaming into place", &config_path))?;
+        Ok(Self { run_dir, checkpoints, resume, _lock: lock })
+    }
+
+    /// Where the `ramdepth` command writes its log of this run.
+    pub fn log_path(&self) -> PathBuf {
+        self.run_dir.join(LOG_FILE)
+    }
+}
+
+/// Refuses a run whose training step is estimated to need more memory
+/// than `train.max_memory_gib` or, without it, than the machine has free.
+pub fn check_memory(config: &RunConfig) -> Result<(), TrainError> {
+    use ramdepth_model::memory::{check, estimate_bytes, gib_to_bytes, Work};
+    let model_config = config.model.resolve().map_err(TrainError::Invalid)?;
+    let d = &config.data;
+    let need = estimate_bytes(&model_config, d.height, d.width, d.sources, d.iterations, config.train.batch_size, Work::Training);
+    let what =
+        format!("a training step at {}×{} with batch {}, {} sources and {} iterations", d.width, d.height, config.train.batch_size, d.sources, d.iterations);
+    Ok(check(what, need, config.train.max_memory_gib.and_then(gib_to_bytes))?)
+}
+
+/// Keeps the lines of a metrics log up to `step` (none for a fresh start),
+/// so that a resumed run logs each step once; a line a kill cut short is
+/// dropped with the rest.
+fn trim_metrics(path: &Path, step: Option<usize>) -> Result<(), TrainError> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let kept: String = match step {
+        None => String::new(),
+        Some(step) => text
+            .lines()
+            .take_while(|l| serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s as usize <= step))
+            .map(|l| format!("{l}\n"))
+            .collect(),
+    };
+    if kept.len() != text.len() {
+        let tmp = path.with_extension("jsonl.tmp");
+        std::fs::write(&tmp, kept).map_err(TrainError::io("writing", &tmp))?;
+        std::fs::rename(&tmp, path).map_err(TrainError::io("renaming into place", path))?;
+    }
+    Ok(())
+}
+
+/// Whether every weight and running statistic is finite (a sum per tensor:
+/// any NaN or infinity, or values so large their sum overflows, fail it).
+pub fn weights_finite(model: &RamDepth) -> bool {
+    use burn::module::{ModuleVisitor, Param};
+    struct Check(bool);
+    impl ModuleVisitor for Check {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if self.0 {
+                self.0 = param.val().sum().into_scalar::<f32>().is_finite();
+            }
+        }
+    }
+    let mut check = Check(true);
+    model.visit(&mut check);
+    check.0
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -132,9 +249,73 @@ fn optimizer(config: &RunConfig) -> ModuleOptimizer {
     AdamWConfig::new().with_beta_1(o.beta1 as f32).with_beta_2(o.beta2 as f32).with_epsilon(o.eps as f32).with_weight_decay(o.weight_decay as f32).init()
 }
 
-/// Trains as `config` says. Validation samples are inferred on the inner
-/// (non-autodiff) device of `device`.
+/// Trains as `config` says: takes the run folder ([`RunFolder::open`]),
+/// then [`train_in`] it.
 pub fn train(
+    config: &RunConfig,
+    model_config: &RamDepthConfig,
+    source: &mut dyn BatchSource,
+    val: &[ValSample],
+    options: &StartOptions,
+) -> Result<TrainReport, TrainError> {
+    let folder = RunFolder::open(config, options.resume)?;
+    train_in(&folder, config, model_config, source, val, options)
+}
+
+/// What a resume starts from.
+struct Resumed {
+    model: RamDepth,
+    average: Option<RamDepth>,
+    optim: ModuleOptimizer,
+    state: TrainState,
+}
+
+fn load_resume(ckpt: &Path, model_config: &RamDepthConfig, config: &RunConfig, device: &Device) -> Result<Resumed, TrainError> {
+    checkpoint::check_config(ckpt, model_config)?;
+    let model = checkpoint::load_checkpoint_model(ckpt, model_config, device)?;
+    let average = checkpoint::load_checkpoint_average(ckpt, model_config, device)?;
+    let (optim, state) = checkpoint::load_checkpoint_state(ckpt, optimizer(config))?;
+    Ok(Resumed { model, average, optim, state })
+}
+
+/// The newest intact step checkpoint, loaded. A damaged one (by its
+/// manifest, or failing to load) is moved into `checkpoints/corrupt/` with
+/// a warning and the next older one tried; a checkpoint of another model
+/// config is an error, not damage.
+fn resume_from_newest_intact(dir: &Path, model_config: &RamDepthConfig, config: &RunConfig, device: &Device) -> Result<Resumed, TrainError> {
+    let mut candidates = checkpoint::step_checkpoints(dir);
+    let mut set_aside = Vec::new();
+    while let Some(ckpt) = candidates.pop() {
+        let loaded: Result<Resumed, String> = match checkpoint::damage(&ckpt) {
+            Some(why) => Err(why),
+            None => match load_resume(&ckpt, model_config, config, device) {
+                Ok(r) => Ok(r),
+                Err(e @ TrainError::ConfigMismatch { .. }) => return Err(e),
+                Err(e) => Err(crate::error::one_line(&e)),
+            },
+        };
+        match loaded {
+            Ok(r) => {
+                if !set_aside.is_empty() {
+                    warn!("resuming from {} (step {}), the newest intact checkpoint", ckpt.display(), r.state.step);
+                }
+                return Ok(r);
+            }
+            Err(why) => {
+                let aside = checkpoint::quarantine(&ckpt)?;
+                warn!("checkpoint {} is damaged ({why}): moved to {}", ckpt.display(), aside.display());
+                set_aside.push(aside);
+            }
+        }
+    }
+    Err(TrainError::NoIntactCheckpoint { dir: dir.to_path_buf(), set_aside })
+}
+/// Trains in a run folder taken by [`RunFolder::open`]. Messages (each
+/// validation, skipped steps, checkpoints, resume decisions) are `tracing`
+/// events: install a subscriber to see or keep them (the `ramdepth`
+/// command writes them to standard error and to the run's `train.log`).
+pub fn train_in(
+    folder: &RunFolder,
     config: &RunConfig,
     model_config: &RamDepthConfig,
     source: &mut dyn BatchSource,
@@ -145,29 +326,27 @@ pub fn train(
         return Err(TrainError::NoBilinearBackward);
     }
     let device = config.inner_device()?.autodiff();
-    let run_dir = config.run_dir();
-    let ckpt_dir = run_dir.join("checkpoints");
-    std::fs::create_dir_all(&ckpt_dir).map_err(TrainError::io("creating", &ckpt_dir))?;
+    let (run_dir, ckpt_dir) = (folder.run_dir.clone(), folder.checkpoints.clone());
     let run_toml = config.to_toml();
-    let run_config = run_dir.join("config.toml");
-    std::fs::write(&run_config, &run_toml).map_err(TrainError::io("writing", &run_config))?;
 
     device.seed(config.seed);
     let mut model = model_config.init(&device);
     let mut optim = optimizer(config);
     let mut state = TrainState { step: 0, seed: config.seed, best_mae: None, skipped_steps: 0 };
-    let latest = checkpoint::step_checkpoints(&ckpt_dir).pop();
     let mut resumed_average = None;
-    match (&latest, options.resume, &options.init) {
-        (Some(ckpt), true, _) => {
-            model = checkpoint::load_checkpoint_model(ckpt, model_config, &device)?;
-            resumed_average = checkpoint::load_checkpoint_average(ckpt, model_config, &device)?;
-            (optim, state) = checkpoint::load_checkpoint_state(ckpt, optim)?;
+    if folder.resume {
+        if let Some(what) = checkpoint::recover_interrupted(&run_dir, "best")? {
+            warn!("{what}");
         }
-        (None, true, _) => return Err(TrainError::NothingToResume { dir: ckpt_dir }),
-        (Some(ckpt), false, _) => return Err(TrainError::RunExists { run_dir, checkpoint: ckpt.clone() }),
-        (None, false, Some(init)) => model = init.clone(),
-        (None, false, None) => {}
+        let r = resume_from_newest_intact(&ckpt_dir, model_config, config, &device)?;
+        (model, resumed_average, optim, state) = (r.model, r.average, r.optim, r.state);
+        if state.best_mae.is_some() && !run_dir.join("best").join("state.json").is_file() {
+            warn!("{} is missing and cannot be restored: the next validation starts a new best", run_dir.join("best").display());
+            state.best_mae = None;
+        }
+        info!("resuming {} at step {}", run_dir.display(), state.step);
+    } else if let Some(init) = &options.init {
+        model = init.clone();
     }
     // A run resumed from a checkpoint without an average starts one there.
     let mut average = config.train.ema_decay.map(|d| WeightAverage::new(resumed_average.as_ref().unwrap_or(&model), d));
@@ -178,12 +357,14 @@ pub fn train(
     };
 
     let log_path = run_dir.join("metrics.jsonl");
+    trim_metrics(&log_path, folder.resume.then_some(state.step))?;
     let mut log = OpenOptions::new().create(true).append(true).open(&log_path).map_err(TrainError::io("opening", &log_path))?;
     let val_iterations = config.data.val_iterations.unwrap_or(10 * config.data.sources);
     let initial_validation = if state.step == 0 { validate(&model, val, val_iterations) } else { None };
     let initial_foreign = if state.step == 0 { validate_foreign(&model, val, val_iterations) } else { None };
     if let Some(m) = &initial_validation {
-        writeln!(log, "{}", serde_json::json!({"step": 0, "val": m, "val_foreign": initial_foreign})).ok();
+        writeln!(log, "{}", serde_json::json!({"step": 0, "val": m, "val_foreign": initial_foreign})).map_err(TrainError::io("writing", &log_path))?;
+        info!("step 0: validation MAE {:.4} RMSE {:.4} rel. {:.4}{}", m.mae, m.rmse, m.rel_mae, foreign_note(&initial_foreign));
     }
 
     let total = config.train.steps;
@@ -191,7 +372,11 @@ pub fn train(
     let bar = if options.quiet { ProgressBar::hidden() } else { ProgressBar::new(total as u64) };
     bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("template"));
     bar.set_position(state.step as u64);
+    let _shown = progress::show(&bar);
     let (mut first_loss, mut last_loss, mut nonfinite_run) = (None, None, 0usize);
+    // The weights of the last step whose loss was finite (before its update,
+    // which may be the one that diverged).
+    let mut last_finite: Option<RamDepth> = None;
     let start = Instant::now();
     let deadline = config.train.max_minutes.map(|m| m * 60.0);
     let gamma = config.optim.gamma as f32;
@@ -203,6 +388,9 @@ pub fn train(
         let step = state.step;
         let lr = config.schedule.lr(config.optim.lr, step, total);
         let batch = source.batch(step, &device)?;
+        // BatchNorm folds each forward's batch statistics into its running
+        // ones: a skipped step must take them back.
+        let statistics: Vec<_> = model.batch_norms().iter().map(|bn| bn.statistics()).collect();
         let prediction = model.forward(&batch.views, config.data.iterations, Upsampling::EveryIteration);
         let loss = sequence_loss(&prediction.depths, batch.gt, gamma);
         let loss_value = loss.clone().into_scalar::<f32>() as f64;
@@ -210,6 +398,9 @@ pub fn train(
         let norm = clip_global_norm(&model, &mut grads, config.optim.clip_norm);
         let finite = loss_value.is_finite() && norm.is_finite();
         if finite {
+            // A copy of its own (`valid` copies the running statistics, which
+            // a clone would share with the model).
+            last_finite = Some(model.valid());
             model = optim.step(lr, model, grads);
             if let Some(a) = &mut average {
                 a.update(&model);
@@ -218,11 +409,15 @@ pub fn train(
             first_loss.get_or_insert(loss_value);
             last_loss = Some(loss_value);
         } else {
+            for (bn, stats) in model.batch_norms().into_iter().zip(statistics) {
+                bn.restore_statistics(stats);
+            }
             state.skipped_steps += 1;
             nonfinite_run += 1;
-            bar.println(format!("warning: step {step}: non-finite loss {loss_value} or gradient norm {norm}; step skipped"));
+            warn!("step {step}: non-finite loss {loss_value} or gradient norm {norm}; step skipped");
             if nonfinite_run >= config.train.max_nonfinite {
-                let last_checkpoint = checkpoint::step_checkpoints(&ckpt_dir).pop();
+                let good = last_finite.as_ref().unwrap_or(&model);
+                let last_checkpoint = keep_last_finite(&run_dir, good, &device, model_config, &optim, &state, &run_toml, val, val_iterations)?;
                 return Err(TrainError::NonFinite { count: nonfinite_run, last_checkpoint });
             }
         }
@@ -230,37 +425,43 @@ pub fn train(
         let elapsed = start.elapsed().as_secs_f64();
         if state.step.is_multiple_of(config.train.log_every) || !finite {
             let line = LogLine { step: state.step, loss: finite.then_some(loss_value), lr, grad_norm: norm, seconds: elapsed, skipped: !finite };
-            writeln!(log, "{}", serde_json::to_string(&line).expect("log line")).ok();
+            writeln!(log, "{}", serde_json::to_string(&line).expect("log line")).map_err(TrainError::io("writing", &log_path))?;
         }
+        let speed = (state.step - first_step) as f64 * batch_items / elapsed.max(1e-9);
         bar.set_position(state.step as u64);
-        bar.set_message(format!(
-            "loss {loss_value:.4} lr {lr:.1e} |g| {norm:.3} {:.1} samples/s",
-            (state.step - first_step) as f64 * batch_items / elapsed.max(1e-9)
-        ));
+        bar.set_message(format!("loss {loss_value:.4} lr {lr:.1e} |g| {norm:.3} {speed:.1} samples/s"));
 
         let out_of_time = deadline.is_some_and(|d| elapsed >= d);
-        let last_step = state.step == end || out_of_time;
+        let last_step = state.step == total || out_of_time;
+        // `stop_after` stands for a kill right after that step's checkpoint.
+        let stopping = state.step == end && !last_step;
         if state.step.is_multiple_of(config.train.val_every) || last_step {
             let checked = validated(&model, &average);
             if let Some(m) = validate(&checked, val, val_iterations) {
                 let foreign = validate_foreign(&checked, val, val_iterations);
-                writeln!(log, "{}", serde_json::json!({"step": state.step, "seconds": elapsed, "val": m, "val_foreign": foreign})).ok();
-                let control = foreign.map_or(String::new(), |f| format!(" (foreign sources: MAE {:.4}, rel. {:.4})", f.mae, f.rel_mae));
-                bar.println(format!("step {}: validation MAE {:.4} RMSE {:.4} rel. {:.4}{control}", state.step, m.mae, m.rmse, m.rel_mae));
-                if state.best_mae.is_none_or(|(b, _)| m.mae < b) {
+                writeln!(log, "{}", serde_json::json!({"step": state.step, "seconds": elapsed, "val": m, "val_foreign": foreign}))
+                    .map_err(TrainError::io("writing", &log_path))?;
+                info!("step {}: validation MAE {:.4} RMSE {:.4} rel. {:.4}{}", state.step, m.mae, m.rmse, m.rel_mae, foreign_note(&foreign));
+                if state.best_mae.is_none_or(|(b, _)| m.mae < b) && m.mae.is_finite() {
                     state.best_mae = Some((m.mae, state.step));
                     checkpoint::save_checkpoint(&run_dir, "best", &checked, None, model_config, &optim, &state, &run_toml)?;
                 }
             }
             plot_curves(&log_path, &run_dir.join("loss.svg"))?;
         }
-        if state.step.is_multiple_of(config.train.checkpoint_every) || last_step {
-            let averaged = average.as_ref().map(|a| a.averaged(&model));
-            checkpoint::save_checkpoint(&ckpt_dir, &checkpoint::step_name(state.step), &model, averaged.as_ref(), model_config, &optim, &state, &run_toml)?;
-            checkpoint::prune(&ckpt_dir, config.train.keep_last)?;
+        if state.step.is_multiple_of(config.train.checkpoint_every) || last_step || stopping {
+            if weights_finite(&model) {
+                let averaged = average.as_ref().map(|a| a.averaged(&model));
+                let name = checkpoint::step_name(state.step);
+                checkpoint::save_checkpoint(&ckpt_dir, &name, &model, averaged.as_ref(), model_config, &optim, &state, &run_toml)?;
+                checkpoint::prune(&ckpt_dir, config.train.keep_last)?;
+                info!("step {}/{total}: checkpoint {name} (loss {loss_value:.4}, {speed:.1} samples/s)", state.step);
+            } else {
+                warn!("step {}: the weights are no longer finite; no checkpoint written", state.step);
+            }
         }
         if out_of_time {
-            bar.println(format!("time budget of {} min reached at step {}", config.train.max_minutes.unwrap_or(0.0), state.step));
+            info!("time budget of {} min reached at step {}", config.train.max_minutes.unwrap_or(0.0), state.step);
             break;
         }
     }
@@ -271,10 +472,13 @@ pub fn train(
     let best_validation = match state.best_mae {
         Some((_, step)) if step == state.step => final_validation.clone().map(|m| (step, m)),
         // From the saved weights: the run may have been resumed after it.
-        Some((_, step)) => {
-            let best = checkpoint::load_checkpoint_model(&run_dir.join("best"), model_config, &device)?;
-            validate(&best, val, val_iterations).map(|m| (step, m))
-        }
+        Some((_, step)) => match checkpoint::load_checkpoint_model(&run_dir.join("best"), model_config, &device) {
+            Ok(best) => validate(&best, val, val_iterations).map(|m| (step, m)),
+            Err(e) => {
+                warn!("the best checkpoint could not be re-measured: {}", crate::error::one_line(&e));
+                None
+            }
+        },
         None => None,
     };
     Ok(TrainReport {
@@ -291,6 +495,37 @@ pub fn train(
         oracle_constant: oracle_constant(val),
         run_dir,
     })
+}
+
+fn foreign_note(foreign: &Option<DepthMetrics>) -> String {
+    foreign.as_ref().map_or(String::new(), |f| format!(" (foreign sources: MAE {:.4}, rel. {:.4})", f.mae, f.rel_mae))
+}
+
+/// After a run of non-finite steps: saves the weights of the last finite
+/// step as `last-finite` if they are finite and validate to a finite error,
+/// else names the newest step checkpoint that does; `None` if none does.
+#[allow(clippy::too_many_arguments)]
+fn keep_last_finite(
+    run_dir: &Path,
+    good: &RamDepth,
+    device: &Device,
+    model_config: &RamDepthConfig,
+    optim: &ModuleOptimizer,
+    state: &TrainState,
+    run_toml: &str,
+    val: &[ValSample],
+    val_iterations: usize,
+) -> Result<Option<PathBuf>, TrainError> {
+    let sound = |m: &RamDepth| weights_finite(m) && validate(m, val, val_iterations).is_none_or(|v| v.mae.is_finite());
+    if sound(good) {
+        return checkpoint::save_checkpoint(run_dir, "last-finite", good, None, model_config, optim, state, run_toml).map(Some);
+    }
+    for ckpt in checkpoint::step_checkpoints(&run_dir.join("checkpoints")).into_iter().rev() {
+        if checkpoint::load_checkpoint_model(&ckpt, model_config, device).is_ok_and(|m| sound(&m)) {
+            return Ok(Some(ckpt));
+        }
+    }
+    Ok(None)
 }
 
 /// The oracle-constant reference over the validation samples.

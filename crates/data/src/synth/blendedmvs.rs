@@ -38,7 +38,7 @@ pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl R
             // rig's user would pick them; otherwise BlendedMVS's overlap score.
             let pairs = match config.rig {
                 Rig::Orbit => pair_entries(&scaled, &depths, 10),
-                Rig::GroundRing => pair_entries_by_distance(&scaled, 10),
+                Rig::GroundRing | Rig::GroundCloud => pair_entries_by_distance(&scaled, 10),
                 Rig::GroundTrack => pair_entries_to_the_right(&scaled, 10),
             };
             SynthScene { name, split: split_of(i, config.scenes), scale, views, pairs, low_res_depth: Vec::new() }

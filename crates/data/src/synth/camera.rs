@@ -157,12 +157,19 @@ pub enum Rig {
     /// a stereo rig; the last views, with fewer than two on their right,
     /// serve only as sources.
     GroundTrack,
+    /// The mast camera of [`Rig::GroundRing`] at random points of a ball
+    /// of radius [`CLOUD_RADIUS`] around the mast's top, with a common
+    /// heading: general camera motion. Each view's sources are its nearest
+    /// views, which lie on every side of it, with baselines sideways,
+    /// forwards and up or down; only the pose tells in which direction
+    /// along the epipolar line depth grows.
+    GroundCloud,
 }
 
 impl Rig {
     /// Whether the rig stands on a ground plane (needs ground-boxes scenes).
     pub fn needs_ground(self) -> bool {
-        matches!(self, Rig::GroundRing | Rig::GroundTrack)
+        matches!(self, Rig::GroundRing | Rig::GroundTrack | Rig::GroundCloud)
     }
 }
 
@@ -173,7 +180,8 @@ impl std::str::FromStr for Rig {
             "orbit" => Ok(Rig::Orbit),
             "ground-ring" | "ground_ring" => Ok(Rig::GroundRing),
             "ground-track" | "ground_track" => Ok(Rig::GroundTrack),
-            other => Err(format!("unknown rig `{other}`: expected orbit, ground-ring or ground-track")),
+            "ground-cloud" | "ground_cloud" => Ok(Rig::GroundCloud),
+            other => Err(format!("unknown rig `{other}`: expected orbit, ground-ring, ground-track or ground-cloud")),
         }
     }
 }
@@ -196,6 +204,11 @@ pub const RING_HEIGHT: f64 = 1.0;
 pub const RING_SIDE: f64 = 0.25;
 /// Distance between neighbouring views of [`Rig::GroundTrack`].
 pub const TRACK_STEP: f64 = 0.25;
+/// Radius of the ball the views of [`Rig::GroundCloud`] lie in.
+pub const CLOUD_RADIUS: f64 = 0.3;
+/// Least distance between two views of [`Rig::GroundCloud`]: no pair
+/// without a baseline.
+pub const CLOUD_MIN_BASELINE: f64 = 0.1;
 
 /// Views of one scene on `rig`.
 pub fn cluster(rig: Rig, views: usize, width: usize, height: usize, above_ground: bool, spread: f64, rng: &mut impl Rng) -> Cluster {
@@ -206,7 +219,41 @@ pub fn cluster(rig: Rig, views: usize, width: usize, height: usize, above_ground
         }
         Rig::GroundRing => ground_ring(views, width, height, rng),
         Rig::GroundTrack => ground_track(views, width, height, rng),
+        Rig::GroundCloud => ground_cloud(views, width, height, rng),
     }
+}
+
+/// [`Rig::GroundCloud`]: the ground is the plane z = 0.
+fn ground_cloud(views: usize, width: usize, height: usize, rng: &mut impl Rng) -> Cluster {
+    let yaw = rng.random_range(0.0..std::f64::consts::TAU);
+    let pitch: f64 = rng.random_range(0.22..0.30);
+    let k = pinhole(width, height, 60.0, (0.0, 0.0));
+    let mut centres: Vec<V3> = Vec::with_capacity(views);
+    // Uniform in the ball, by rejection; a point too near an earlier view
+    // is drawn again (a bounded number of times: the ball holds dozens).
+    for _ in 0..views {
+        let mut centre = [0.0, 0.0, RING_HEIGHT];
+        for _ in 0..1000 {
+            let p: V3 = std::array::from_fn(|_| rng.random_range(-CLOUD_RADIUS..CLOUD_RADIUS));
+            let inside = p.iter().map(|v| v * v).sum::<f64>() <= CLOUD_RADIUS * CLOUD_RADIUS;
+            let c = [p[0], p[1], RING_HEIGHT + p[2]];
+            let apart = centres.iter().all(|q| (0..3).map(|j| (q[j] - c[j]).powi(2)).sum::<f64>() >= CLOUD_MIN_BASELINE * CLOUD_MIN_BASELINE);
+            centre = c;
+            if inside && apart {
+                break;
+            }
+        }
+        centres.push(centre);
+    }
+    let cameras = centres
+        .into_iter()
+        .map(|c| {
+            let (y, p): (f64, f64) = (yaw + rng.random_range(-0.02..0.02), pitch + rng.random_range(-0.01..0.01));
+            mast_camera(c, y, p, k, width, height)
+        })
+        .collect();
+    let ahead = |d: f64| [d * yaw.cos(), d * yaw.sin(), 0.0];
+    Cluster { cameras, focus: vec![ahead(2.5), ahead(5.0)], ground: Some(0.0) }
 }
 
 /// Heading (yaw) and pitch of a mast camera, a per-view jitter added by the
@@ -317,6 +364,38 @@ mod tests {
     use crate::geometry::{project, transform_point};
     use rand::SeedableRng;
 
+    /// The cloud rig's nearest neighbours lie on every side of a view, in
+    /// its own camera frame: left and right, above and below, in front and
+    /// behind, and never closer than the least baseline.
+    #[test]
+    fn the_cloud_rig_has_sources_on_every_side() {
+        let mut rng = crate::rng::SeededRng::seed_from_u64(11);
+        let mut signs = [[false; 2]; 3];
+        for _ in 0..4 {
+            let Cluster { cameras, ground, .. } = cluster(Rig::GroundCloud, 8, 160, 120, true, 0.55, &mut rng);
+            assert_eq!(ground, Some(0.0));
+            for (i, c) in cameras.iter().enumerate() {
+                let mut others: Vec<(f64, [f64; 3])> = cameras
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != i)
+                    .map(|(_, o)| {
+                        let p = transform_point(&c.e, o.centre());
+                        (p.iter().map(|v| v * v).sum::<f64>().sqrt(), p)
+                    })
+                    .collect();
+                others.sort_by(|a, b| a.0.total_cmp(&b.0));
+                assert!(others[0].0 >= CLOUD_MIN_BASELINE - 1e-9, "views {} apart", others[0].0);
+                for (_, p) in &others[..3] {
+                    for axis in 0..3 {
+                        signs[axis][(p[axis] > 0.0) as usize] = true;
+                    }
+                }
+            }
+        }
+        assert_eq!(signs, [[true; 2]; 3], "sources on one side only along some axis");
+    }
+
     #[test]
     fn look_at_puts_the_target_at_the_principal_point_upright() {
         let k = pinhole(160, 128, 60.0, (0.0, 0.0));
@@ -344,7 +423,7 @@ mod tests {
 
     #[test]
     fn stereo_partner_is_to_the_right_with_baseline_in_tx() {
-        let mut rng = rand::rngs::StdRng::seed_from_u64(2);
+        let mut rng = crate::rng::SeededRng::seed_from_u64(2);
         let (cams, _) = trajectory(3, 64, 48, &mut rng);
         let right = stereo_partner(&cams[1], 0.3);
         let (cl, cr) = (cams[1].centre(), right.centre());
@@ -355,7 +434,7 @@ mod tests {
 
     #[test]
     fn rigs_look_at_their_region() {
-        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let mut rng = crate::rng::SeededRng::seed_from_u64(5);
         let (cams, target) = orbit_cluster(6, 160, 128, false, 0.55, &mut rng);
         for c in &cams {
             let (u, v) = project(&c.k, transform_point(&c.e, target)).unwrap();
@@ -369,7 +448,7 @@ mod tests {
 
     #[test]
     fn ground_ring_views_share_height_heading_and_neighbour_distance() {
-        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        let mut rng = crate::rng::SeededRng::seed_from_u64(9);
         let Cluster { cameras, focus, ground } = cluster(Rig::GroundRing, 6, 160, 120, true, 0.55, &mut rng);
         assert_eq!(ground, Some(0.0));
         let centres: Vec<V3> = cameras.iter().map(Camera::centre).collect();

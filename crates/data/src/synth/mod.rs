@@ -21,7 +21,7 @@ pub mod unreal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use rand::rngs::StdRng;
+use crate::rng::SeededRng;
 use rand::{Rng, SeedableRng};
 
 pub use camera::{Camera, Rig};
@@ -290,7 +290,7 @@ fn check(config: &SynthConfig) -> Result<()> {
 /// Renders a dataset in memory.
 pub fn generate(format: Format, config: &SynthConfig) -> Result<SynthDataset> {
     check(config)?;
-    let mut rng = StdRng::seed_from_u64(config.seed ^ 0x5E_ED0F_DA7A);
+    let mut rng = SeededRng::seed_from_u64(config.seed ^ 0x5E_ED0F_DA7A);
     let range = config.scale_range.unwrap_or(format.default_scale_range());
     let scenes = match format {
         Format::BlendedMvs => blendedmvs::generate(config, range, &mut rng),

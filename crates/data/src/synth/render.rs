@@ -147,7 +147,7 @@ mod tests {
     use rand::SeedableRng;
 
     fn wall_scene() -> Scene {
-        let tex = Texture::random(&mut rand::rngs::StdRng::seed_from_u64(3), 6.0);
+        let tex = Texture::random(&mut crate::rng::SeededRng::seed_from_u64(3), 6.0);
         let b = OrientedBox { centre: [0.0, 0.0, 0.0], rot: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], half: [10.0, 10.0, 10.0] };
         Scene { objects: vec![Object { shape: Shape::Room(b), texture: tex }], light: [0.0, 0.0, 1.0] }
     }
