@@ -86,7 +86,7 @@ pub fn check(what: impl Into<String>, need: u128, max: Option<u128>) -> Result<(
 
 /// GiB as bytes (for a `--max-memory` given in GiB); `None` unless finite and positive.
 pub fn gib_to_bytes(gib: f64) -> Option<u128> {
-    (gib.is_finite() && gib > 0.0).then(|| (gib * (1u64 << 30) as f64) as u128)
+    (gib.is_finite() && gib > 0.0).then_some((gib * (1u64 << 30) as f64) as u128)
 }
 
 /// `bytes` as "12.3 GiB".

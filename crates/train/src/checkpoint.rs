@@ -164,6 +164,15 @@ pub fn damage(ckpt: &Path) -> Option<String> {
     None
 }
 
+/// [`damage`] as an error, so that a checkpoint known to be damaged is
+/// never parsed.
+pub fn refuse_damaged(ckpt: &Path) -> Result<(), TrainError> {
+    match damage(ckpt) {
+        Some(why) if ckpt.join(MANIFEST).is_file() => Err(TrainError::DamagedCheckpoint { path: ckpt.to_path_buf(), why }),
+        _ => Ok(()),
+    }
+}
+
 /// Moves a damaged checkpoint into `QUARANTINE/` beside it (never deletes
 /// it) and returns where it went.
 pub fn quarantine(ckpt: &Path) -> Result<PathBuf, TrainError> {
@@ -257,6 +266,7 @@ pub fn load_checkpoint_model(ckpt: &Path, config: &RamDepthConfig, device: &Devi
     if !ckpt.exists() {
         return Err(TrainError::NoCheckpoint { path: ckpt.to_path_buf() });
     }
+    refuse_damaged(ckpt)?;
     check_config(ckpt, config)?;
     load_model_file(&ckpt.join(MODEL), config, device)
 }
@@ -286,6 +296,7 @@ fn load_model_file(path: &Path, config: &RamDepthConfig, device: &Device) -> Res
 /// each parameter's state to that parameter's device at the next step, so
 /// the training device needs no pinning here.
 pub fn load_checkpoint_state(ckpt: &Path, optimizer: ModuleOptimizer) -> Result<(ModuleOptimizer, TrainState), TrainError> {
+    refuse_damaged(ckpt)?;
     let path = ckpt.join(OPTIMIZER);
     let optimizer = optimizer.load(&path).map_err(|source| TrainError::OptimizerRecord { action: "loading", path, source })?;
     Ok((optimizer, load_state(ckpt)?))

@@ -32,6 +32,8 @@ pub enum TrainError {
     },
     #[error("{}: no such checkpoint", path.display())]
     NoCheckpoint { path: PathBuf },
+    #[error("{}: damaged checkpoint ({why})", path.display())]
+    DamagedCheckpoint { path: PathBuf, why: String },
     #[error("{}: checkpoint of another model: {message}", path.display())]
     ConfigMismatch { path: PathBuf, message: String },
     /// A model record (burnpack) that could not be saved or loaded.

@@ -1,4 +1,5 @@
-//! Every parser of the data layer against hostile bytes: random lengths and
+//! Every parser against hostile bytes (the data layer's formats, run
+//! configs and checkpoints): random lengths and
 //! contents, and mutations (single bytes, runs of digits, 8-byte integers)
 //! and truncations of valid files, from a seeded xorshift generator. No input
 //! may panic (checked with `catch_unwind`), and none may allocate more than
@@ -21,6 +22,8 @@
 //!   and the decoded pixels, their RGB conversion and the f32 image together
 //!   take at most 32 bytes per decoded byte (1 byte per grey pixel becomes 3
 //!   bytes of RGB and 12 of f32, plus the decoders' working buffers).
+//! * checkpoint files: at most `64·n + 64 MiB`, the MiB for the model and
+//!   optimizer state a load builds whatever the file holds.
 //!
 //! Without the header checks a few hundred bytes claiming 2³¹×2³¹ pixels, a
 //! shape of (2⁶², 4) or 10¹² views overflow, abort, or allocate gigabytes.
@@ -363,4 +366,99 @@ fn images_and_exr() {
     let exr = dir.path().join("d.exr");
     write_exr_depth(&exr, 7, 5, &(0..35).map(|i| i as f32 * 0.5).collect::<Vec<f32>>()).unwrap();
     fuzz_bytes("exr", &[std::fs::read(&exr).unwrap()], image_bound, |b| drop(decode_exr_depth(b, p())));
+}
+
+/// Run configs: the shipped ones mutated. None panics, and whatever parses
+/// passes the range checks.
+#[test]
+fn run_configs() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let mut seeds: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .map(|p| std::fs::read_to_string(p).unwrap())
+        .collect();
+    seeds.sort();
+    fuzz_text("run config", &seeds, |t| {
+        if let Ok(c) = ramdepth_train::config::RunConfig::from_toml(t, p()) {
+            c.check_values().expect("a config that parses passes its range checks");
+        }
+    });
+}
+
+/// The bound of a checkpoint file: loading builds the model (and its
+/// optimizer state), whatever the file holds, so a fixed 64 MiB covers that
+/// besides the plain formats' 64 bytes per byte.
+fn checkpoint_bound(n: usize) -> usize {
+    64 * n + 64 * MIB
+}
+
+/// A tiny model's checkpoint after one AdamW step, each of its files
+/// mutated in turn with its manifest removed (so that the bytes reach the
+/// parsers, as in a checkpoint written before manifests): no load panics
+/// or allocates beyond the bound; with the manifest kept, every mutation is
+/// refused before parsing.
+#[test]
+fn checkpoints() {
+    use burn::module::Module;
+    use burn::optim::{AdamWConfig, GradientsParams};
+    use burn::tensor::Device;
+    use ramdepth_model::{RamDepthConfig, Upsampling};
+    use ramdepth_train::checkpoint::{checkpoint_model_config, damage, load_checkpoint_model, load_checkpoint_state, save_checkpoint, TrainState};
+
+    // Outside the measured calls too, nothing may allocate while another
+    // test measures: the counters are process-wide.
+    let serial = || SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let setup = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::flex().autodiff();
+    let config = RamDepthConfig::tiny();
+    let model = config.init(&device);
+    let views = ramdepth_model::Views::random(2, 32, 40, &device);
+    let loss = model.forward(&views, 2, Upsampling::LastOnly).depths.pop().unwrap().mean();
+    let grads = GradientsParams::from_grads(loss.backward(), &model);
+    let mut optim = AdamWConfig::new().init();
+    let model = optim.step(1e-3, model, grads);
+    let state = TrainState { step: 1, seed: 0, best_mae: None, skipped_steps: 0 };
+    let original = save_checkpoint(dir.path(), "original", &model, None, &config, &optim, &state, "name = \"x\"\n").unwrap();
+    let inner = Device::flex();
+    let load_all = |ckpt: &Path| {
+        let _ = damage(ckpt);
+        let _ = checkpoint_model_config(ckpt);
+        let _ = load_checkpoint_model(ckpt, &config, &inner).map(|m| m.num_params());
+        let _ = load_checkpoint_state(ckpt, AdamWConfig::new().init()).map(|(_, s)| s.step);
+    };
+    drop(setup);
+    for file in ["model.bpk", "optimizer.bpk", "state.json", "model_config.json"] {
+        let guard = serial();
+        let seeds = vec![std::fs::read(original.join(file)).unwrap()];
+        let bare = dir.path().join(format!("bare-{file}"));
+        copy_dir(&original, &bare);
+        std::fs::remove_file(bare.join("manifest.json")).unwrap();
+        drop(guard);
+        fuzz::<Vec<u8>>(&format!("checkpoint {file}"), &seeds, 150, checkpoint_bound, |bytes| {
+            std::fs::write(bare.join(file), bytes).unwrap();
+            load_all(&bare);
+        });
+        // With the manifest: refused, named, before any parser sees it.
+        let _guard = serial();
+        let kept = dir.path().join(format!("kept-{file}"));
+        copy_dir(&original, &kept);
+        let mut bytes = seeds[0].clone();
+        bytes[seeds[0].len() / 2] ^= 0x55;
+        std::fs::write(kept.join(file), &bytes).unwrap();
+        let why = damage(&kept).unwrap_or_else(|| panic!("a flipped byte in {file} went unnoticed"));
+        assert!(why.contains(file), "{why}");
+        let e = load_checkpoint_model(&kept, &config, &inner).unwrap_err().to_string();
+        assert!(e.contains("damaged checkpoint"), "{e}");
+    }
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let path = entry.unwrap().path();
+        std::fs::copy(&path, to.join(path.file_name().unwrap())).unwrap();
+    }
 }
