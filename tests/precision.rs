@@ -10,7 +10,7 @@ use ramdepth_train::trainer::StartOptions;
 fn bf16_training_runs_in_bf16_and_learns() {
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = training_config(dir.path(), &dir.path().join("data"), "bf16", 40, 40);
-    cfg.precision = "bf16".into();
+    cfg.precision = ramdepth_train::config::Precision::Bf16;
     let device = cfg.inner_device().unwrap();
     assert_eq!(device.settings().float_dtype, FloatDType::BF16);
     assert_eq!(ramdepth_model::RamDepthConfig::tiny().init(&device).update.head1.weight.val().dtype(), DType::BF16);

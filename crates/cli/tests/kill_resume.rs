@@ -94,24 +94,31 @@ fn final_parameters(config: &Path) -> Vec<f32> {
     flat.0
 }
 
+/// The highest step in a run's metrics log (0 before the first).
+fn logged_step(run: &Path) -> usize {
+    let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap_or_default();
+    text.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?["step"].as_u64()).max().unwrap_or(0) as usize
+}
+
 #[test]
 fn killed_at_random_moments_and_resumed_it_ends_as_an_uninterrupted_run() {
     let tmp = tempfile::tempdir().unwrap();
     let whole = write_config(tmp.path(), "whole");
-    let start = Instant::now();
     run_to_end(&whole, false);
-    let whole_time = start.elapsed().as_secs_f64();
 
     let killed = write_config(tmp.path(), "killed");
-    let checkpoints = tmp.path().join("runs/killed/checkpoints");
-    // Kill moments spread over the first 60 % of a whole run's length (a
-    // resumed run has less left to do), from a fixed sequence so that a
-    // failure reproduces; then one run left to finish.
+    let run = tmp.path().join("runs/killed");
+    let checkpoints = run.join("checkpoints");
+    // Each try is killed a few milliseconds after its log reaches the next
+    // of these steps: right after a step, inside a checkpoint write (every
+    // even step), inside a validation (every fifth) or in the next forward,
+    // as the delay falls. The delays come from a fixed sequence, so that a
+    // failure reproduces; then one run is left to finish.
     let mut state = 0x2545_F491u32;
     let mut kills = 0;
-    for _ in 0..8 {
+    for target in [3, 6, 10, 14, 19, 23, 27] {
         state = state.wrapping_mul(1_103_515_245).wrapping_add(12_345);
-        let fraction = 0.1 + 0.5 * ((state >> 8) % 1000) as f64 / 1000.0;
+        let delay = Duration::from_millis(u64::from((state >> 8) % 40));
         let resume = !step_checkpoints(&checkpoints).is_empty();
         let mut c = ramdepth();
         c.args(["train", "--quiet", "--config"]).arg(&killed);
@@ -119,10 +126,11 @@ fn killed_at_random_moments_and_resumed_it_ends_as_an_uninterrupted_run() {
             c.arg("--resume");
         }
         let mut child = c.spawn().unwrap();
-        let deadline = Instant::now() + Duration::from_secs_f64(whole_time * fraction);
-        while Instant::now() < deadline && child.try_wait().unwrap().is_none() {
-            std::thread::sleep(Duration::from_millis(10));
+        let give_up = Instant::now() + Duration::from_secs(120);
+        while logged_step(&run) < target && child.try_wait().unwrap().is_none() && Instant::now() < give_up {
+            std::thread::sleep(Duration::from_millis(1));
         }
+        std::thread::sleep(delay);
         if let Some(status) = child.try_wait().unwrap() {
             let mut stderr = String::new();
             std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
@@ -135,13 +143,13 @@ fn killed_at_random_moments_and_resumed_it_ends_as_an_uninterrupted_run() {
     }
     let resume = !step_checkpoints(&checkpoints).is_empty();
     run_to_end(&killed, resume);
-    assert!(kills >= 3, "only {kills} kills landed: the run is faster than the schedule assumes");
+    assert!(kills >= 5, "only {kills} kills landed before the run finished");
 
     let (a, b) = (final_parameters(&whole), final_parameters(&killed));
     let diff = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
     assert!(a.len() == b.len() && diff <= 1e-6, "after {kills} kills the parameters differ by {diff}");
     let (whole_losses, whole_vals) = metrics(&tmp.path().join("runs/whole"));
-    let (killed_losses, killed_vals) = metrics(&tmp.path().join("runs/killed"));
+    let (killed_losses, killed_vals) = metrics(&run);
     assert_eq!(whole_losses, killed_losses, "after {kills} kills: the losses, step by step");
     assert_eq!(whole_vals, killed_vals, "after {kills} kills: the validations");
 }

@@ -14,7 +14,7 @@ pub enum DataError {
         path: PathBuf,
     },
     /// Any other I/O failure on a file.
-    #[error("{}: {source}", path.display())]
+    #[error("{}", path.display())]
     Io {
         /// The file or folder.
         path: PathBuf,

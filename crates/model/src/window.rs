@@ -271,3 +271,46 @@ mod tests {
         assert!(low.iter().all(|&s| s == SPACING_RANGE.0) && high.iter().all(|&s| s == SPACING_RANGE.1), "{low:?} {high:?}");
     }
 }
+
+#[cfg(test)]
+mod model_tests {
+    use burn::module::{Module, ModuleVisitor, Param};
+    use burn::tensor::{Device, Tensor, TensorData};
+
+    use super::Window;
+    use crate::config::RamDepthConfig;
+    use crate::model::{Upsampling, Views};
+
+    /// The whole network with the epipolar window, trained one step on
+    /// degenerate views: a source with no baseline, one moved straight
+    /// forward (its epipole inside the image) and one behind the
+    /// reference's points. Every gradient is finite.
+    #[test]
+    fn gradients_stay_finite_on_degenerate_views() {
+        let device = Device::flex().autodiff();
+        let config = RamDepthConfig::tiny().with_initial_step(Some(0.5)).with_window(Some(Window::Epipolar)).with_epipolar_step(Some(0.1));
+        let model = config.init(&device);
+        let mut views = Views::random(3, 32, 40, &device);
+        let pose = |t: [f32; 3]| [1.0, 0.0, 0.0, t[0], 0.0, 1.0, 0.0, t[1], 0.0, 0.0, 1.0, t[2], 0.0, 0.0, 0.0, 1.0];
+        let poses: Vec<f32> = [pose([0.0, 0.0, 0.0]), pose([0.0, 0.0, -0.5]), pose([0.3, 0.0, -50.0])].concat();
+        views.poses = Tensor::from_data(TensorData::new(poses, [1, 3, 4, 4]), &device);
+        let prediction = model.forward(&views, 6, Upsampling::EveryIteration);
+        let loss = prediction.depths.into_iter().map(|d| d.abs().mean()).reduce(|a, b| a + b).unwrap();
+        let grads = loss.backward();
+        struct Finite<'a>(&'a burn::tensor::Gradients, usize, Vec<String>);
+        impl ModuleVisitor for Finite<'_> {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                if let Some(g) = param.val().grad(self.0) {
+                    self.1 += 1;
+                    if !g.try_to_vec_as::<f32>().unwrap().iter().all(|v| v.is_finite()) {
+                        self.2.push(format!("{:?}", param.id));
+                    }
+                }
+            }
+        }
+        let mut check = Finite(&grads, 0, Vec::new());
+        model.visit(&mut check);
+        assert!(check.1 > 20, "gradients reached {} parameters", check.1);
+        assert!(check.2.is_empty(), "non-finite gradients: {:?}", check.2);
+    }
+}

@@ -20,8 +20,8 @@ pub struct RunConfig {
     /// Float precision: `f32` (default), `bf16` or `f16`, where the device
     /// computes in it. burn 0.22 has no autocast, so this is the precision
     /// of everything, weights and AdamW state included.
-    #[serde(default = "default_precision")]
-    pub precision: String,
+    #[serde(default)]
+    pub precision: Precision,
     #[serde(default = "default_output")]
     pub output_dir: PathBuf,
     #[serde(default)]
@@ -35,12 +35,58 @@ pub struct RunConfig {
     pub train: TrainSection,
 }
 
+/// The float type a run computes in (closed set: a typo is a parse error
+/// naming the key and the choices).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    F32,
+    Bf16,
+    F16,
+}
+
+impl Precision {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+            Precision::F16 => "f16",
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The model presets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// The published network.
+    Paper,
+    /// The small network of the parity fixture and the tests.
+    Tiny,
+}
+
+impl std::fmt::Display for Preset {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Preset::Paper => "paper",
+            Preset::Tiny => "tiny",
+        })
+    }
+}
+
 /// A preset plus overrides of its fields.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelSection {
     /// `paper` or `tiny`.
-    pub preset: String,
+    pub preset: Preset,
     pub deformable: Option<bool>,
     pub convex_upsampling: Option<bool>,
     pub radius: Option<usize>,
@@ -55,8 +101,10 @@ pub struct ModelSection {
 
 impl ModelSection {
     pub fn resolve(&self) -> Result<RamDepthConfig, InvalidValue> {
-        let mut c = RamDepthConfig::preset(&self.preset)
-            .ok_or_else(|| InvalidValue(format!("model.preset: unknown preset `{}` (expected `paper` or `tiny`)", self.preset)))?;
+        let mut c = match self.preset {
+            Preset::Paper => RamDepthConfig::paper(),
+            Preset::Tiny => RamDepthConfig::tiny(),
+        };
         if let Some(v) = self.deformable {
             c.deformable = v;
         }
@@ -72,8 +120,10 @@ impl ModelSection {
             }
             c.initial_step = Some(v);
         }
-        if let Some(window) = self.window {
-            c.window = Some(window);
+        // The image window is the preset's `None`, so that configs naming it
+        // match checkpoints from before the option.
+        if self.window == Some(ramdepth_model::window::Window::Epipolar) {
+            c.window = self.window;
         }
         if let Some(v) = self.epipolar_step {
             if !(v.is_finite() && v > 0.0 && v <= 1.0) {
@@ -257,9 +307,6 @@ pub struct TrainSection {
 pub fn default_device() -> String {
     "flex".into()
 }
-fn default_precision() -> String {
-    "f32".into()
-}
 fn default_output() -> PathBuf {
     "runs".into()
 }
@@ -360,9 +407,6 @@ impl RunConfig {
         if !ramdepth_model::device::DEVICE_NAMES.contains(&config.device.as_str()) {
             return Err(err(format!("device: unknown device `{}` (expected one of {:?})", config.device, ramdepth_model::device::DEVICE_NAMES)));
         }
-        if !ramdepth_model::device::PRECISIONS.contains(&config.precision.as_str()) {
-            return Err(err(format!("precision: unknown precision `{}` (expected one of {:?})", config.precision, ramdepth_model::device::PRECISIONS)));
-        }
         Ok(config)
     }
 
@@ -439,7 +483,7 @@ impl RunConfig {
 
     /// The (inner, non-autodiff) device at the configured precision.
     pub fn inner_device(&self) -> Result<burn::tensor::Device, TrainError> {
-        Ok(ramdepth_model::device::device_with_precision(&self.device, &self.precision)?)
+        Ok(ramdepth_model::device::device_with_precision(&self.device, self.precision.as_str())?)
     }
 
     pub fn to_toml(&self) -> String {
