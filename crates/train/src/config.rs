@@ -637,6 +637,22 @@ checkpoint_every = 5
         assert!(e.contains("data.generate.views"), "{e}");
     }
 
+    /// `window = "image"` is the preset's own setting (so its checkpoints
+    /// match those from before the option); `epipolar` is recorded; the
+    /// spacing needs the epipolar window; a typo names the key.
+    #[test]
+    fn the_window_resolves_into_the_model_config() {
+        use ramdepth_model::window::Window;
+        let with = |lines: &str| RunConfig::from_toml(&GOOD.replace("preset = \"tiny\"", &format!("preset = \"tiny\"\n{lines}")), Path::new("w.toml"));
+        assert_eq!(with("window = \"image\"").unwrap().model.resolve().unwrap(), RamDepthConfig::tiny());
+        let epipolar = with("window = \"epipolar\"\nepipolar_step = 0.1").unwrap().model.resolve().unwrap();
+        assert_eq!((epipolar.window, epipolar.epipolar_step), (Some(Window::Epipolar), Some(0.1)));
+        let e = with("epipolar_step = 0.1").unwrap_err().to_string();
+        assert!(e.contains("model.epipolar_step"), "{e}");
+        let e = chain(&with("window = \"epipolr\"").unwrap_err());
+        assert!(e.contains("window") && e.contains("w.toml"), "{e}");
+    }
+
     #[test]
     fn wrong_type_is_an_error() {
         let bad = GOOD.replace("sources = 2", "sources = \"two\"");
