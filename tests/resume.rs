@@ -10,10 +10,9 @@
 //! shares the pool) pins rayon to one thread; resuming itself adds no
 //! difference at all.
 
-use burn::module::Module;
 use burn::tensor::Device;
 use ramdepth_model::RamDepth;
-use ramdepth_tests::{logged_losses, train_quietly, training_config};
+use ramdepth_tests::{flat_parameters, logged_losses, train_quietly, training_config};
 use ramdepth_train::checkpoint::{load_checkpoint_average, load_checkpoint_model, step_checkpoints};
 use ramdepth_train::config::RunConfig;
 use ramdepth_train::trainer::{train, StartOptions, TrainReport};
@@ -131,21 +130,7 @@ fn a_best_folder_lost_between_two_renames_is_restored() {
 }
 
 fn parameters(model: &RamDepth) -> Vec<(String, Vec<f32>)> {
-    ramdepth_model::weights::state_shapes(model).keys().cloned().zip(flat(model)).collect()
-}
-
-fn flat(model: &RamDepth) -> Vec<Vec<f32>> {
-    use burn::module::{ModuleVisitor, Param};
-    use burn::tensor::Tensor;
-    struct V(Vec<Vec<f32>>);
-    impl ModuleVisitor for V {
-        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
-            self.0.push(p.val().try_to_vec_as::<f32>().unwrap());
-        }
-    }
-    let mut v = V(Vec::new());
-    model.visit(&mut v);
-    v.0
+    ramdepth_model::weights::state_shapes(model).keys().cloned().zip(flat_parameters(model)).collect()
 }
 
 #[test]

@@ -179,6 +179,21 @@ pub fn train_quietly(cfg: &RunConfig, options: StartOptions) -> TrainReport {
     train(cfg, &model_config, &mut source, &val, &StartOptions { quiet: true, ..options }).unwrap()
 }
 
+/// Every float the model visits (weights and BatchNorm running statistics),
+/// tensor by tensor in visiting order.
+pub fn flat_parameters(model: &ramdepth_model::RamDepth) -> Vec<Vec<f32>> {
+    use burn::module::{Module, ModuleVisitor, Param};
+    struct Flat(Vec<Vec<f32>>);
+    impl ModuleVisitor for Flat {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            self.0.push(p.val().try_to_vec_as::<f32>().unwrap());
+        }
+    }
+    let mut flat = Flat(Vec::new());
+    model.visit(&mut flat);
+    flat.0
+}
+
 /// The per-step losses of a run's metrics log.
 pub fn logged_losses(run_dir: &Path) -> Vec<f64> {
     std::fs::read_to_string(run_dir.join("metrics.jsonl"))

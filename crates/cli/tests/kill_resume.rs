@@ -19,41 +19,10 @@ fn ramdepth() -> Command {
 }
 
 fn write_config(dir: &Path, name: &str) -> PathBuf {
-    let text = format!(
-        r#"name = "{name}"
-output_dir = "{out}"
-seed = 5
-[model]
-preset = "tiny"
-[data]
-kind = "blendedmvs"
-root = "{data}"
-height = 64
-width = 80
-sources = 2
-iterations = 4
-val_iterations = 4
-val_samples = 2
-[data.generate]
-scenes = 3
-views = 5
-height = 64
-width = 80
-seed = 3
-[optim]
-lr = 1e-3
-[train]
-steps = 30
-val_every = 5
-checkpoint_every = 2
-keep_last = 20
-log_every = 1
-"#,
-        out = dir.join("runs").display(),
-        data = dir.join("data").display()
-    );
+    let mut config = ramdepth_tests::training_config(&dir.join("runs"), &dir.join("data"), name, 30, 2);
+    config.train.val_every = 5;
     let path = dir.join(format!("{name}.toml"));
-    std::fs::write(&path, text).unwrap();
+    std::fs::write(&path, config.to_toml()).unwrap();
     path
 }
 
@@ -80,18 +49,7 @@ fn final_parameters(config: &Path) -> Vec<f32> {
     let mc = config.model.resolve().unwrap();
     let last = step_checkpoints(&config.run_dir().join("checkpoints")).pop().expect("a final checkpoint");
     let model = load_checkpoint_model(&last, &mc, &Device::flex()).unwrap();
-    use burn::module::{Module, ModuleVisitor, Param};
-    use burn::tensor::Tensor;
-    // Weights and BatchNorm running statistics alike.
-    struct Flat(Vec<f32>);
-    impl ModuleVisitor for Flat {
-        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
-            self.0.extend(p.val().try_to_vec_as::<f32>().unwrap());
-        }
-    }
-    let mut flat = Flat(Vec::new());
-    model.visit(&mut flat);
-    flat.0
+    ramdepth_tests::flat_parameters(&model).concat()
 }
 
 /// The highest step in a run's metrics log (0 before the first).
