@@ -19,8 +19,12 @@ fn peak_mib() -> f64 {
     kb / 1024.0
 }
 
+/// One measurement at a time: the peak is the process's.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn inference_memory_does_not_grow_with_iterations() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let device = Device::flex();
     let model = RamDepthConfig::paper().init(&device);
     let views = random_views(2, 256, 320, &device);
@@ -35,4 +39,51 @@ fn inference_memory_does_not_grow_with_iterations() {
     // One iteration's activations at 32×40 are ≈ 15 MiB for the paper
     // config; keeping 35 more would add ≈ 500 MiB.
     assert!(long - short < 100.0, "peak grew from {short:.0} MiB (5 iterations) to {long:.0} MiB (40)");
+}
+
+fn resident_mib() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    let kb: f64 = status.lines().find_map(|l| l.strip_prefix("VmRSS:")).unwrap().trim().trim_end_matches("kB").trim().parse().unwrap();
+    kb / 1024.0
+}
+
+/// The memory estimate that refuses oversized runs and predictions
+/// (`ramdepth_model::memory`) against the measured rise of the peak
+/// resident set, each case measured once in a fresh shape: it must not
+/// fall short of the measurement, nor exceed eight times it (plus 64 MiB of
+/// fixed costs). It is meant to refuse what cannot fit, leaning high; the
+/// figures it printed at `88ec636` are in BENCHMARKS.md ("Peak memory").
+#[test]
+fn the_memory_estimate_covers_the_measured_peak() {
+    use burn::module::Module;
+    use ramdepth_model::memory::{estimate_bytes, Work};
+    use ramdepth_model::Upsampling;
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let cases = [
+        ("tiny, training, 192×256, 2 sources, 8 iterations", RamDepthConfig::tiny(), 192, 256, 2, 8, Work::Training),
+        ("paper, inference, 384×512, 2 sources, 10 iterations", RamDepthConfig::paper(), 384, 512, 2, 10, Work::Inference),
+        ("paper, training, 128×160, 2 sources, 6 iterations", RamDepthConfig::paper(), 128, 160, 2, 6, Work::Training),
+    ];
+    for (what, cfg, h, w, sources, iterations, work) in cases {
+        let device = if work == Work::Training { Device::flex().autodiff() } else { Device::flex() };
+        let model = cfg.init(&device);
+        let views = random_views(sources, h, w, &device);
+        let base = resident_mib();
+        reset_peak();
+        match work {
+            Work::Inference => {
+                let _ = model.infer(&views, iterations).depth().into_data();
+            }
+            Work::Training => {
+                let p = model.forward(&views, iterations, Upsampling::EveryIteration);
+                let loss = p.depths.into_iter().map(|d| d.abs().mean()).reduce(|a, b| a + b).unwrap();
+                let _ = loss.backward();
+            }
+        }
+        let used = peak_mib() - base;
+        let estimate = estimate_bytes(&cfg, h, w, sources, iterations, 1, work) as f64 / (1u64 << 20) as f64;
+        eprintln!("{what}: measured {used:.0} MiB, estimated {estimate:.0} MiB ({} parameters)", model.num_params());
+        assert!(estimate >= used, "{what}: the estimate {estimate:.0} MiB falls short of the measured {used:.0} MiB");
+        assert!(estimate <= 8.0 * used + 64.0, "{what}: the estimate {estimate:.0} MiB is over eight times the measured {used:.0} MiB");
+    }
 }

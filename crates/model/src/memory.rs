@@ -5,7 +5,10 @@
 //! all-pairs correlation volumes, the encoders' feature maps and, in
 //! training, every iteration's activations kept for the backward pass. It
 //! leans high (each retained tensor counted with its gradient); the test in
-//! `tests/memory.rs` holds it between the measured peak and a few times it.
+//! `tests/memory.rs` holds it between the measured rise of the peak resident
+//! set and eight times it: 1.4–2.5× when measured first in a process, up to
+//! about 7× once the allocator's pools are warm (BENCHMARKS.md, "Peak
+//! memory").
 
 use crate::config::RamDepthConfig;
 use crate::geometry::SCALE;
@@ -27,8 +30,7 @@ pub fn estimate_bytes(cfg: &RamDepthConfig, height: usize, width: usize, sources
     let full = height as u128 * width as u128;
     let p = (height / SCALE) as u128 * (width / SCALE) as u128;
     // Encoder maps: the stem and first stage at 1/2, then 1/4 and 1/8;
-    // per view, about four maps of each stage's width at once (inference)
-    // or eight per stage kept for the backward (training).
+    // in training, about eight maps per stage kept for the backward.
     let [c0, c1, c2, c3] = cfg.stage_channels.map(|c| c as u128);
     let stem = cfg.stem_channels as u128;
     let per_view = (stem + c0) * full / 4 + c1 * full / 16 + (c2 + c3 + cfg.feature_dim as u128) * full / 64;
@@ -51,8 +53,11 @@ pub fn estimate_bytes(cfg: &RamDepthConfig, height: usize, width: usize, sources
         + cfg.upsample_dim as u128
         + 9 * (SCALE * SCALE) as u128;
     let step = b * (step_channels * p + 2 * full);
+    // In inference only a layer's input, output and one temporary of the
+    // widest stage live at once, besides the 1/8 features each view keeps.
+    let widest = 3 * stem.max(c0) * full / 4 + (c3 + cfg.feature_dim as u128) * full / 64;
     let elements = match work {
-        Work::Inference => b * views * per_view * 4 + volume + 2 * step,
+        Work::Inference => b * views * widest + volume + 2 * step,
         // Each kept tensor once more for its gradient; the volume also
         // keeps its two matmul inputs' gradients (small beside it).
         Work::Training => 2 * (b * views * per_view * 8 + volume + it * step),
