@@ -72,3 +72,38 @@ fn a_diverged_run_names_weights_that_still_work() {
     let m = validate(&model, &val, 4).expect("validation samples");
     assert!(m.mae.is_finite(), "{} validates to MAE {}", named.display(), m.mae);
 }
+
+/// Model selection never touches the evaluation protocol's scenes: on a
+/// real dataset (no `generate`) validating on them is refused unless asked
+/// for, and `val_split = "holdout"` validates on scenes held out of the
+/// training split instead.
+#[test]
+fn validation_is_held_out_of_training_and_off_the_evaluation_scenes() {
+    use ramdepth_train::config::RunConfig;
+    use ramdepth_train::data::{open_splits, scene_names};
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("bmvs");
+    let synth = ramdepth_data::SynthConfig { scenes: 10, views: 3, width: 32, height: 24, seed: 4, ..ramdepth_data::SynthConfig::default() };
+    ramdepth_data::write_dataset(ramdepth_data::Format::BlendedMvs, &synth, &root).unwrap();
+    let config = |extra: &str| {
+        let text = format!(
+            "name = \"v\"\n[model]\npreset = \"tiny\"\n[data]\nkind = \"blendedmvs\"\nroot = \"{}\"\nheight = 24\nwidth = 32\nsources = 2\niterations = 2\n{extra}\n[train]\nsteps = 1\nval_every = 1\ncheckpoint_every = 1\n",
+            root.display()
+        );
+        RunConfig::from_toml(&text, std::path::Path::new("v.toml")).unwrap().data
+    };
+    // BlendedMVS's protocol reports the validation list: validating on it is refused, naming the key.
+    let e = open_splits(&config("val_split = \"val\"")).err().expect("a validation split on the evaluation scenes is refused").to_string();
+    assert!(e.contains("data.val_split") && e.contains("evaluation protocol") && e.contains("holdout"), "{e}");
+    open_splits(&config("val_split = \"val\"\nvalidate_on_eval_scenes = true")).expect("allowed when asked for");
+
+    let (train, val) = open_splits(&config("val_split = \"holdout\"\nholdout_every = 4")).unwrap();
+    let (train, val) = (scene_names(&*train), scene_names(&*val));
+    let (all, _) = open_splits(&config("val_split = \"val\"\nvalidate_on_eval_scenes = true")).unwrap();
+    let all = scene_names(&*all);
+    assert_eq!((train.len(), val.len()), (6, 2), "8 training scenes, every 4th held out");
+    assert!(val.iter().all(|s| all.contains(s) && !train.contains(s)), "held-out scenes come from the training split and leave it");
+
+    let e = open_splits(&config("val_split = \"holdout\"\nholdout_every = 20")).err().expect("nothing to hold out").to_string();
+    assert!(e.contains("holdout") && e.contains("8 scene"), "{e}");
+}

@@ -169,6 +169,15 @@ pub struct DataSection {
     pub val_iterations: Option<usize>,
     /// Validate on at most this many samples.
     pub val_samples: Option<usize>,
+    /// With `val_split = "holdout"`: every this-many-th scene of the
+    /// training split (in name order) is held out for validation.
+    #[serde(default = "default_holdout_every")]
+    pub holdout_every: usize,
+    /// Allow a validation split that shares scenes with the evaluation
+    /// protocol's (refused by default on real datasets: `best` is chosen
+    /// on validation).
+    #[serde(default)]
+    pub validate_on_eval_scenes: bool,
     /// Also validate with each sample's source images swapped for another
     /// scene's (cameras kept): only a gap between the two errors shows the
     /// model matches views rather than guessing from the reference alone.
@@ -316,6 +325,9 @@ fn default_train_split() -> String {
 fn default_val_split() -> String {
     "val".into()
 }
+fn default_holdout_every() -> usize {
+    20
+}
 fn default_spread() -> f64 {
     0.55
 }
@@ -426,6 +438,9 @@ impl RunConfig {
             ("train.max_nonfinite", t.max_nonfinite),
         ])?;
         at_least_one(&[("data.val_iterations", d.val_iterations.unwrap_or(1)), ("data.val_samples", d.val_samples.unwrap_or(1))])?;
+        if d.holdout_every < 2 {
+            return Err(InvalidValue(format!("data.holdout_every is {}, expected at least 2 (one scene in so many held out)", d.holdout_every)));
+        }
         in_range("data.crop_scale", d.crop_scale, |x| x >= 1.0, "≥ 1")?;
         in_range("data.color_jitter", d.color_jitter, |x| (0.0..1.0).contains(&x), "0 ≤ x < 1")?;
         in_range("optim.lr", o.lr, |x| x > 0.0, "> 0")?;

@@ -260,6 +260,62 @@ pub fn validation_samples(dataset: &dyn MultiViewDataset, data: &DataSection, de
         .collect()
 }
 
+/// An opened dataset split.
+pub type Dataset = Arc<dyn MultiViewDataset>;
+
+/// The `val_split` that validates on scenes held out of the training split.
+pub const HOLDOUT: &str = "holdout";
+
+/// The split a dataset's evaluation protocol reports (configs/eval/).
+pub fn protocol_split(kind: DatasetKind) -> &'static str {
+    match kind {
+        DatasetKind::Blendedmvs => "val",
+        DatasetKind::Dtu | DatasetKind::Tartanair | DatasetKind::Unreal => "test",
+    }
+}
+
+/// The scenes a dataset's samples show, sorted, each once.
+pub fn scene_names(dataset: &dyn MultiViewDataset) -> Vec<String> {
+    let mut scenes: Vec<String> = (0..dataset.len()).map(|i| dataset.sample_id(i).scene).collect();
+    scenes.sort();
+    scenes.dedup();
+    scenes
+}
+
+/// The training and validation datasets of `data`. With `val_split =
+/// "holdout"`, every `holdout_every`-th scene of the training split (in
+/// name order) is held out for validation and the rest trained on. On a
+/// real dataset (no `generate`), a validation split that shares a scene
+/// with the evaluation protocol's split is refused unless
+/// `validate_on_eval_scenes`: the `best` checkpoint is chosen on it.
+pub fn open_splits(data: &DataSection) -> Result<(Dataset, Dataset), TrainError> {
+    let (train, val) = if data.val_split == HOLDOUT {
+        let all = open_dataset(data, &data.train_split)?;
+        let scenes = scene_names(&*all);
+        let every = data.holdout_every;
+        let (held, kept): (Vec<_>, Vec<_>) = scenes.iter().enumerate().partition(|(i, _)| i % every == every - 1);
+        let names = |part: Vec<(usize, &String)>| part.into_iter().map(|(_, s)| s.as_str()).collect::<Vec<_>>().join(",");
+        if held.is_empty() || kept.is_empty() {
+            return Err(TrainError::Holdout { split: data.train_split.clone(), scenes: scenes.len(), every });
+        }
+        (open_dataset(data, &names(kept))?, open_dataset(data, &names(held))?)
+    } else {
+        (open_dataset(data, &data.train_split)?, open_dataset(data, &data.val_split)?)
+    };
+    if data.generate.is_none() && !data.validate_on_eval_scenes {
+        let protocol = protocol_split(data.kind);
+        // A dataset without the protocol's split has nothing to leak into.
+        if let Ok(eval) = open_dataset(data, protocol) {
+            let eval = scene_names(&*eval);
+            let shared: Vec<String> = scene_names(&*val).into_iter().filter(|s| eval.binary_search(s).is_ok()).collect();
+            if !shared.is_empty() {
+                return Err(TrainError::ValidationOnEvalScenes { split: data.val_split.clone(), protocol, shared });
+            }
+        }
+    }
+    Ok((train, val))
+}
+
 /// Everything `ramdepth train` does before the loop: generate if asked,
 /// open the splits, check the ground-truth units agree.
 pub fn prepare(data: &DataSection, batch_size: usize, seed: u64, device: &Device) -> Result<(LoaderSource, Vec<ValSample>), TrainError> {
@@ -267,8 +323,7 @@ pub fn prepare(data: &DataSection, batch_size: usize, seed: u64, device: &Device
     if !Path::new(&data.root).exists() {
         return Err(TrainError::NoDatasetRoot { root: data.root.clone() });
     }
-    let train = open_dataset(data, &data.train_split)?;
-    let val = open_dataset(data, &data.val_split)?;
+    let (train, val) = open_splits(data)?;
     for (split, set) in [(&data.train_split, &train), (&data.val_split, &val)] {
         let dropped = set.drop_report();
         if !dropped.is_empty() {

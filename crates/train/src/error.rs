@@ -58,6 +58,13 @@ pub enum TrainError {
     Data(#[from] DataError),
     #[error(transparent)]
     Model(#[from] ModelError),
+    #[error("data.val_split = \"holdout\": holding out every {every}th of the {scenes} scene(s) of split `{split}` leaves one side empty")]
+    Holdout { split: String, scenes: usize, every: usize },
+    #[error(
+        "data.val_split = \"{split}\" shares {} scene(s) with the evaluation protocol's split `{protocol}` ({}{}): the best checkpoint would be chosen on the scenes it is evaluated on. Use val_split = \"holdout\", or set data.validate_on_eval_scenes = true",
+        shared.len(), shared.iter().take(3).cloned().collect::<Vec<_>>().join(", "), if shared.len() > 3 { ", …" } else { "" }
+    )]
+    ValidationOnEvalScenes { split: String, protocol: &'static str, shared: Vec<String> },
     #[error("{}: dataset root does not exist", root.display())]
     NoDatasetRoot { root: PathBuf },
     #[error("{}: the training split has no sample", root.display())]
