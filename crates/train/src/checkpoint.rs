@@ -282,9 +282,17 @@ pub fn load_checkpoint_average(ckpt: &Path, config: &RamDepthConfig, device: &De
     load_model_file(&path, config, device).map(Some)
 }
 
+/// A record file's bytes, read whole: burn reads a file-backed record's
+/// tensors lazily, on a device thread, and a file shorter than its header
+/// claims then panics there instead of failing the load.
+fn record_bytes(path: &Path) -> Result<burn::tensor::Bytes, TrainError> {
+    let data = fs::read(path).map_err(TrainError::io("reading", path))?;
+    Ok(burn::tensor::Bytes::from_bytes_vec(data))
+}
+
 fn load_model_file(path: &Path, config: &RamDepthConfig, device: &Device) -> Result<RamDepth, TrainError> {
     let mut model = config.init(device);
-    let mut store = BurnpackStore::from_file(path);
+    let mut store = BurnpackStore::from_bytes(Some(record_bytes(path)?));
     model.load_from(&mut store).map_err(|source| TrainError::ModelRecord { action: "loading", path: path.to_path_buf(), source })?;
     Ok(model)
 }
@@ -298,6 +306,6 @@ fn load_model_file(path: &Path, config: &RamDepthConfig, device: &Device) -> Res
 pub fn load_checkpoint_state(ckpt: &Path, optimizer: ModuleOptimizer) -> Result<(ModuleOptimizer, TrainState), TrainError> {
     refuse_damaged(ckpt)?;
     let path = ckpt.join(OPTIMIZER);
-    let optimizer = optimizer.load(&path).map_err(|source| TrainError::OptimizerRecord { action: "loading", path, source })?;
+    let optimizer = optimizer.from_bytes(record_bytes(&path)?).map_err(|source| TrainError::OptimizerRecord { action: "loading", path, source })?;
     Ok((optimizer, load_state(ckpt)?))
 }
