@@ -68,7 +68,7 @@ pub struct PredictOptions {
     /// this (a phone photo's 4000 px would need tens of GB).
     pub max_side: Option<usize>,
     /// Refuse beyond this many bytes (estimated); `None`: the memory free
-    /// on this machine.
+    /// on this machine, for a CPU device.
     pub max_memory: Option<u128>,
     /// The weights' config, for the memory estimate; `None` estimates with
     /// the paper's network, the larger preset.
@@ -159,7 +159,10 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
     let config = options.model_config.clone().unwrap_or_else(ramdepth_model::RamDepthConfig::paper);
     let need =
         ramdepth_model::memory::estimate_bytes(&config, h / 8 * 8, w / 8 * 8, sources, options.cycles * sources, 1, ramdepth_model::memory::Work::Inference);
-    ramdepth_model::memory::check(format!("predicting at {w}×{h} with {sources} sources"), need, options.max_memory)?;
+    // The host's free memory bounds a CPU prediction only.
+    if options.max_memory.is_some() || ramdepth_model::device::is_cpu(device) {
+        ramdepth_model::memory::check(format!("predicting at {w}×{h} with {sources} sources"), need, options.max_memory)?;
+    }
     let depth_dir = out.join("depth");
     std::fs::create_dir_all(&depth_dir).map_err(AppError::io("creating", &depth_dir))?;
     let pipeline = Pipeline { resize: size, fit_multiple: Some((8, Fit::Crop)), normalise_poses: options.normalize_poses, ..Pipeline::default() };

@@ -8,6 +8,20 @@ use crate::error::ModelError;
 /// (with the `wgpu` cargo feature).
 pub const DEVICE_NAMES: &[&str] = &["flex", "ndarray", "wgpu"];
 
+/// Whether a device name is one of the CPU backends (its tensors live in
+/// the host's memory).
+pub fn is_cpu_device_name(name: &str) -> bool {
+    matches!(name, "flex" | "ndarray")
+}
+
+/// Whether a device is one of the CPU backends.
+pub fn is_cpu(device: &Device) -> bool {
+    let device = if device.is_autodiff() { device.clone().inner() } else { device.clone() };
+    #[allow(deprecated)]
+    let ndarray = Device::ndarray();
+    device == Device::flex() || device == ndarray
+}
+
 /// The device for a name; never guesses a GPU on its own.
 pub fn device_by_name(name: &str) -> Result<Device, ModelError> {
     match name {

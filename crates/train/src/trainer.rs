@@ -139,7 +139,8 @@ impl RunFolder {
 }
 
 /// Refuses a run whose training step is estimated to need more memory
-/// than `train.max_memory_gib` or, without it, than the machine has free.
+/// than `train.max_memory_gib` or, without it and on a CPU device, than the
+/// machine has free.
 pub fn check_memory(config: &RunConfig) -> Result<(), TrainError> {
     use ramdepth_model::memory::{check, estimate_bytes, gib_to_bytes, Work};
     let model_config = config.model.resolve().map_err(TrainError::Invalid)?;
@@ -147,7 +148,13 @@ pub fn check_memory(config: &RunConfig) -> Result<(), TrainError> {
     let need = estimate_bytes(&model_config, d.height, d.width, d.sources, d.iterations, config.train.batch_size, Work::Training);
     let what =
         format!("a training step at {}×{} with batch {}, {} sources and {} iterations", d.width, d.height, config.train.batch_size, d.sources, d.iterations);
-    Ok(check(what, need, config.train.max_memory_gib.and_then(gib_to_bytes))?)
+    match config.train.max_memory_gib.and_then(gib_to_bytes) {
+        Some(limit) => Ok(check(what, need, Some(limit))?),
+        // The host's free memory bounds a CPU run only; a GPU run's own
+        // memory is not what /proc/meminfo reports.
+        None if ramdepth_model::device::is_cpu_device_name(&config.device) => Ok(check(what, need, None)?),
+        None => Ok(()),
+    }
 }
 
 /// Keeps the lines of a metrics log up to `step` (none for a fresh start),
