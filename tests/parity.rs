@@ -105,7 +105,18 @@ fn training_step_matches_fixture() {
 fn onednn_loads_where_required() {
     if ramdepth_model::ops::onednn_required() {
         assert!(ramdepth_model::ops::onednn_enabled(), "{}", ramdepth_model::ops::onednn_status());
+        println!("convolutions: {}", ramdepth_model::ops::onednn_status());
         let paths = Ops::available(&Device::flex(), DType::F32);
         assert!(paths.iter().any(|o| o.path() == ramdepth_model::Path::FlexOnednn), "the oneDNN path is among those tested");
     }
+}
+
+/// The same parity tests on oneDNN 3.x where one is at hand besides the
+/// system's library (`RAMDEPTH_ONEDNN3_LIBRARY`; `.ci/run` provides it):
+/// both C APIs are bound, and each must pass.
+#[test]
+fn parity_holds_on_onednn_3x() {
+    let Some(out) = ramdepth_tests::rerun_with_onednn3("") else { return };
+    assert!(out.contains("convolutions: oneDNN 3."), "the re-run did not load oneDNN 3.x:\n{out}");
+    assert!(out.contains("test result: ok. 5 passed"), "{out}");
 }

@@ -101,11 +101,14 @@ pub fn relative_l2(actual: &[f32], expected: &[f32]) -> f32 {
 }
 
 /// The devices a parity run covers: flex and ndarray always, wgpu with the
-/// `wgpu` feature.
+/// `wgpu` feature, cuda (GPU 0) with the `cuda` feature.
 pub fn devices() -> Vec<(&'static str, Device)> {
     let mut names = vec!["flex", "ndarray"];
     if cfg!(feature = "wgpu") {
         names.push("wgpu");
+    }
+    if cfg!(feature = "cuda") {
+        names.push("cuda");
     }
     names.into_iter().map(|n| (n, ramdepth_model::device_by_name(n).unwrap())).collect()
 }
@@ -175,7 +178,10 @@ log_every = 1
 /// Prepares the data and trains without a progress bar.
 pub fn train_quietly(cfg: &RunConfig, options: StartOptions) -> TrainReport {
     let model_config = cfg.model.resolve().unwrap();
-    let (mut source, val) = ramdepth_train::data::prepare(&cfg.data, 1, cfg.seed, &Device::flex()).unwrap();
+    // The run's device first, as the CLI does: its precision is fixed by
+    // the first tensor made on it, and the data are tensors.
+    let device = cfg.inner_device().unwrap();
+    let (mut source, val) = ramdepth_train::data::prepare(&cfg.data, cfg.effective_batch(), cfg.seed, &device).unwrap();
     train(cfg, &model_config, &mut source, &val, &StartOptions { quiet: true, ..options }).unwrap()
 }
 
@@ -327,4 +333,26 @@ pub fn state_dict(model: &ramdepth_model::RamDepth) -> Vec<(String, Vec<f32>, Ve
         .collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));
     out
+}
+
+/// Re-runs this test binary's tests matching `filter` against oneDNN 3.x,
+/// required: the library that `RAMDEPTH_ONEDNN3_LIBRARY` names (where
+/// `.ci/run` unpacks PyPI's `onednn-cpu-gomp` beside the system's 2.x).
+/// Returns the re-run's output; `None` where no such library is named, or
+/// in the re-run itself. Panics if the re-run fails.
+pub fn rerun_with_onednn3(filter: &str) -> Option<String> {
+    let library = std::env::var_os("RAMDEPTH_ONEDNN3_LIBRARY")?;
+    if std::env::var_os("RAMDEPTH_ONEDNN3_RERUN").is_some() {
+        return None;
+    }
+    let out = std::process::Command::new(std::env::current_exe().expect("this test binary"))
+        .args([filter, "--nocapture"])
+        .env("RAMDEPTH_ONEDNN_LIBRARY", &library)
+        .env("RAMDEPTH_REQUIRE_ONEDNN", "1")
+        .env("RAMDEPTH_ONEDNN3_RERUN", "1")
+        .output()
+        .expect("re-running the tests");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "the tests failed on {}:\n{text}", library.to_string_lossy());
+    Some(text)
 }

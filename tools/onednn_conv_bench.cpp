@@ -1,5 +1,5 @@
 // oneDNN's convolution alone, outside the model: the yardstick for
-// `ramdepth_model::onednn` (BENCHMARKS.md, "Kernels and profiles", "oneDNN"
+// `ramdepth_kernels::onednn` (BENCHMARKS.md, "Kernels and profiles", "oneDNN"
 // and "Post-ops, folded BatchNorm and channels-last encoders"). Each figure
 // includes the reorders from and to NCHW that the model also pays.
 //

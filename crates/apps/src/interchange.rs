@@ -95,7 +95,8 @@ pub fn load_model(path: &Path, expected: Option<&RamDepthConfig>, device: &Devic
         }
         WeightsKind::Pytorch => model = load_pytorch(path, model)?,
     }
-    Ok((model, config))
+    // A file's weights keep their stored type; the model's are f32.
+    Ok((ramdepth_model::precision::master_weights(model), config))
 }
 
 /// A PyTorch state dict, either saved bare or under a conventional key.

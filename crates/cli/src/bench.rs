@@ -6,11 +6,12 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::AdamWConfig;
 use burn::tensor::{Device, Distribution, Tensor};
 use ramdepth_model::flops::forward_flops;
-use ramdepth_model::{RamDepth, RamDepthConfig, Upsampling, Views};
-use ramdepth_train::sequence_loss;
+use ramdepth_model::{RamDepth, RamDepthConfig, Views};
+use ramdepth_train::replicas::{step_gradients, StepGradients};
+use ramdepth_train::trainer::Batch;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -36,6 +37,11 @@ pub struct Args {
     /// Training-step size as HxW ("none" to skip).
     #[arg(long, default_value = "256x320")]
     train: String,
+    /// Time the training step data-parallel on this many devices from
+    /// `--device` on (cuda:0, cuda:1, …; on a CPU backend, replicas of the
+    /// one device), one sample each, as `train.devices` trains.
+    #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 1)]
+    devices: usize,
 }
 
 fn size(s: &str) -> Result<(usize, usize)> {
@@ -61,13 +67,23 @@ pub fn run(args: Args) -> Result<()> {
         args.repeats,
         ramdepth_model::ops::onednn_status()
     );
+    if let Some(note) = ramdepth_model::device::precision_note(&args.device, &args.precision) {
+        println!("note: {note}");
+    }
     println!("| measurement | time | achieved | peak RSS |");
     println!("|---|---|---|---|");
     for s in args.inference.iter().filter(|s| *s != "none") {
         print(&bench_inference(&config, &device, args.sources, args.iterations, size(s)?, args.repeats));
     }
     if args.train != "none" {
-        print(&bench_train_step(&config, &device, args.sources, args.iterations, size(&args.train)?, args.repeats));
+        let name = ramdepth_model::device::DeviceName::parse(&args.device)?;
+        let mut devices = vec![device.clone()];
+        for i in 1..args.devices {
+            let other = name.offset(i);
+            devices
+                .push(ramdepth_model::device::device_with_precision(&other, &args.precision).with_context(|| format!("--devices {}: {other}", args.devices))?);
+        }
+        print(&bench_train_step(&config, &devices, args.sources, args.iterations, size(&args.train)?, args.repeats)?);
     }
     Ok(())
 }
@@ -132,35 +148,44 @@ fn bench_inference(
     result(format!("inference {height}×{width}, {sources} sources, {iterations} iterations"), times, flops)
 }
 
-/// One training step. GFLOP/s counts the backward as twice the forward.
+/// One training step, on one device or data-parallel on several (one
+/// sample each). GFLOP/s counts the backward as twice the forward.
 fn bench_train_step(
     config: &RamDepthConfig,
-    device: &Device,
+    devices: &[Device],
     sources: usize,
     iterations: usize,
     (height, width): (usize, usize),
     repeats: usize,
-) -> BenchResult {
-    let device = device.clone().autodiff();
-    let mut model = config.init(&device);
+) -> Result<BenchResult> {
+    let devices: Vec<Device> = devices.iter().map(|d| d.clone().autodiff()).collect();
+    let device = &devices[0];
+    let n = devices.len();
+    let mut model = config.init(device);
     let mut optim = AdamWConfig::new().with_weight_decay(1e-5).init();
-    let views = Views::random(sources, height, width, &device);
-    let gt = Tensor::<4>::random([1, 1, height, width], Distribution::Uniform(1.0, 5.0), &device);
-    let mut step = |model: RamDepth| {
-        let prediction = model.forward(&views, iterations, Upsampling::EveryIteration);
-        let loss = sequence_loss(&prediction.depths, gt.clone(), 0.8);
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
-        optim.step(1e-4, model, grads)
+    let one = Views::random(sources, height, width, device);
+    let views = Views {
+        reference: Tensor::cat(vec![one.reference; n], 0),
+        sources: Tensor::cat(vec![one.sources; n], 0),
+        intrinsics: Tensor::cat(vec![one.intrinsics; n], 0),
+        poses: Tensor::cat(vec![one.poses; n], 0),
     };
-    model = step(model);
+    let gt = Tensor::<4>::random([n, 1, height, width], Distribution::Uniform(1.0, 5.0), device);
+    let mut step = |model: RamDepth| -> Result<RamDepth> {
+        let batch = Batch { views: views.clone(), gt: gt.clone() };
+        let StepGradients { grads, .. } = step_gradients(&model, batch, &devices, iterations, 0.8)?;
+        Ok(optim.step(1e-4, model, grads))
+    };
+    model = step(model)?;
     reset_peak();
     let mut times = Vec::new();
     for _ in 0..repeats.max(1) {
         let start = Instant::now();
-        model = step(model);
+        model = step(model)?;
         let _ = model.valid().update.head1.bias.as_ref().map(|b| b.val().into_data());
         times.push(start.elapsed().as_secs_f64());
     }
-    let flops = 3.0 * forward_flops(config, height, width, sources, iterations, iterations) as f64;
-    result(format!("training step {height}×{width}, {sources} sources, {iterations} iterations"), times, flops)
+    let flops = 3.0 * n as f64 * forward_flops(config, height, width, sources, iterations, iterations) as f64;
+    let on = if n > 1 { format!(", {n} devices × 1 sample") } else { String::new() };
+    Ok(result(format!("training step {height}×{width}, {sources} sources, {iterations} iterations{on}"), times, flops))
 }

@@ -26,6 +26,25 @@ pub struct Args {
     /// this many GiB (default: `train.max_memory_gib`, else the memory free).
     #[arg(long)]
     max_memory: Option<f64>,
+    /// Train data-parallel on several devices (`train.devices`): a count,
+    /// e.g. `2` (devices from the config's `device` on: cuda:0 and cuda:1),
+    /// or a comma-separated list such as `cuda:0,cuda:2`, whose first
+    /// becomes the run's `device`. Each device takes `train.batch_size`
+    /// samples of every step.
+    #[arg(long)]
+    devices: Option<String>,
+}
+
+/// `--devices`: a count or a list of names.
+fn parse_devices(value: &str) -> Result<ramdepth_train::config::Devices> {
+    use ramdepth_train::config::Devices;
+    if let Ok(n) = value.trim().parse::<usize>() {
+        anyhow::ensure!(n > 0, "--devices 0: expected at least one device");
+        return Ok(Devices::Count(n));
+    }
+    let names: Vec<String> = value.split(',').map(|n| n.trim().to_string()).collect();
+    anyhow::ensure!(names.iter().all(|n| !n.is_empty()), "--devices {value}: expected a count or device names separated by commas");
+    Ok(Devices::Names(names))
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -33,6 +52,13 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(gib) = args.max_memory {
         anyhow::ensure!(gib.is_finite() && gib > 0.0, "--max-memory {gib}: expected a positive number of GiB");
         config.train.max_memory_gib = Some(gib);
+    }
+    if let Some(devices) = &args.devices {
+        config.train.devices = parse_devices(devices)?;
+        if let ramdepth_train::config::Devices::Names(names) = &config.train.devices {
+            config.device = names[0].clone();
+        }
+        config.device_names().map_err(anyhow::Error::msg).with_context(|| format!("--devices {devices}"))?;
     }
     let model_config = config.model.resolve().with_context(|| format!("the [model] of {}", args.config.display()))?;
     // Before anything runs on the device: a precision is set only once.
@@ -43,12 +69,12 @@ pub fn run(args: Args) -> Result<()> {
     if ramdepth_train::data::ensure_generated(&config.data).context("generating the synthetic dataset")? {
         info!("generated a synthetic {:?} dataset at {}", config.data.kind, config.data.root.display());
     }
-    let (mut source, val) = ramdepth_train::data::prepare(&config.data, config.train.batch_size, config.seed, &inner).context("opening the training data")?;
+    let (mut source, val) = ramdepth_train::data::prepare(&config.data, config.effective_batch(), config.seed, &inner).context("opening the training data")?;
     info!(
         "training {} ({} parameters) on {} ({}) for {} steps; {} validation samples; run folder {}",
         config.model.preset,
         model_config.init(&inner).parameter_count(),
-        config.device,
+        config.device_names().map(|d| d.join(", ")).unwrap_or_default(),
         config.precision,
         config.train.steps,
         val.len(),
@@ -56,6 +82,9 @@ pub fn run(args: Args) -> Result<()> {
     );
     if config.device == "flex" {
         info!("convolutions: {}", ramdepth_model::ops::onednn_status());
+    }
+    if let Some(note) = ramdepth_model::device::precision_note(&config.device, config.precision.as_str()) {
+        tracing::warn!("{note}");
     }
     // With --init the starting point is those weights, not an untrained model.
     let start = if args.init.is_some() { "at --init" } else { "untrained" };

@@ -1,6 +1,7 @@
-//! oneDNN's convolutions, loaded at run time where `libdnnl.so.2` is
-//! installed (Debian/Ubuntu: `apt-get install libdnnl2`, or any oneDNN
-//! 2.x).
+//! oneDNN's convolutions, loaded at run time where oneDNN 3.x
+//! (`libdnnl.so.3`: PyPI's `onednn-cpu-gomp`, most distributions) or 2.x
+//! (`libdnnl.so.2`: Debian/Ubuntu's `apt-get install libdnnl2`) is
+//! installed; `RAMDEPTH_ONEDNN_LIBRARY` names another file to load.
 //!
 //! Why: oneDNN is what PyTorch's CPU convolutions run on, and its JIT
 //! kernels are faster than the GEMM-based convolutions of `shifted_conv`
@@ -15,8 +16,11 @@
 //! those and burn's NCHW. The reordered copies live in scratch buffers kept
 //! between calls.
 //!
-//! This targets the oneDNN 2.x C API (its ABI is stable within a major
-//! version); the struct sizes below are its `dnnl_types.h`'s.
+//! Both C APIs are bound (each ABI is stable within its major version):
+//! 2.x describes memory with a struct of fixed size (696 bytes, its
+//! `dnnl_types.h`'s) and operations with op descriptors; 3.x with opaque
+//! handles and one call per primitive descriptor. Both pass descriptors by
+//! pointer, so the calls they share are bound once.
 
 use std::collections::HashMap;
 use std::ffi::{c_char, c_int, c_void};
@@ -54,7 +58,7 @@ struct Version {
     gpu_runtime: u32,
 }
 
-// Enumerations of oneDNN 2.x (`dnnl_types.h`).
+// Enumerations common to oneDNN 2.x and 3.x (`dnnl_types.h`).
 const SUCCESS: Status = 0;
 const ENGINE_CPU: c_int = 1;
 const STREAM_DEFAULT: u32 = 1;
@@ -62,14 +66,9 @@ const F32: c_int = 3;
 const TAG_ANY: c_int = 1;
 const TAG_A: c_int = 2;
 const TAG_ABCD: c_int = 5;
-/// `dnnl_acdb`, also called `nhwc`.
-const TAG_NHWC: c_int = 20;
 const FORWARD_TRAINING: c_int = 64;
 const FORWARD_INFERENCE: c_int = 96;
 const CONVOLUTION_DIRECT: c_int = 1;
-const ELTWISE_RELU: c_int = 0x1f;
-const ELTWISE_TANH: c_int = 0x2f;
-const ELTWISE_LOGISTIC: c_int = 0xaf;
 const QUERY_SRC: c_int = 129;
 const QUERY_DIFF_SRC: c_int = 130;
 const QUERY_WEIGHTS: c_int = 131;
@@ -85,65 +84,153 @@ const ARG_DIFF_DST: c_int = 145;
 const ARG_DIFF_WEIGHTS: c_int = 161;
 const ARG_DIFF_BIAS: c_int = 169;
 
-/// The library's functions, looked up once.
-macro_rules! api {
-    ($($name:ident: fn($($arg:ty),*) -> $ret:ty;)*) => {
-        #[allow(non_snake_case)]
-        struct Api {
-            $($name: unsafe extern "C" fn($($arg),*) -> $ret,)*
-            _library: libloading::Library,
-        }
-
-        impl Api {
-            /// # Safety
-            /// `library` must be oneDNN 2.x, whose functions have these signatures.
-            unsafe fn load(library: libloading::Library) -> Result<Self, libloading::Error> {
-                unsafe {
-                    Ok(Self {
-                        $($name: *library.get(concat!(stringify!($name), "\0").as_bytes())?,)*
-                        _library: library,
-                    })
-                }
-            }
-        }
-    };
+/// The enumerations that changed between the major versions.
+struct Enums {
+    /// `dnnl_acdb`, also called `nhwc`.
+    tag_nhwc: c_int,
+    relu: c_int,
+    tanh: c_int,
+    logistic: c_int,
 }
 
+const ENUMS_2: Enums = Enums { tag_nhwc: 20, relu: 0x1f, tanh: 0x2f, logistic: 0xaf };
+const ENUMS_3: Enums = Enums { tag_nhwc: 22, relu: 0x20, tanh: 0x21, logistic: 0x29 };
+
+/// Sets of the library's functions, looked up once.
+macro_rules! api {
+    ($(struct $set:ident { $($name:ident: fn($($arg:ty),*) -> $ret:ty;)* })*) => {$(
+        #[allow(non_snake_case)]
+        #[derive(Clone, Copy)]
+        struct $set {
+            $($name: unsafe extern "C" fn($($arg),*) -> $ret,)*
+        }
+
+        impl $set {
+            /// # Safety
+            /// `library` must be a oneDNN whose functions have these signatures.
+            unsafe fn load(library: &libloading::Library) -> Result<Self, libloading::Error> {
+                unsafe { Ok(Self { $($name: *library.get(concat!(stringify!($name), "\0").as_bytes())?,)* }) }
+            }
+        }
+    )*};
+}
+
+// A memory descriptor travels as a pointer in both versions: to the
+// struct in 2.x, the opaque handle itself in 3.x (`*const c_void` here).
 api! {
-    dnnl_version: fn() -> *const Version;
-    dnnl_engine_create: fn(*mut Handle, c_int, usize) -> Status;
-    dnnl_stream_create: fn(*mut Handle, Handle, u32) -> Status;
-    dnnl_memory_desc_init_by_tag: fn(*mut MemoryDesc, c_int, *const i64, c_int, c_int) -> Status;
-    dnnl_memory_desc_equal: fn(*const MemoryDesc, *const MemoryDesc) -> c_int;
-    dnnl_memory_desc_get_size: fn(*const MemoryDesc) -> usize;
-    dnnl_dilated_convolution_forward_desc_init: fn(
-        *mut OpDesc, c_int, c_int, *const MemoryDesc, *const MemoryDesc, *const MemoryDesc, *const MemoryDesc,
-        *const i64, *const i64, *const i64, *const i64
-    ) -> Status;
-    dnnl_dilated_convolution_backward_data_desc_init: fn(
-        *mut OpDesc, c_int, *const MemoryDesc, *const MemoryDesc, *const MemoryDesc, *const i64, *const i64, *const i64, *const i64
-    ) -> Status;
-    dnnl_dilated_convolution_backward_weights_desc_init: fn(
-        *mut OpDesc, c_int, *const MemoryDesc, *const MemoryDesc, *const MemoryDesc, *const MemoryDesc,
-        *const i64, *const i64, *const i64, *const i64
-    ) -> Status;
-    dnnl_primitive_desc_create: fn(*mut Handle, *const c_void, Handle, Handle, Handle) -> Status;
-    dnnl_primitive_attr_create: fn(*mut Handle) -> Status;
-    dnnl_primitive_attr_destroy: fn(Handle) -> Status;
-    dnnl_primitive_attr_set_post_ops: fn(Handle, Handle) -> Status;
-    dnnl_post_ops_create: fn(*mut Handle) -> Status;
-    dnnl_post_ops_destroy: fn(Handle) -> Status;
-    dnnl_post_ops_append_eltwise: fn(Handle, f32, c_int, f32, f32) -> Status;
-    dnnl_post_ops_append_sum: fn(Handle, f32) -> Status;
-    dnnl_primitive_desc_query_md: fn(Handle, c_int, c_int) -> *const MemoryDesc;
-    dnnl_primitive_desc_destroy: fn(Handle) -> Status;
-    dnnl_primitive_create: fn(*mut Handle, Handle) -> Status;
-    dnnl_primitive_destroy: fn(Handle) -> Status;
-    dnnl_reorder_primitive_desc_create: fn(*mut Handle, *const MemoryDesc, Handle, *const MemoryDesc, Handle, Handle) -> Status;
-    dnnl_memory_create: fn(*mut Handle, *const MemoryDesc, Handle, Handle) -> Status;
-    dnnl_memory_destroy: fn(Handle) -> Status;
-    dnnl_primitive_execute: fn(Handle, Handle, c_int, *const ExecArg) -> Status;
-    dnnl_stream_wait: fn(Handle) -> Status;
+    struct Api {
+        dnnl_version: fn() -> *const Version;
+        dnnl_engine_create: fn(*mut Handle, c_int, usize) -> Status;
+        dnnl_stream_create: fn(*mut Handle, Handle, u32) -> Status;
+        dnnl_memory_desc_equal: fn(*const c_void, *const c_void) -> c_int;
+        dnnl_memory_desc_get_size: fn(*const c_void) -> usize;
+        dnnl_primitive_attr_create: fn(*mut Handle) -> Status;
+        dnnl_primitive_attr_destroy: fn(Handle) -> Status;
+        dnnl_primitive_attr_set_post_ops: fn(Handle, Handle) -> Status;
+        dnnl_post_ops_create: fn(*mut Handle) -> Status;
+        dnnl_post_ops_destroy: fn(Handle) -> Status;
+        dnnl_primitive_desc_query_md: fn(Handle, c_int, c_int) -> *const c_void;
+        dnnl_primitive_desc_destroy: fn(Handle) -> Status;
+        dnnl_primitive_create: fn(*mut Handle, Handle) -> Status;
+        dnnl_primitive_destroy: fn(Handle) -> Status;
+        dnnl_reorder_primitive_desc_create: fn(*mut Handle, *const c_void, Handle, *const c_void, Handle, Handle) -> Status;
+        dnnl_memory_create: fn(*mut Handle, *const c_void, Handle, Handle) -> Status;
+        dnnl_memory_destroy: fn(Handle) -> Status;
+        dnnl_primitive_execute: fn(Handle, Handle, c_int, *const ExecArg) -> Status;
+        dnnl_stream_wait: fn(Handle) -> Status;
+    }
+    struct Api2 {
+        dnnl_memory_desc_init_by_tag: fn(*mut MemoryDesc, c_int, *const i64, c_int, c_int) -> Status;
+        dnnl_dilated_convolution_forward_desc_init: fn(
+            *mut OpDesc, c_int, c_int, *const c_void, *const c_void, *const c_void, *const c_void,
+            *const i64, *const i64, *const i64, *const i64
+        ) -> Status;
+        dnnl_dilated_convolution_backward_data_desc_init: fn(
+            *mut OpDesc, c_int, *const c_void, *const c_void, *const c_void, *const i64, *const i64, *const i64, *const i64
+        ) -> Status;
+        dnnl_dilated_convolution_backward_weights_desc_init: fn(
+            *mut OpDesc, c_int, *const c_void, *const c_void, *const c_void, *const c_void,
+            *const i64, *const i64, *const i64, *const i64
+        ) -> Status;
+        dnnl_primitive_desc_create: fn(*mut Handle, *const c_void, Handle, Handle, Handle) -> Status;
+        dnnl_post_ops_append_eltwise: fn(Handle, f32, c_int, f32, f32) -> Status;
+        dnnl_post_ops_append_sum: fn(Handle, f32) -> Status;
+    }
+    struct Api3 {
+        dnnl_memory_desc_create_with_tag: fn(*mut Handle, c_int, *const i64, c_int, c_int) -> Status;
+        dnnl_memory_desc_clone: fn(*mut Handle, *const c_void) -> Status;
+        dnnl_memory_desc_destroy: fn(Handle) -> Status;
+        dnnl_convolution_forward_primitive_desc_create: fn(
+            *mut Handle, Handle, c_int, c_int, *const c_void, *const c_void, *const c_void, *const c_void,
+            *const i64, *const i64, *const i64, *const i64, Handle
+        ) -> Status;
+        dnnl_convolution_backward_data_primitive_desc_create: fn(
+            *mut Handle, Handle, c_int, *const c_void, *const c_void, *const c_void,
+            *const i64, *const i64, *const i64, *const i64, Handle, Handle
+        ) -> Status;
+        dnnl_convolution_backward_weights_primitive_desc_create: fn(
+            *mut Handle, Handle, c_int, *const c_void, *const c_void, *const c_void, *const c_void,
+            *const i64, *const i64, *const i64, *const i64, Handle, Handle
+        ) -> Status;
+        dnnl_post_ops_append_eltwise: fn(Handle, c_int, f32, f32) -> Status;
+        dnnl_post_ops_append_sum: fn(Handle, f32, i32, c_int) -> Status;
+    }
+}
+
+/// The functions that differ between the major versions.
+#[derive(Clone, Copy)]
+enum Flavor {
+    V2(Api2),
+    V3(Api3),
+}
+
+/// A memory descriptor of either version, owned: 2.x's struct, or 3.x's
+/// handle (destroyed on drop).
+enum Desc {
+    V2(Box<MemoryDesc>),
+    V3 { handle: Handle, api: Api3 },
+}
+
+impl Desc {
+    /// What the C functions take for it.
+    fn ptr(&self) -> *const c_void {
+        match self {
+            Desc::V2(md) => &**md as *const MemoryDesc as *const c_void,
+            Desc::V3 { handle, .. } => *handle as *const c_void,
+        }
+    }
+
+    /// A copy of the descriptor at `ptr` (one a primitive descriptor owns).
+    ///
+    /// # Safety
+    /// `ptr` must point to a valid descriptor of `flavor`'s version.
+    unsafe fn copy_of(ptr: *const c_void, flavor: &Flavor) -> Option<Self> {
+        match flavor {
+            Flavor::V2(_) => Some(Desc::V2(Box::new(unsafe { *(ptr as *const MemoryDesc) }))),
+            Flavor::V3(api) => {
+                let mut handle = std::ptr::null_mut();
+                check(unsafe { (api.dnnl_memory_desc_clone)(&mut handle, ptr) })?;
+                Some(Desc::V3 { handle, api: *api })
+            }
+        }
+    }
+}
+
+impl Clone for Desc {
+    fn clone(&self) -> Self {
+        match self {
+            Desc::V2(md) => Desc::V2(md.clone()),
+            Desc::V3 { api, .. } => unsafe { Desc::copy_of(self.ptr(), &Flavor::V3(*api)) }.expect("oneDNN memory_desc_clone"),
+        }
+    }
+}
+
+impl Drop for Desc {
+    fn drop(&mut self) {
+        if let Desc::V3 { handle, api } = self {
+            unsafe { (api.dnnl_memory_desc_destroy)(*handle) };
+        }
+    }
 }
 
 /// One convolution: shapes in burn's terms.
@@ -212,12 +299,12 @@ impl Activation {
         }
     }
 
-    fn algorithm(self) -> Option<c_int> {
+    fn algorithm(self, enums: &Enums) -> Option<c_int> {
         match self {
             Activation::Identity => None,
-            Activation::Relu => Some(ELTWISE_RELU),
-            Activation::Sigmoid => Some(ELTWISE_LOGISTIC),
-            Activation::Tanh => Some(ELTWISE_TANH),
+            Activation::Relu => Some(enums.relu),
+            Activation::Sigmoid => Some(enums.logistic),
+            Activation::Tanh => Some(enums.tanh),
         }
     }
 }
@@ -235,10 +322,10 @@ pub enum Layout {
 }
 
 impl Layout {
-    fn tag(self) -> c_int {
+    fn tag(self, enums: &Enums) -> c_int {
         match self {
             Layout::Nchw => TAG_ABCD,
-            Layout::Nhwc => TAG_NHWC,
+            Layout::Nhwc => enums.tag_nhwc,
         }
     }
 }
@@ -257,8 +344,8 @@ enum Mode {
 /// primitive, with the reorder between them where they differ.
 struct Argument {
     id: c_int,
-    user: MemoryDesc,
-    inner: MemoryDesc,
+    user: Desc,
+    inner: Desc,
     /// user → inner for inputs, inner → user for outputs.
     reorder: Option<Handle>,
     inner_bytes: usize,
@@ -283,8 +370,35 @@ struct Plan {
     backward_weights: Option<Step>,
 }
 
+/// Which convolution primitive: the forward (training or inference) or
+/// one of the two backward ones.
+#[derive(Clone, Copy)]
+enum Pass {
+    Forward(c_int),
+    BackwardData,
+    BackwardWeights,
+}
+
+/// The memory descriptors of a convolution: input, weights, bias, output.
+struct ConvDescs {
+    x: Desc,
+    w: Desc,
+    b: Desc,
+    y: Desc,
+}
+
+/// A convolution's strides, dilations and paddings, as oneDNN takes them.
+struct ConvDims {
+    strides: Dims,
+    dilates: Dims,
+    left: Dims,
+    right: Dims,
+}
+
 struct Runtime {
     api: Api,
+    flavor: Flavor,
+    enums: &'static Enums,
     engine: Handle,
     stream: Handle,
     plans: HashMap<(Geometry, Mode), Option<Plan>>,
@@ -295,6 +409,7 @@ struct Runtime {
     /// inside), kept between calls: fresh buffers of these sizes cost as
     /// much in page faults as the copies.
     scratch: Vec<Vec<f32>>,
+    _library: libloading::Library,
 }
 
 // SAFETY: oneDNN's engine, stream and primitives may be used from any
@@ -312,7 +427,10 @@ pub fn status() -> String {
             let v = unsafe { &*(rt.api.dnnl_version)() };
             format!("oneDNN {}.{}.{}", v.major, v.minor, v.patch)
         }
-        None => "oneDNN not found (libdnnl.so.2); the model's own convolutions".into(),
+        None => match std::env::var_os("RAMDEPTH_ONEDNN_LIBRARY") {
+            Some(path) => format!("oneDNN not loaded from RAMDEPTH_ONEDNN_LIBRARY={}; the model's own convolutions", path.to_string_lossy()),
+            None => "oneDNN not found (libdnnl.so.3 or libdnnl.so.2); the model's own convolutions".into(),
+        },
     }
 }
 
@@ -337,17 +455,34 @@ fn runtime() -> Option<&'static Mutex<Runtime>> {
 /// `ramdepth` binary does, first thing in `main`.
 pub const RECOMMENDED_GOMP_SPINCOUNT: &str = "10000";
 
+/// The library files tried, in order: the one `RAMDEPTH_ONEDNN_LIBRARY`
+/// names if it is set (and no other: a wrong path shows as oneDNN not
+/// found), else oneDNN 3.x and 2.x by their sonames.
+fn candidates() -> Vec<std::ffi::OsString> {
+    match std::env::var_os("RAMDEPTH_ONEDNN_LIBRARY") {
+        Some(path) => vec![path],
+        None => ["libdnnl.so.3", "libdnnl.so.2"].map(Into::into).to_vec(),
+    }
+}
+
 fn load() -> Option<Runtime> {
+    candidates().into_iter().find_map(|name| load_from(&name))
+}
+
+fn load_from(name: &std::ffi::OsStr) -> Option<Runtime> {
     // SAFETY: loading runs the library's initialisers (oneDNN's and its
     // OpenMP runtime's), which have no preconditions.
-    let library = unsafe { libloading::Library::new("libdnnl.so.2") }.ok()?;
-    // SAFETY: a library named libdnnl.so.2 is oneDNN 2.x (checked below).
-    let api = unsafe { Api::load(library) }.ok()?;
+    let library = unsafe { libloading::Library::new(name) }.ok()?;
     unsafe {
+        // SAFETY: these functions have the same signatures in 2.x and 3.x;
+        // the version decides which other set is looked up.
+        let api = Api::load(&library).ok()?;
         let version = &*(api.dnnl_version)();
-        if version.major != 2 {
-            return None;
-        }
+        let (flavor, enums) = match version.major {
+            2 => (Flavor::V2(Api2::load(&library).ok()?), &ENUMS_2),
+            3 => (Flavor::V3(Api3::load(&library).ok()?), &ENUMS_3),
+            _ => return None,
+        };
         let mut engine = std::ptr::null_mut();
         if (api.dnnl_engine_create)(&mut engine, ENGINE_CPU, 0) != SUCCESS {
             return None;
@@ -359,11 +494,12 @@ fn load() -> Option<Runtime> {
         // oneDNN's OpenMP runtime, a dependency of the library: found through it.
         type SetThreads = unsafe extern "C" fn(c_int);
         type GetThreads = unsafe extern "C" fn() -> c_int;
-        let omp_set_num_threads = api._library.get::<SetThreads>(b"omp_set_num_threads\0").ok().map(|f| *f);
-        let max_threads = api._library.get::<GetThreads>(b"omp_get_max_threads\0").ok().map_or(1, |f| f());
-        let rt = Runtime { api, engine, stream, plans: HashMap::new(), omp_set_num_threads, max_threads, scratch: Vec::new() };
-        // The memory-descriptor size is the one ABI fact a wrong library
-        // could break: a plain 2×3×4×5 f32 tensor must take 480 bytes.
+        let omp_set_num_threads = library.get::<SetThreads>(b"omp_set_num_threads\0").ok().map(|f| *f);
+        let max_threads = library.get::<GetThreads>(b"omp_get_max_threads\0").ok().map_or(1, |f| f());
+        let rt =
+            Runtime { api, flavor, enums, engine, stream, plans: HashMap::new(), omp_set_num_threads, max_threads, scratch: Vec::new(), _library: library };
+        // The ABI facts a wrong library could break: a plain 2×3×4×5 f32
+        // tensor must take 480 bytes.
         (rt.plain(&[2, 3, 4, 5], TAG_ABCD)?.1 == 480).then_some(rt)
     }
 }
@@ -382,64 +518,137 @@ fn check(status: Status) -> Option<()> {
 
 impl Runtime {
     /// A memory descriptor of `shape` with `tag`, and its size in bytes.
-    fn plain(&self, shape: &[usize], tag: c_int) -> Option<(MemoryDesc, usize)> {
-        let mut md = MemoryDesc([0; MEMORY_DESC_BYTES]);
-        unsafe {
-            check((self.api.dnnl_memory_desc_init_by_tag)(&mut md, shape.len() as c_int, dims(shape).as_ptr(), F32, tag))?;
-            Some((md, (self.api.dnnl_memory_desc_get_size)(&md)))
-        }
-    }
-
-    /// The primitive descriptor of `desc` (None if oneDNN has no kernel for
-    /// it), with `activation` as its post-op, after a sum with the output
-    /// buffer's contents if `accumulate`.
-    fn primitive_desc(&self, desc: &OpDesc, hint: Handle, activation: Activation, accumulate: bool) -> Option<Handle> {
-        let api = &self.api;
-        let mut pd = std::ptr::null_mut();
-        unsafe {
-            let mut attr = std::ptr::null_mut();
-            if activation.algorithm().is_some() || accumulate {
-                check((api.dnnl_primitive_attr_create)(&mut attr))?;
-                let mut ops = std::ptr::null_mut();
-                let made = check((api.dnnl_post_ops_create)(&mut ops)).and_then(|()| {
-                    let sum = if accumulate { check((api.dnnl_post_ops_append_sum)(ops, 1.0)) } else { Some(()) };
-                    let eltwise = |algorithm| check((api.dnnl_post_ops_append_eltwise)(ops, 1.0, algorithm, 0.0, 0.0));
-                    let set = sum
-                        .and_then(|()| activation.algorithm().map_or(Some(()), eltwise))
-                        .and_then(|()| check((api.dnnl_primitive_attr_set_post_ops)(attr, ops)));
-                    (api.dnnl_post_ops_destroy)(ops);
-                    set
-                });
-                if made.is_none() {
-                    (api.dnnl_primitive_attr_destroy)(attr);
-                    return None;
+    fn plain(&self, shape: &[usize], tag: c_int) -> Option<(Desc, usize)> {
+        let (n, d) = (shape.len() as c_int, dims(shape));
+        let md = unsafe {
+            match &self.flavor {
+                Flavor::V2(api) => {
+                    let mut md = Box::new(MemoryDesc([0; MEMORY_DESC_BYTES]));
+                    check((api.dnnl_memory_desc_init_by_tag)(&mut *md, n, d.as_ptr(), F32, tag))?;
+                    Desc::V2(md)
+                }
+                Flavor::V3(api) => {
+                    let mut handle = std::ptr::null_mut();
+                    check((api.dnnl_memory_desc_create_with_tag)(&mut handle, n, d.as_ptr(), F32, tag))?;
+                    Desc::V3 { handle, api: *api }
                 }
             }
-            let status = (api.dnnl_primitive_desc_create)(&mut pd, desc as *const OpDesc as *const c_void, attr, self.engine, hint);
-            if !attr.is_null() {
-                (api.dnnl_primitive_attr_destroy)(attr);
-            }
-            check(status)?;
+        };
+        let bytes = unsafe { (self.api.dnnl_memory_desc_get_size)(md.ptr()) };
+        Some((md, bytes))
+    }
+
+    /// The attributes of a convolution: `activation` as its post-op, after
+    /// a sum with the output buffer's contents if `accumulate` (null for
+    /// neither); the caller destroys them.
+    fn attributes(&self, activation: Activation, accumulate: bool) -> Option<Handle> {
+        let api = &self.api;
+        let algorithm = activation.algorithm(self.enums);
+        let mut attr = std::ptr::null_mut();
+        if algorithm.is_none() && !accumulate {
+            return Some(attr);
         }
+        unsafe {
+            check((api.dnnl_primitive_attr_create)(&mut attr))?;
+            let mut ops = std::ptr::null_mut();
+            let made = check((api.dnnl_post_ops_create)(&mut ops)).and_then(|()| {
+                let (sum, eltwise) = match &self.flavor {
+                    Flavor::V2(v2) => (
+                        accumulate.then(|| (v2.dnnl_post_ops_append_sum)(ops, 1.0)),
+                        algorithm.map(|a| (v2.dnnl_post_ops_append_eltwise)(ops, 1.0, a, 0.0, 0.0)),
+                    ),
+                    // The sum's zero point 0, its type the output's (undef).
+                    Flavor::V3(v3) => (
+                        accumulate.then(|| (v3.dnnl_post_ops_append_sum)(ops, 1.0, 0, 0)),
+                        algorithm.map(|a| (v3.dnnl_post_ops_append_eltwise)(ops, a, 0.0, 0.0)),
+                    ),
+                };
+                let set = sum
+                    .map_or(Some(()), check)
+                    .and_then(|()| eltwise.map_or(Some(()), check))
+                    .and_then(|()| check((api.dnnl_primitive_attr_set_post_ops)(attr, ops)));
+                (api.dnnl_post_ops_destroy)(ops);
+                set
+            });
+            if made.is_none() {
+                (api.dnnl_primitive_attr_destroy)(attr);
+                return None;
+            }
+        }
+        Some(attr)
+    }
+
+    /// A convolution's primitive descriptor (None if oneDNN has no kernel
+    /// for it): `kind` says which, `hint` is the forward of a backward.
+    fn convolution(&self, kind: Pass, mds: &ConvDescs, g: &ConvDims, hint: Handle, activation: Activation, accumulate: bool) -> Option<Handle> {
+        let attr = self.attributes(activation, accumulate)?;
+        let (x, w, b, y) = (mds.x.ptr(), mds.w.ptr(), mds.b.ptr(), mds.y.ptr());
+        let [st, di, l, r] = [g.strides.as_ptr(), g.dilates.as_ptr(), g.left.as_ptr(), g.right.as_ptr()];
+        let mut pd = std::ptr::null_mut();
+        let status = unsafe {
+            match &self.flavor {
+                Flavor::V2(v2) => {
+                    let mut desc = Box::new(OpDesc([0; OP_DESC_BYTES]));
+                    let d = &mut *desc;
+                    let init = match kind {
+                        Pass::Forward(prop) => (v2.dnnl_dilated_convolution_forward_desc_init)(d, prop, CONVOLUTION_DIRECT, x, w, b, y, st, di, l, r),
+                        Pass::BackwardData => (v2.dnnl_dilated_convolution_backward_data_desc_init)(d, CONVOLUTION_DIRECT, x, w, y, st, di, l, r),
+                        Pass::BackwardWeights => (v2.dnnl_dilated_convolution_backward_weights_desc_init)(d, CONVOLUTION_DIRECT, x, w, b, y, st, di, l, r),
+                    };
+                    if init == SUCCESS {
+                        (v2.dnnl_primitive_desc_create)(&mut pd, &*desc as *const OpDesc as *const c_void, attr, self.engine, hint)
+                    } else {
+                        init
+                    }
+                }
+                Flavor::V3(v3) => match kind {
+                    Pass::Forward(prop) => {
+                        (v3.dnnl_convolution_forward_primitive_desc_create)(&mut pd, self.engine, prop, CONVOLUTION_DIRECT, x, w, b, y, st, di, l, r, attr)
+                    }
+                    Pass::BackwardData => {
+                        (v3.dnnl_convolution_backward_data_primitive_desc_create)(&mut pd, self.engine, CONVOLUTION_DIRECT, x, w, y, st, di, l, r, hint, attr)
+                    }
+                    Pass::BackwardWeights => (v3.dnnl_convolution_backward_weights_primitive_desc_create)(
+                        &mut pd,
+                        self.engine,
+                        CONVOLUTION_DIRECT,
+                        x,
+                        w,
+                        b,
+                        y,
+                        st,
+                        di,
+                        l,
+                        r,
+                        hint,
+                        attr,
+                    ),
+                },
+            }
+        };
+        if !attr.is_null() {
+            unsafe { (self.api.dnnl_primitive_attr_destroy)(attr) };
+        }
+        check(status)?;
         Some(pd)
     }
 
     /// An argument of primitive descriptor `pd`, with a reorder from (input)
     /// or to (output) the plain layout `user` where they differ.
-    fn argument(&self, pd: Handle, query: c_int, id: c_int, user: MemoryDesc, input: bool) -> Option<Argument> {
+    fn argument(&self, pd: Handle, query: c_int, id: c_int, user: Desc, input: bool) -> Option<Argument> {
         unsafe {
             let inner_ptr = (self.api.dnnl_primitive_desc_query_md)(pd, query, 0);
             if inner_ptr.is_null() {
                 return None;
             }
-            let inner = *inner_ptr;
-            let inner_bytes = (self.api.dnnl_memory_desc_get_size)(&inner);
-            let reorder = if (self.api.dnnl_memory_desc_equal)(&user, &inner) != 0 {
+            let inner = Desc::copy_of(inner_ptr, &self.flavor)?;
+            let inner_bytes = (self.api.dnnl_memory_desc_get_size)(inner.ptr());
+            let reorder = if (self.api.dnnl_memory_desc_equal)(user.ptr(), inner.ptr()) != 0 {
                 None
             } else {
                 let (from, to) = if input { (&user, &inner) } else { (&inner, &user) };
                 let mut rpd = std::ptr::null_mut();
-                check((self.api.dnnl_reorder_primitive_desc_create)(&mut rpd, from, self.engine, to, self.engine, std::ptr::null_mut()))?;
+                check((self.api.dnnl_reorder_primitive_desc_create)(&mut rpd, from.ptr(), self.engine, to.ptr(), self.engine, std::ptr::null_mut()))?;
                 let primitive = self.primitive(rpd);
                 (self.api.dnnl_primitive_desc_destroy)(rpd);
                 Some(primitive?)
@@ -456,10 +665,10 @@ impl Runtime {
 
     /// A step of primitive descriptor `pd`: its inputs and outputs as
     /// (query, argument, plain layout); query 0 marks the bias, always plain.
-    fn step(&self, pd: Handle, inputs: &[(c_int, c_int, MemoryDesc)], outputs: &[(c_int, c_int, MemoryDesc)]) -> Option<Step> {
-        let arg = |&(query, id, user): &(c_int, c_int, MemoryDesc), input| match query {
-            0 => Some(Argument { id, user, inner: user, reorder: None, inner_bytes: 0 }),
-            _ => self.argument(pd, query, id, user, input),
+    fn step(&self, pd: Handle, inputs: &[(c_int, c_int, &Desc)], outputs: &[(c_int, c_int, &Desc)]) -> Option<Step> {
+        let arg = |&(query, id, user): &(c_int, c_int, &Desc), input| match query {
+            0 => Some(Argument { id, user: user.clone(), inner: user.clone(), reorder: None, inner_bytes: 0 }),
+            _ => self.argument(pd, query, id, user.clone(), input),
         };
         Some(Step {
             primitive: self.primitive(pd)?,
@@ -469,14 +678,6 @@ impl Runtime {
         })
     }
 
-    /// The primitive descriptor initialised by `init` (a `*_desc_init` call
-    /// on the descriptor it is given), with `hint` as its forward.
-    fn described(&self, init: impl FnOnce(*mut OpDesc) -> Status, hint: Handle, activation: Activation, accumulate: bool) -> Option<Handle> {
-        let mut desc = Box::new(OpDesc([0; OP_DESC_BYTES]));
-        check(init(&mut *desc))?;
-        self.primitive_desc(&desc, hint, activation, accumulate)
-    }
-
     /// The primitives of `g` (training: with the two backward ones), or
     /// None where oneDNN lacks a kernel.
     fn plan(&self, g: &Geometry, mode: Mode) -> Option<Plan> {
@@ -484,31 +685,29 @@ impl Runtime {
             Mode::Training(a, accumulate) => (true, a, [Layout::Nchw; 2], accumulate),
             Mode::Inference(a, layouts, accumulate) => (false, a, layouts, accumulate),
         };
-        let any = |shape: &[usize]| self.plain(shape, TAG_ANY).map(|(md, _)| md);
-        let [x, w, y] = [(g.input, input.tag()), (g.weight, TAG_ABCD), (g.output(), output.tag())].map(|(s, tag)| self.plain(&s, tag).map(|(md, _)| md));
-        let (x, w, y) = (x?, w?, y?);
-        let b = self.plain(&[g.weight[0]], TAG_A)?.0;
-        let (xa, wa, ya) = (any(&g.input)?, any(&g.weight)?, any(&g.output())?);
-        let strides = dims(&g.stride);
-        // oneDNN counts dilation from 0 (no gaps).
-        let dilates = dims(&g.dilation.map(|d| d - 1));
-        let (pl, pr) = (dims(&[g.padding[0].0, g.padding[1].0]), dims(&[g.padding[0].1, g.padding[1].1]));
-        let [st, di, l, r] = [strides.as_ptr(), dilates.as_ptr(), pl.as_ptr(), pr.as_ptr()];
+        let enums = self.enums;
+        let plain = |shape: &[usize], tag| self.plain(shape, tag).map(|(md, _)| md);
+        let (x, w, y) = (plain(&g.input, input.tag(enums))?, plain(&g.weight, TAG_ABCD)?, plain(&g.output(), output.tag(enums))?);
+        let b = plain(&[g.weight[0]], TAG_A)?;
+        // oneDNN picks the layouts of its kernels (`any`); the bias stays plain.
+        let any = ConvDescs { x: plain(&g.input, TAG_ANY)?, w: plain(&g.weight, TAG_ANY)?, b: b.clone(), y: plain(&g.output(), TAG_ANY)? };
+        let dims_of = ConvDims {
+            strides: dims(&g.stride),
+            // oneDNN counts dilation from 0 (no gaps).
+            dilates: dims(&g.dilation.map(|d| d - 1)),
+            left: dims(&[g.padding[0].0, g.padding[1].0]),
+            right: dims(&[g.padding[0].1, g.padding[1].1]),
+        };
         let api = &self.api;
         let prop = if training { FORWARD_TRAINING } else { FORWARD_INFERENCE };
-        let fpd = self.described(
-            |d| unsafe { (api.dnnl_dilated_convolution_forward_desc_init)(d, prop, CONVOLUTION_DIRECT, &xa, &wa, &b, &ya, st, di, l, r) },
-            std::ptr::null_mut(),
-            activation,
-            accumulate,
-        )?;
+        let fpd = self.convolution(Pass::Forward(prop), &any, &dims_of, std::ptr::null_mut(), activation, accumulate)?;
         let result = (|| {
-            let mut forward = self.step(fpd, &[(QUERY_SRC, ARG_SRC, x), (QUERY_WEIGHTS, ARG_WEIGHTS, w), (0, ARG_BIAS, b)], &[(QUERY_DST, ARG_DST, y)])?;
+            let mut forward = self.step(fpd, &[(QUERY_SRC, ARG_SRC, &x), (QUERY_WEIGHTS, ARG_WEIGHTS, &w), (0, ARG_BIAS, &b)], &[(QUERY_DST, ARG_DST, &y)])?;
             // The sum reads the kernel's own output buffer. Inference keeps
             // it the caller's (its loop reuses that buffer); training fills
             // the kernel's layout from the caller's buffer first.
             if accumulate && forward.outputs[0].reorder.is_some() {
-                forward.prefill = if training { self.argument(fpd, QUERY_DST, ARG_DST, y, true).and_then(|a| a.reorder) } else { None };
+                forward.prefill = if training { self.argument(fpd, QUERY_DST, ARG_DST, y.clone(), true).and_then(|a| a.reorder) } else { None };
                 if forward.prefill.is_none() {
                     unsafe { self.destroy_step(forward) };
                     return None;
@@ -517,21 +716,18 @@ impl Runtime {
             if !training {
                 return Some(Plan { forward, backward_data: None, backward_weights: None });
             }
-            let backward = |init: &dyn Fn(*mut OpDesc) -> Status, inputs: &[_], outputs: &[_]| {
-                let pd = self.described(init, fpd, Activation::Identity, false)?;
+            let backward = |kind, inputs: &[_], outputs: &[_]| {
+                let pd = self.convolution(kind, &any, &dims_of, fpd, Activation::Identity, false)?;
                 let step = self.step(pd, inputs, outputs);
                 unsafe { (api.dnnl_primitive_desc_destroy)(pd) };
                 step
             };
-            let backward_data = backward(
-                &|d| unsafe { (api.dnnl_dilated_convolution_backward_data_desc_init)(d, CONVOLUTION_DIRECT, &xa, &wa, &ya, st, di, l, r) },
-                &[(QUERY_DIFF_DST, ARG_DIFF_DST, y), (QUERY_WEIGHTS, ARG_WEIGHTS, w)],
-                &[(QUERY_DIFF_SRC, ARG_DIFF_SRC, x)],
-            )?;
+            let backward_data =
+                backward(Pass::BackwardData, &[(QUERY_DIFF_DST, ARG_DIFF_DST, &y), (QUERY_WEIGHTS, ARG_WEIGHTS, &w)], &[(QUERY_DIFF_SRC, ARG_DIFF_SRC, &x)])?;
             let backward_weights = backward(
-                &|d| unsafe { (api.dnnl_dilated_convolution_backward_weights_desc_init)(d, CONVOLUTION_DIRECT, &xa, &wa, &b, &ya, st, di, l, r) },
-                &[(QUERY_DIFF_DST, ARG_DIFF_DST, y), (QUERY_SRC, ARG_SRC, x)],
-                &[(QUERY_DIFF_WEIGHTS, ARG_DIFF_WEIGHTS, w), (0, ARG_DIFF_BIAS, b)],
+                Pass::BackwardWeights,
+                &[(QUERY_DIFF_DST, ARG_DIFF_DST, &y), (QUERY_SRC, ARG_SRC, &x)],
+                &[(QUERY_DIFF_WEIGHTS, ARG_DIFF_WEIGHTS, &w), (0, ARG_DIFF_BIAS, &b)],
             )?;
             Some(Plan { forward, backward_data: Some(backward_data), backward_weights: Some(backward_weights) })
         })();
@@ -555,9 +751,9 @@ impl Runtime {
         let mut memories = Vec::with_capacity(2 * n);
         let mut args = Vec::with_capacity(n);
         let mut after = Vec::new();
-        let new_memory = |md: &MemoryDesc, ptr: *mut f32, memories: &mut Vec<Handle>| unsafe {
+        let new_memory = |md: &Desc, ptr: *mut f32, memories: &mut Vec<Handle>| unsafe {
             let mut m = std::ptr::null_mut();
-            assert_eq!((api.dnnl_memory_create)(&mut m, md, *engine, ptr as Handle), SUCCESS, "oneDNN memory_create");
+            assert_eq!((api.dnnl_memory_create)(&mut m, md.ptr(), *engine, ptr as Handle), SUCCESS, "oneDNN memory_create");
             memories.push(m);
             m
         };

@@ -10,6 +10,7 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
 use crate::ops::Ops;
+use crate::precision::like;
 
 #[derive(Module, Debug)]
 pub struct BatchNorm2d {
@@ -76,16 +77,16 @@ impl BatchNorm2d {
     }
 
     fn forward_train(&self, x: Tensor<4>, ops: &Ops) -> Tensor<4> {
-        let [b, _, h, w] = x.dims();
-        let n = (b * h * w) as f64;
         let device = x.device();
-        let (output, batch_mean, batch_var) = ops.batch_norm_train(x, self.weight.val(), self.bias.val(), self.epsilon);
-        let m = self.momentum;
-        let unbiased = batch_var.detach().mul_scalar(n / (n - 1.0).max(1.0));
-        let mean = self.running_mean.value_sync().to_device(&device);
-        let var = self.running_var.value_sync().to_device(&device);
-        self.running_mean.update(mean.mul_scalar(1.0 - m).add(batch_mean.detach().mul_scalar(m)).detach());
-        self.running_var.update(var.mul_scalar(1.0 - m).add(unbiased.mul_scalar(m)).detach());
+        let (output, stats) = ops.batch_norm_train(x, self.weight.val(), self.bias.val(), self.epsilon);
+        if ops.keeps_running_statistics() {
+            let m = self.momentum;
+            let mean = self.running_mean.value_sync().to_device(&device);
+            let var = self.running_var.value_sync().to_device(&device);
+            let (batch_mean, batch_var) = (like(stats.mean.detach(), &mean), like(stats.unbiased, &var));
+            self.running_mean.update(mean.mul_scalar(1.0 - m).add(batch_mean.mul_scalar(m)).detach());
+            self.running_var.update(var.mul_scalar(1.0 - m).add(batch_var.mul_scalar(m)).detach());
+        }
         output
     }
 }

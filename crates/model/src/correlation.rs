@@ -1,7 +1,8 @@
 //! All-pairs correlation volume and its bilinear lookup around the projected
 //! pixel (docs/model.md, "Correlation volume" and iteration step 3).
 
-use burn::tensor::{Device, FloatDType, Int, Tensor, TensorData};
+use crate::precision::Part;
+use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::ops::Ops;
 
@@ -51,14 +52,14 @@ impl CorrelationVolume {
         let z = side * side;
         let device = coords.device();
         // Coordinates, weights and indices in f32 at any precision; only the
-        // volume and the result are in the run's precision.
-        let coords = coords.cast(FloatDType::F32);
+        // volume and the result are in the run's precision (`precision`).
+        let coords = Part::Lookup.cast(coords);
         let (dx, dy) = window(radius, &device);
         // [B, h, w, 1] + [1, 1, 1, Z] → [B, h, w, Z]
         let mut x = coords.clone().slice_dim(3, 0..1) + dx.reshape([1, 1, 1, z]);
         let mut y = coords.slice_dim(3, 1..2) + dy.reshape([1, 1, 1, z]);
         if let Some(off) = offsets {
-            let off = off.cast(FloatDType::F32).reshape([b, z, 2, h, w]).permute([0, 3, 4, 1, 2]); // [B, h, w, Z, 2]
+            let off = Part::Lookup.cast(off).reshape([b, z, 2, h, w]).permute([0, 3, 4, 1, 2]); // [B, h, w, Z, 2]
             x = x + off.clone().slice_dim(4, 0..1).reshape([b, h, w, z]);
             y = y + off.slice_dim(4, 1..2).reshape([b, h, w, z]);
         }
@@ -85,13 +86,13 @@ impl CorrelationVolume {
         ] {
             let index: Tensor<2, Int> = (r + c).int();
             let weight = (wx * wy).mask_fill(in_x.bool_and(in_y).bool_not(), 0.0);
-            let v = self.volume.clone().gather(1, index).cast(FloatDType::F32) * weight;
+            let v = Part::Lookup.cast(self.volume.clone().gather(1, index)) * weight;
             out = Some(match out {
                 Some(o) => o + v,
                 None => v,
             });
         }
-        out.expect("four corners").cast(self.volume.dtype()).reshape([b, h, w, z]).permute([0, 3, 1, 2])
+        Part::Features.cast(out.expect("four corners")).reshape([b, h, w, z]).permute([0, 3, 1, 2])
     }
 }
 
@@ -102,7 +103,7 @@ fn window(radius: usize, device: &Device) -> (Tensor<1>, Tensor<1>) {
     let dx: Vec<f32> = (0..side * side).map(|z| (z % side) as f32 - r).collect();
     let dy: Vec<f32> = (0..side * side).map(|z| (z / side) as f32 - r).collect();
     (
-        Tensor::<1>::from_data(TensorData::new(dx, [side * side]), device).cast(FloatDType::F32),
-        Tensor::<1>::from_data(TensorData::new(dy, [side * side]), device).cast(FloatDType::F32),
+        Part::Lookup.cast(Tensor::<1>::from_data(TensorData::new(dx, [side * side]), device)),
+        Part::Lookup.cast(Tensor::<1>::from_data(TensorData::new(dy, [side * side]), device)),
     )
 }

@@ -5,8 +5,42 @@ use burn::tensor::Device;
 use crate::error::ModelError;
 
 /// The backends a user can name: `flex` (default CPU), `ndarray`, `wgpu`
-/// (with the `wgpu` cargo feature).
-pub const DEVICE_NAMES: &[&str] = &["flex", "ndarray", "wgpu"];
+/// (with the `wgpu` cargo feature) and `cuda` (with `cuda`). The GPU
+/// backends take an index, `cuda:1` or `wgpu:0` (the first discrete GPU);
+/// without one, `cuda` is GPU 0 and `wgpu` the default adapter.
+pub const DEVICE_NAMES: &[&str] = &["flex", "ndarray", "wgpu", "wgpu:N", "cuda", "cuda:N"];
+
+/// A device name taken apart: its backend and the GPU index, if any.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DeviceName<'a> {
+    pub backend: &'a str,
+    pub index: Option<usize>,
+}
+
+impl<'a> DeviceName<'a> {
+    /// Parses `flex`, `ndarray`, `wgpu`, `wgpu:N`, `cuda` or `cuda:N`
+    /// (whether or not this build has the backend).
+    pub fn parse(name: &'a str) -> Result<Self, ModelError> {
+        let unknown = || ModelError::UnknownDevice { name: name.into(), expected: DEVICE_NAMES.join(", ") };
+        let (backend, index) = match name.split_once(':') {
+            Some((backend, index)) => (backend, Some(index.parse::<usize>().map_err(|_| unknown())?)),
+            None => (name, None),
+        };
+        match (backend, index) {
+            ("flex" | "ndarray", None) | ("wgpu" | "cuda", _) => Ok(Self { backend, index }),
+            _ => Err(unknown()),
+        }
+    }
+
+    /// The name of the device `offset` places after this one: itself at 0,
+    /// the same CPU device (replicas share it), the next GPU indices.
+    pub fn offset(&self, offset: usize) -> String {
+        match (self.backend, self.index, offset) {
+            (backend, None, 0) | (backend @ ("flex" | "ndarray"), _, _) => backend.to_string(),
+            (backend, index, offset) => format!("{backend}:{}", index.unwrap_or(0) + offset),
+        }
+    }
+}
 
 /// Whether a device name is one of the CPU backends (its tensors live in
 /// the host's memory).
@@ -24,15 +58,19 @@ pub fn is_cpu(device: &Device) -> bool {
 
 /// The device for a name; never guesses a GPU on its own.
 pub fn device_by_name(name: &str) -> Result<Device, ModelError> {
-    match name {
-        "flex" => Ok(Device::flex()),
+    let parsed = DeviceName::parse(name)?;
+    let not_built = |backend: &str| ModelError::BackendNotBuilt { backend: backend.into() };
+    match (parsed.backend, parsed.index) {
+        ("flex", _) => Ok(Device::flex()),
         #[allow(deprecated)]
-        "ndarray" => Ok(Device::ndarray()),
+        ("ndarray", _) => Ok(Device::ndarray()),
         #[cfg(feature = "wgpu")]
-        "wgpu" => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
-        #[cfg(not(feature = "wgpu"))]
-        "wgpu" => Err(ModelError::BackendNotBuilt { backend: "wgpu".into() }),
-        other => Err(ModelError::UnknownDevice { name: other.into(), expected: DEVICE_NAMES.join(", ") }),
+        ("wgpu", None) => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+        #[cfg(feature = "wgpu")]
+        ("wgpu", Some(i)) => Ok(Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(i))),
+        #[cfg(feature = "cuda")]
+        ("cuda", index) => Ok(Device::cuda(index.unwrap_or(0))),
+        (backend, _) => Err(not_built(backend)),
     }
 }
 
@@ -53,6 +91,11 @@ pub fn device_with_precision(name: &str, precision: &str) -> Result<Device, Mode
         "f16" => FloatDType::F16,
         other => return Err(ModelError::UnknownPrecision { name: other.into(), expected: PRECISIONS.join(", ") }),
     };
+    // One thread at a time between the check and the setting: two threads
+    // asking for the same precision at once would otherwise both see the
+    // default and the second be refused.
+    static CONFIGURING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one = CONFIGURING.lock().unwrap_or_else(|e| e.into_inner());
     if device.settings().float_dtype == dtype {
         return Ok(device);
     }
@@ -61,6 +104,33 @@ pub fn device_with_precision(name: &str, precision: &str) -> Result<Device, Mode
     }
     device.configure(dtype).map_err(|e| ModelError::PrecisionLocked { device: name.into(), precision: precision.into(), reason: e.to_string() })?;
     Ok(device)
+}
+
+/// The CPU's bf16 arithmetic, by its name (`AMX-BF16`, `AVX-512-BF16`),
+/// or `None` where it has none (read from Linux's /proc/cpuinfo; `None`
+/// elsewhere).
+pub fn cpu_bf16() -> Option<&'static str> {
+    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let flags: Vec<&str> = info.lines().find(|l| l.starts_with("flags"))?.split_whitespace().collect();
+    [("amx_bf16", "AMX-BF16"), ("avx512_bf16", "AVX-512-BF16")].into_iter().find(|(flag, _)| flags.contains(flag)).map(|(_, name)| name)
+}
+
+/// What a user should be told before running `precision` on the device
+/// `name`, or `None`. On the CPU backends bf16 and f16 have no kernels of
+/// their own: burn converts around its f32 ones, so they save memory and
+/// cost time whatever the CPU has (BENCHMARKS.md, "Reduced precision",
+/// has the figures the message quotes).
+pub fn precision_note(name: &str, precision: &str) -> Option<String> {
+    if !is_cpu_device_name(name) || precision == "f32" {
+        return None;
+    }
+    let hardware = match cpu_bf16() {
+        Some(isa) => format!("this CPU has {isa}, which these kernels do not use"),
+        None => "this CPU has no bf16 arithmetic, neither AMX nor AVX-512-BF16".to_string(),
+    };
+    Some(format!(
+        "{precision} on {name} is 2–5× slower than f32: its kernels convert to and from f32 ({hardware}). It saves memory; use f32 for speed on the CPU"
+    ))
 }
 
 /// Makes the calling thread one of the threads of rayon's global pool (the
@@ -76,4 +146,29 @@ pub fn device_with_precision(name: &str, precision: &str) -> Result<Device, Mode
 /// "Kernels and profiles"). Large ones do not change.
 pub fn join_cpu_pool() -> bool {
     rayon::ThreadPoolBuilder::new().use_current_thread().build_global().is_ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reduced_precision_on_the_cpu_says_it_is_slower() {
+        let note = precision_note("flex", "bf16").expect("a note for bf16 on flex");
+        assert!(note.contains("slower than f32") && note.contains("use f32"), "{note}");
+        assert!(precision_note("ndarray", "f16").is_some());
+        assert_eq!(precision_note("flex", "f32"), None);
+        assert_eq!(precision_note("cuda:0", "bf16"), None);
+    }
+
+    #[test]
+    fn device_names_parse_with_their_index() {
+        assert_eq!(DeviceName::parse("cuda:3").unwrap(), DeviceName { backend: "cuda", index: Some(3) });
+        assert_eq!(DeviceName::parse("wgpu").unwrap().offset(0), "wgpu");
+        assert_eq!(DeviceName::parse("wgpu").unwrap().offset(1), "wgpu:1");
+        assert_eq!(DeviceName::parse("flex").unwrap().offset(3), "flex");
+        for bad in ["flex:0", "cuda:", "cuda:-1", "metal", ""] {
+            assert!(DeviceName::parse(bad).is_err(), "{bad}");
+        }
+    }
 }

@@ -4,7 +4,8 @@
 //! constants (R·K₀⁻¹ rays, t, K_i at 1/8) are computed once per forward on the
 //! host in f64; each iteration is then a handful of element-wise tensor ops.
 
-use burn::tensor::{FloatDType, Tensor, TensorData};
+use crate::precision::Part;
+use burn::tensor::{Tensor, TensorData};
 
 /// Depth below which a point counts as behind (or on) the source camera.
 pub const MIN_DEPTH: f32 = 1e-6;
@@ -94,9 +95,9 @@ pub fn source_geometries(intrinsics: &Tensor<4>, poses: &Tensor<4>, h: usize, w:
             // Geometry stays in f32 whatever the run's precision: pixel
             // coordinates and flat indices need more than 16-bit mantissas.
             SourceGeometry {
-                rays: Tensor::<3>::from_data(TensorData::new(rays, [b, 3, h * w]), &device).cast(FloatDType::F32),
-                translation: Tensor::<3>::from_data(TensorData::new(trans, [b, 3, 1]), &device).cast(FloatDType::F32),
-                intrinsics: Tensor::<3>::from_data(TensorData::new(kmat, [b, 3, 3]), &device).cast(FloatDType::F32),
+                rays: Part::Geometry.cast(Tensor::<3>::from_data(TensorData::new(rays, [b, 3, h * w]), &device)),
+                translation: Part::Geometry.cast(Tensor::<3>::from_data(TensorData::new(trans, [b, 3, 1]), &device)),
+                intrinsics: Part::Geometry.cast(Tensor::<3>::from_data(TensorData::new(kmat, [b, 3, 3]), &device)),
                 height: h,
                 width: w,
             }
@@ -109,7 +110,7 @@ pub fn source_geometries(intrinsics: &Tensor<4>, poses: &Tensor<4>, h: usize, w:
 /// is not in front of the source camera.
 pub fn project(depth: Tensor<4>, g: &SourceGeometry) -> Tensor<4> {
     let [b, _, h, w] = depth.dims();
-    let depth = depth.cast(FloatDType::F32);
+    let depth = Part::Geometry.cast(depth);
     // Y = D · R K₀⁻¹ [u, v, 1]ᵀ + t
     let y = depth.reshape([b, 1, h * w]) * g.rays.clone() + g.translation.clone();
     let p = g.intrinsics.clone().matmul(y.clone());

@@ -8,6 +8,7 @@
 //! to the CPU kernels of `ramdepth-kernels`, chosen once per forward.
 
 pub mod batch_norm;
+pub mod batch_sync;
 pub mod config;
 pub mod correlation;
 pub mod device;
@@ -21,6 +22,7 @@ pub mod model;
 pub mod normalization;
 pub mod offsets;
 pub mod ops;
+pub mod precision;
 #[cfg(test)]
 mod test_util;
 pub mod update;

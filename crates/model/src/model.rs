@@ -1,9 +1,10 @@
 //! RAMDepth: the encoders, then a recurrent refinement of a depth state that
 //! starts at zero and reads matching costs from one source per iteration.
 
+use crate::precision::Part;
 use burn::module::Module;
 use burn::tensor::activation::{relu, tanh};
-use burn::tensor::{Device, FloatDType, Tensor};
+use burn::tensor::{Device, Tensor};
 
 use crate::config::RamDepthConfig;
 use crate::correlation::CorrelationVolume;
@@ -135,8 +136,10 @@ pub struct RamDepth {
 }
 
 impl RamDepthConfig {
+    /// The network on `device`, its weights in f32 at any precision
+    /// ([`crate::precision`]).
     pub fn init(&self, device: &Device) -> RamDepth {
-        RamDepth {
+        crate::precision::master_weights(RamDepth {
             feature_encoder: Encoder::new(self, self.feature_dim, device),
             reference_encoder: Encoder::new(self, self.reference_dim(), device),
             offsets: self.deformable.then(|| OffsetHead::new(self, device)),
@@ -146,7 +149,7 @@ impl RamDepthConfig {
             window: self.window.unwrap_or_default(),
             epipolar_step: self.epipolar_step,
             hidden_dim: self.hidden_dim,
-        }
+        })
     }
 }
 
@@ -165,13 +168,13 @@ impl RamDepth {
     /// so in training its BatchNorm statistics span every view.
     pub fn encode(&self, views: &Views, ops: &Ops) -> Encoded {
         let [b, n, c, h, w] = views.sources.dims();
-        let all = Tensor::cat(vec![views.reference.clone(), views.sources.clone().reshape([b * n, c, h, w])], 0);
+        let all = Part::Features.cast(Tensor::cat(vec![views.reference.clone(), views.sources.clone().reshape([b * n, c, h, w])], 0));
         let features = ops.encode(&self.feature_encoder, all);
         let [_, f, fh, fw] = features.dims();
         let reference_features = features.clone().slice_dim(0, 0..b);
         let sources = features.slice_dim(0, b..b * (n + 1)).reshape([b, n, f, fh, fw]);
         let source_features = (0..n).map(|i| sources.clone().slice_dim(1, i..i + 1).reshape([b, f, fh, fw])).collect();
-        Encoded { reference_features, source_features, reference_output: ops.encode(&self.reference_encoder, views.reference.clone()) }
+        Encoded { reference_features, source_features, reference_output: ops.encode(&self.reference_encoder, Part::Features.cast(views.reference.clone())) }
     }
 
     /// Inference: `iterations` refinements, only the last one upsampled.
@@ -195,9 +198,9 @@ impl RamDepth {
     }
 
     /// The forward on the fastest operations for the views' device and
-    /// precision ([`Ops::choose`]).
+    /// its precision ([`Ops::for_device`]).
     pub fn forward(&self, views: &Views, iterations: usize, upsampling: Upsampling) -> Prediction {
-        let ops = Ops::choose(&views.reference.device(), views.reference.dtype());
+        let ops = Ops::for_device(&views.reference.device());
         self.forward_with(views, iterations, upsampling, &ops)
     }
 
@@ -216,11 +219,10 @@ impl RamDepth {
         // The upsampler's response to the reference output, once.
         let upsample_reference = self.upsample.as_ref().map(|u| u.reference_response(encoded.reference_output.clone(), ops));
         // Layers compute in the run's precision; the depth state is f32 at
-        // any precision (16-bit floats step by 1/8 at depth 16).
-        let work = encoded.reference_output.dtype();
+        // any precision (16-bit floats step by 1/8 at depth 16): `precision`.
         let mut step = ops.refinement(self, encoded.reference_output);
 
-        let mut depth = Tensor::<4>::zeros([b, 1, h, w], &device).cast(FloatDType::F32);
+        let mut depth = Part::Depth.cast(Tensor::<4>::zeros([b, 1, h, w], &device));
         let mut scores: Vec<Option<Tensor<1>>> = vec![None; n];
         let mut depths = Vec::new();
         for s in 0..iterations {
@@ -228,15 +230,15 @@ impl RamDepth {
             depth = depth.detach();
             let coords = project(depth.clone(), &geometry[i]);
             let frame = (self.window == Window::Epipolar).then(|| epipolar_frame(depth.clone(), &geometry[i], self.epipolar_step));
-            let (delta, score) = step.step(&volumes[i], coords, depth.clone().cast(work), frame.as_ref());
+            let (delta, score) = step.step(&volumes[i], coords, Part::Features.cast(depth.clone()), frame.as_ref());
             scores[i] = Some(score);
-            depth = depth + delta.cast(FloatDType::F32);
+            depth = depth + Part::Depth.cast(delta);
             if upsampling == Upsampling::EveryIteration || s + 1 == iterations {
                 let up = match (&self.upsample, &upsample_reference) {
-                    (Some(up), Some(r)) => up.forward(depth.clone().cast(work), step.hidden(), r, ops),
-                    _ => bilinear_upsample(depth.clone().cast(work)),
+                    (Some(up), Some(r)) => up.forward(Part::Features.cast(depth.clone()), step.hidden(), r, ops),
+                    _ => bilinear_upsample(Part::Features.cast(depth.clone())),
                 };
-                depths.push(up.cast(FloatDType::F32));
+                depths.push(Part::Depth.cast(up));
             }
         }
         Prediction { depths, depth_low: depth, scores: collect_scores(scores, b, &device) }
@@ -285,12 +287,12 @@ impl Refine for PaperStep<'_> {
         let (m, ops) = (self.model, &self.ops);
         let offsets = m.offsets.as_ref().zip(self.offsets.as_ref()).map(|(o, share)| o.forward(share, self.hidden.clone(), depth.clone(), ops));
         let offsets = match frame {
-            Some(f) => Some(f.offsets(offsets, m.radius).cast(depth.dtype())),
+            Some(f) => Some(Part::Features.cast(f.offsets(offsets, m.radius))),
             None => offsets,
         };
         let corr = volume.lookup(coords, offsets, m.radius, ops);
         let [b, z, h, w] = corr.dims();
-        let score = corr.clone().detach().cast(FloatDType::F32).reshape([b, z * h * w]).mean_dim(1).reshape([b]);
+        let score = Part::Scores.cast(corr.clone().detach()).reshape([b, z * h * w]).mean_dim(1).reshape([b]);
         let (hidden, delta) = m.update.forward(self.hidden.clone(), &self.update, corr, depth, ops);
         self.hidden = hidden;
         (delta, score)
@@ -303,7 +305,7 @@ impl Refine for PaperStep<'_> {
 
 /// `[B, N]` scores, −∞ for a source no iteration visited.
 fn collect_scores(scores: Vec<Option<Tensor<1>>>, b: usize, device: &Device) -> Tensor<2> {
-    let scores = scores.into_iter().map(|s| s.unwrap_or_else(|| Tensor::<1>::full([b], f32::NEG_INFINITY, device).cast(FloatDType::F32))).collect();
+    let scores = scores.into_iter().map(|s| s.unwrap_or_else(|| Part::Scores.cast(Tensor::<1>::full([b], f32::NEG_INFINITY, device)))).collect();
     Tensor::stack(scores, 1)
 }
 

@@ -29,10 +29,12 @@ use ramdepth_kernels::{batch_norm_grad, convex_grad, elementwise, gru_grad, look
 pub use ramdepth_kernels::Activation;
 
 use crate::batch_norm::BatchNorm2d;
+use crate::batch_sync::{BatchStatistics, SyncMember};
 use crate::correlation::CorrelationVolume;
 use crate::encoder::Encoder;
 use crate::error::ModelError;
 use crate::model::{PaperStep, RamDepth, Refine};
+use crate::precision::{like, precision_of, Part};
 use crate::upsample::convex_combination_composed;
 
 /// Which implementation of the operations a forward runs.
@@ -59,12 +61,15 @@ impl Path {
     }
 }
 
-/// The operations of one forward: a [`Path`] and whether it trains
-/// (autodiff: BatchNorm on batch statistics, the kernels' training forms).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// The operations of one forward: a [`Path`], whether it trains
+/// (autodiff: BatchNorm on batch statistics, the kernels' training forms)
+/// and, for a replica of data-parallel training, the sync that makes its
+/// BatchNorms use the whole batch's statistics ([`Ops::with_sync`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Ops {
     path: Path,
     training: bool,
+    sync: Option<SyncMember>,
 }
 
 /// Whether the model uses oneDNN: installed, and not turned off with
@@ -108,12 +113,18 @@ impl Ops {
             (true, false) => Path::Flex,
             (true, true) => Path::FlexOnednn,
         };
-        Self { path, training: device.is_autodiff() }
+        Self { path, training: device.is_autodiff(), sync: None }
+    }
+
+    /// The fastest path for the features of a forward on `device`, in the
+    /// type the precision policy gives them there ([`crate::precision`]).
+    pub fn for_device(device: &Device) -> Self {
+        Self::choose(device, Part::Features.dtype(precision_of(device)).into())
     }
 
     /// `path` on `device`, refused where it cannot run there.
     pub fn new(device: &Device, dtype: DType, path: Path) -> Result<Self, ModelError> {
-        let ops = Self { path, training: device.is_autodiff() };
+        let ops = Self { path, training: device.is_autodiff(), sync: None };
         if Self::available(device, dtype).contains(&ops) {
             return Ok(ops);
         }
@@ -130,7 +141,7 @@ impl Ops {
                 paths.push(Path::FlexOnednn);
             }
         }
-        paths.into_iter().map(|path| Self { path, training }).collect()
+        paths.into_iter().map(|path| Self { path, training, sync: None }).collect()
     }
 
     pub fn path(&self) -> Path {
@@ -139,6 +150,21 @@ impl Ops {
 
     pub fn training(&self) -> bool {
         self.training
+    }
+
+    /// These operations as replica `member` of data-parallel training:
+    /// BatchNorm in training normalises by the statistics of every
+    /// replica's share ([`crate::batch_sync`]), and only rank 0 folds them
+    /// into the running statistics.
+    pub fn with_sync(self, member: SyncMember) -> Self {
+        Self { sync: Some(member), ..self }
+    }
+
+    /// Whether BatchNorm in training folds its statistics into the running
+    /// ones: always on one device, on rank 0 only among replicas (which
+    /// share them).
+    pub fn keeps_running_statistics(&self) -> bool {
+        self.sync.as_ref().is_none_or(|m| m.rank() == 0)
     }
 
     fn flex(&self) -> bool {
@@ -174,6 +200,7 @@ impl Ops {
 
     /// A convolution by weight and bias tensors on this path.
     fn conv_tensors(&self, x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>, s: ConvShape, activation: Activation) -> Tensor<4> {
+        let (weight, bias) = (like(weight, &x), bias.map(|b| like(b, &x)));
         if self.onednn() && s.groups == 1 {
             let y = match (&bias, self.training) {
                 (Some(b), true) => onednn_conv::conv2d_training(x.clone(), weight.clone(), b.clone(), s.stride, s.padding, s.dilation, activation),
@@ -219,6 +246,7 @@ impl Ops {
     /// geometry and input; their outputs are stacked in order.
     pub fn split(&self, convs: &[&Conv2d], part: Range<usize>, x_part: Tensor<4>) -> Split {
         let (weight, bias, s) = stacked(convs);
+        let (weight, bias) = (like(weight, &x_part), like(bias, &x_part));
         let cin = weight.dims()[1];
         let share = self.conv_tensors(x_part, weight.clone().slice_dim(1, part.clone()), Some(bias.clone()), s, Activation::Identity);
         let pieces: Vec<Tensor<4>> = [0..part.start, part.end..cin].into_iter().filter(|r| !r.is_empty()).map(|r| weight.clone().slice_dim(1, r)).collect();
@@ -247,14 +275,27 @@ impl Ops {
 
     // ---- Normalisation and element-wise steps ----
 
-    /// Training: the normalised output and the batch mean and biased
-    /// variance (`[C]`).
-    pub fn batch_norm_train(&self, x: Tensor<4>, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f64) -> (Tensor<4>, Tensor<1>, Tensor<1>) {
-        if self.flex() {
-            return batch_norm_grad::batch_norm_train(x, gamma, beta, epsilon);
+    /// Training: the normalised output and the batch statistics (`[C]`),
+    /// over every replica's share where there are several.
+    pub fn batch_norm_train(&self, x: Tensor<4>, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f64) -> (Tensor<4>, BatchStatistics) {
+        let [b, c, h, w] = x.dims();
+        let (gamma, beta) = (like(gamma, &x), like(beta, &x));
+        let n = (b * h * w) as f64;
+        let unbiased = |var: &Tensor<1>| var.clone().detach().mul_scalar(n / (n - 1.0).max(1.0));
+        if let Some(member) = &self.sync {
+            // burn's operations: the fused kernels see one share only.
+            let stats = member.batch_statistics(&x);
+            let scale = gamma.div(stats.var.clone().add_scalar(epsilon).sqrt()).reshape([1, c, 1, 1]);
+            let y = (x - stats.mean.clone().reshape([1, c, 1, 1])) * scale + beta.reshape([1, c, 1, 1]);
+            return (y, stats);
         }
-        let out = batch_norm_train(x, gamma, beta, epsilon);
-        (out.output, out.mean, out.variance)
+        let (output, mean, var) = if self.flex() {
+            batch_norm_grad::batch_norm_train(x, gamma, beta, epsilon)
+        } else {
+            let out = batch_norm_train(x, gamma, beta, epsilon);
+            (out.output, out.mean, out.variance)
+        };
+        (output, BatchStatistics { unbiased: unbiased(&var), mean, var })
     }
 
     /// Inference: BN(x) with the running statistics, then a ReLU if asked.
@@ -264,9 +305,9 @@ impl Ops {
             return elementwise::channel_affine(x, &a, &d, then_relu);
         }
         let device = x.device();
-        let mean = bn.running_mean.value_sync().to_device(&device);
-        let var = bn.running_var.value_sync().to_device(&device);
-        let y = batch_norm(x, bn.weight.val(), bn.bias.val(), mean, var, bn.epsilon);
+        let mean = like(bn.running_mean.value_sync().to_device(&device), &x);
+        let var = like(bn.running_var.value_sync().to_device(&device), &x);
+        let y = batch_norm(x.clone(), like(bn.weight.val(), &x), like(bn.bias.val(), &x), mean, var, bn.epsilon);
         if then_relu {
             relu(y)
         } else {
@@ -345,7 +386,7 @@ impl Ops {
                 return Box::new(step);
             }
         }
-        Box::new(PaperStep::new(model, reference_output, *self))
+        Box::new(PaperStep::new(model, reference_output, self.clone()))
     }
 }
 
@@ -566,8 +607,8 @@ mod tests {
     fn the_choice_follows_device_precision_and_autodiff() {
         #[allow(deprecated)]
         let ndarray = Device::ndarray();
-        assert_eq!(Ops::choose(&ndarray, DType::F32), Ops { path: Path::Burn, training: false });
-        assert_eq!(Ops::choose(&ndarray.clone().autodiff(), DType::F32), Ops { path: Path::Burn, training: true });
+        assert_eq!(Ops::choose(&ndarray, DType::F32), Ops { path: Path::Burn, training: false, sync: None });
+        assert_eq!(Ops::choose(&ndarray.clone().autodiff(), DType::F32), Ops { path: Path::Burn, training: true, sync: None });
         assert_eq!(Ops::choose(&Device::flex(), DType::BF16).path(), Path::Burn, "the kernels are f32");
         let flex = Ops::choose(&Device::flex().autodiff(), DType::F32);
         assert!(flex.training() && flex.path() != Path::Burn);

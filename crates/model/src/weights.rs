@@ -63,6 +63,8 @@ fn apply(model: &mut RamDepth, store: &mut SafetensorsStore, file: String) -> Re
     if let Some((key, _)) = result.missing.first() {
         return Err(WeightsError::Missing { file, expected: expected.get(key).cloned().unwrap_or_default(), key: key.clone() });
     }
+    // A file's weights keep their stored type; the model's are f32.
+    *model = crate::precision::master_weights(model.clone());
     Ok(())
 }
 

@@ -9,8 +9,9 @@
 //! along it by a fixed relative depth change: the same window entry then
 //! means "a little deeper" in every sample. It adds no parameter.
 
+use crate::precision::Part;
 use burn::serde::{Deserialize, Serialize};
-use burn::tensor::{FloatDType, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 
 use crate::geometry::{SourceGeometry, MIN_DEPTH};
 
@@ -72,7 +73,7 @@ pub struct Frame {
 pub fn epipolar_frame(depth: Tensor<4>, g: &SourceGeometry, relative_step: Option<f64>) -> Frame {
     let [b, _, h, w] = depth.dims();
     let n = h * w;
-    let depth = depth.detach().cast(FloatDType::F32).reshape([b, 1, n]);
+    let depth = Part::Geometry.cast(depth.detach()).reshape([b, 1, n]);
     let a = g.intrinsics.clone().matmul(g.rays.clone());
     let t = g.intrinsics.clone().matmul(g.translation.clone());
     let row = |m: &Tensor<3>, i: usize| m.clone().slice_dim(1, i..i + 1);
@@ -110,16 +111,21 @@ impl Frame {
         let k = 2 * radius + 1;
         let z = k * k;
         let device = self.along.device();
-        let grid = |f: &dyn Fn(usize) -> f32| Tensor::<4>::from_data(TensorData::new((0..z).map(f).collect::<Vec<f32>>(), [1, z, 1, 1]), &device);
+        // Made on the device, whose float type may be bf16: cast to the frame's.
+        let grid =
+            |f: &dyn Fn(usize) -> f32| Part::Geometry.cast(Tensor::<4>::from_data(TensorData::new((0..z).map(f).collect::<Vec<f32>>(), [1, z, 1, 1]), &device));
         let r = radius as f32;
         let gx = grid(&|i| (i % k) as f32 - r);
         let gy = grid(&|i| (i / k) as f32 - r);
         let (theta_x, theta_y) = match learned {
             Some(o) => {
-                let o = o.cast(FloatDType::F32).reshape([b, z, 2, h, w]);
+                let o = Part::Geometry.cast(o).reshape([b, z, 2, h, w]);
                 (o.clone().slice_dim(2, 0..1).reshape([b, z, h, w]), o.slice_dim(2, 1..2).reshape([b, z, h, w]))
             }
-            None => (Tensor::<4>::zeros([b, z, h, w], &device), Tensor::<4>::zeros([b, z, h, w], &device)),
+            None => {
+                let zeros = Part::Geometry.cast(Tensor::<4>::zeros([b, z, h, w], &device));
+                (zeros.clone(), zeros)
+            }
         };
         let ex = self.along.clone().slice_dim(1, 0..1);
         let ey = self.along.clone().slice_dim(1, 1..2);

@@ -290,11 +290,27 @@ fn record_bytes(path: &Path) -> Result<burn::tensor::Bytes, TrainError> {
     Ok(burn::tensor::Bytes::from_bytes_vec(data))
 }
 
+/// Refuses an optimizer record that burn-optim 0.22.1 would panic on
+/// while loading it (`ModuleOptimizer::load_record` expects every tensor
+/// to carry its parameter's id): one whose manifest was lost, damaged.
+fn check_optimizer_record(bytes: &burn::tensor::Bytes, path: &Path) -> Result<(), TrainError> {
+    let damaged = |why: String| TrainError::DamagedCheckpoint { path: path.to_path_buf(), why };
+    let reader = burn::store::burn_pack::Reader::from_bytes(bytes.clone()).map_err(|e| damaged(e.to_string()))?;
+    for tensor in reader.into_tensors().map_err(|e| damaged(e.to_string()))? {
+        let (name, _, _, param_id, _) = tensor.into_parts().map_err(|e| damaged(e.to_string()))?;
+        if param_id.is_none() {
+            return Err(damaged(format!("optimizer state `{name}` names no parameter")));
+        }
+    }
+    Ok(())
+}
+
 fn load_model_file(path: &Path, config: &RamDepthConfig, device: &Device) -> Result<RamDepth, TrainError> {
     let mut model = config.init(device);
     let mut store = BurnpackStore::from_bytes(Some(record_bytes(path)?));
     model.load_from(&mut store).map_err(|source| TrainError::ModelRecord { action: "loading", path: path.to_path_buf(), source })?;
-    Ok(model)
+    // A record's weights keep their stored type; the model's are f32.
+    Ok(ramdepth_model::precision::master_weights(model))
 }
 
 /// Loads the optimizer state and the train state of a checkpoint.
@@ -306,6 +322,8 @@ fn load_model_file(path: &Path, config: &RamDepthConfig, device: &Device) -> Res
 pub fn load_checkpoint_state(ckpt: &Path, optimizer: ModuleOptimizer) -> Result<(ModuleOptimizer, TrainState), TrainError> {
     refuse_damaged(ckpt)?;
     let path = ckpt.join(OPTIMIZER);
-    let optimizer = optimizer.from_bytes(record_bytes(&path)?).map_err(|source| TrainError::OptimizerRecord { action: "loading", path, source })?;
+    let bytes = record_bytes(&path)?;
+    check_optimizer_record(&bytes, &path)?;
+    let optimizer = optimizer.from_bytes(bytes).map_err(|source| TrainError::OptimizerRecord { action: "loading", path, source })?;
     Ok((optimizer, load_state(ckpt)?))
 }

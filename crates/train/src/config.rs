@@ -310,7 +310,31 @@ pub struct TrainSection {
     /// a ← d·a + (1 − d)·w after every step (0.99–0.999 typical; off when
     /// left out).
     pub ema_decay: Option<f64>,
+    /// Data-parallel training: a count (that many devices from the run's
+    /// `device` on: `cuda` with 2 is cuda:0 and cuda:1, `flex` with 2 two
+    /// replicas of the CPU) or a list of device names, the first of which
+    /// must be the run's `device`. Each device takes `batch_size` samples
+    /// of every step: the effective batch is devices × batch_size.
+    #[serde(default)]
+    pub devices: Devices,
 }
+
+/// `train.devices`: how many devices, or which.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Devices {
+    Count(usize),
+    Names(Vec<String>),
+}
+
+impl Default for Devices {
+    fn default() -> Self {
+        Devices::Count(1)
+    }
+}
+
+/// At most this many devices in `train.devices`.
+pub const MAX_DEVICES: usize = 64;
 
 /// The backend of a config that names none.
 pub fn default_device() -> String {
@@ -416,10 +440,41 @@ impl RunConfig {
         if let Some(g) = &d.generate {
             g.kind_and_rig().map_err(&invalid)?;
         }
-        if !ramdepth_model::device::DEVICE_NAMES.contains(&config.device.as_str()) {
-            return Err(err(format!("device: unknown device `{}` (expected one of {:?})", config.device, ramdepth_model::device::DEVICE_NAMES)));
-        }
+        ramdepth_model::device::DeviceName::parse(&config.device).map_err(|e| err(format!("device: {e}")))?;
+        config.device_names().map_err(&invalid)?;
         Ok(config)
+    }
+
+    /// The names of the devices the run trains on, the run's `device`
+    /// first (`train.devices`).
+    pub fn device_names(&self) -> Result<Vec<String>, InvalidValue> {
+        use ramdepth_model::device::DeviceName;
+        let bad = |what: String| InvalidValue(format!("train.devices: {what}"));
+        let main = DeviceName::parse(&self.device).map_err(|e| InvalidValue(format!("device: {e}")))?;
+        let names = match &self.train.devices {
+            Devices::Count(n) => (0..*n).map(|i| main.offset(i)).collect(),
+            Devices::Names(names) => {
+                for name in names {
+                    DeviceName::parse(name).map_err(|e| bad(e.to_string()))?;
+                }
+                match names.first() {
+                    Some(first) if *first != self.device => {
+                        return Err(bad(format!("the first device `{first}` must be the run's `device` (`{}`)", self.device)))
+                    }
+                    _ => names.clone(),
+                }
+            }
+        };
+        match names.len() {
+            0 => Err(bad("no device, expected at least one".into())),
+            n if n > MAX_DEVICES => Err(bad(format!("{n} devices, expected at most {MAX_DEVICES}"))),
+            _ => Ok(names),
+        }
+    }
+
+    /// Samples per training step over every device.
+    pub fn effective_batch(&self) -> usize {
+        self.train.batch_size * self.device_names().map_or(1, |d| d.len())
     }
 
     /// Every numeric value within its range, each error naming its key.
@@ -501,6 +556,13 @@ impl RunConfig {
         Ok(ramdepth_model::device::device_with_precision(&self.device, self.precision.as_str())?)
     }
 
+    /// Every training device (inner, at the configured precision), the
+    /// run's `device` first ([`Self::device_names`]).
+    pub fn inner_devices(&self) -> Result<Vec<burn::tensor::Device>, TrainError> {
+        let names = self.device_names().map_err(TrainError::Invalid)?;
+        names.iter().map(|n| Ok(ramdepth_model::device::device_with_precision(n, self.precision.as_str())?)).collect()
+    }
+
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("config serialises")
     }
@@ -534,6 +596,35 @@ checkpoint_every = 5
         assert_eq!(c.optim.lr, 1e-4);
         assert_eq!(c.device, "flex");
         assert!(c.model.resolve().unwrap().deformable);
+        assert_eq!((c.device_names().unwrap(), c.effective_batch()), (vec!["flex".to_string()], 1));
+    }
+
+    /// `train.devices` as a count or a list, and what is refused, by key.
+    #[test]
+    fn devices_are_a_count_or_a_list() {
+        let with = |device: &str, devices: &str| {
+            let text = GOOD
+                .replace("name = \"t\"", &format!("name = \"t\"\ndevice = \"{device}\""))
+                .replace("checkpoint_every = 5", &format!("checkpoint_every = 5\nbatch_size = 2\ndevices = {devices}"));
+            RunConfig::from_toml(&text, Path::new("d.toml"))
+        };
+        let names = |c: RunConfig| (c.device_names().unwrap(), c.effective_batch());
+        let strings = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        assert_eq!(names(with("flex", "2").unwrap()), (strings(&["flex", "flex"]), 4));
+        assert_eq!(names(with("cuda", "3").unwrap()), (strings(&["cuda", "cuda:1", "cuda:2"]), 6));
+        assert_eq!(names(with("cuda:2", "2").unwrap()), (strings(&["cuda:2", "cuda:3"]), 4));
+        assert_eq!(names(with("cuda:0", r#"["cuda:0", "cuda:3"]"#).unwrap()), (strings(&["cuda:0", "cuda:3"]), 4));
+        for (device, devices, expected) in [
+            ("flex", "0", "train.devices: no device"),
+            ("flex", "[]", "train.devices: no device"),
+            ("flex", "100", "at most 64"),
+            ("flex", r#"["cuda:0"]"#, "the first device `cuda:0` must be the run's `device` (`flex`)"),
+            ("cuda:0", r#"["cuda:0", "cuda:x"]"#, "train.devices: unknown device `cuda:x`"),
+            ("flex:1", "1", "device: unknown device `flex:1`"),
+        ] {
+            let e = chain(&with(device, devices).unwrap_err());
+            assert!(e.contains("d.toml") && e.contains(expected), "{device} / {devices}: {e}");
+        }
     }
 
     #[test]

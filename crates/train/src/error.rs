@@ -90,6 +90,10 @@ pub enum TrainError {
     RunName(InvalidValue),
     #[error("{0}")]
     Invalid(InvalidValue),
+    #[error("the replica on device {rank} of train.devices failed: {message}")]
+    Replica { rank: usize, message: String },
+    #[error("a batch of {items} items does not split evenly over {devices} devices")]
+    UnevenShares { items: usize, devices: usize },
     #[error("{} is in use by another training run (process {holder}); wait for it to end, or choose another run name", run_dir.display())]
     RunLocked { run_dir: PathBuf, holder: String },
     #[error("{} already holds checkpoints ({}): pass --resume to continue, or choose another run name", run_dir.display(), checkpoint.display())]

@@ -11,9 +11,10 @@ pub mod loss;
 pub mod metrics;
 pub mod plot;
 pub mod progress;
+pub mod replicas;
 pub mod schedule;
 pub mod trainer;
 
-pub use loss::sequence_loss;
+pub use loss::{sequence_loss, SequenceLoss};
 
 pub use error::TrainError;

@@ -9,10 +9,10 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamWConfig, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 use indicatif::{ProgressBar, ProgressStyle};
-use ramdepth_model::{RamDepth, RamDepthConfig, Upsampling, Views};
+use ramdepth_model::{RamDepth, RamDepthConfig, Views};
 use serde::Serialize;
 use tracing::{info, warn};
 
@@ -24,7 +24,7 @@ use crate::error::TrainError;
 use crate::metrics::{image_metrics, oracle_constant_metrics, DepthMetrics, MetricsMean};
 use crate::plot::plot_curves;
 use crate::progress;
-use crate::sequence_loss;
+use crate::replicas::{step_gradients, StepGradients};
 
 /// A training batch as the model consumes it. With pose normalisation the
 /// poses and `gt` are already divided by each item's scale.
@@ -146,8 +146,12 @@ pub fn check_memory(config: &RunConfig) -> Result<(), TrainError> {
     let model_config = config.model.resolve().map_err(TrainError::Invalid)?;
     let d = &config.data;
     let need = estimate_bytes(&model_config, d.height, d.width, d.sources, d.iterations, config.train.batch_size, Work::Training);
-    let what =
-        format!("a training step at {}×{} with batch {}, {} sources and {} iterations", d.width, d.height, config.train.batch_size, d.sources, d.iterations);
+    // With several devices each holds one replica and its share.
+    let per_device = if config.effective_batch() > config.train.batch_size { " per device" } else { "" };
+    let what = format!(
+        "a training step at {}×{} with batch {}{per_device}, {} sources and {} iterations",
+        d.width, d.height, config.train.batch_size, d.sources, d.iterations
+    );
     match config.train.max_memory_gib.and_then(gib_to_bytes) {
         Some(limit) => Ok(check(what, need, Some(limit))?),
         // The host's free memory bounds a CPU run only; a GPU run's own
@@ -332,7 +336,10 @@ pub fn train_in(
     if config.device == "ndarray" && !model_config.convex_upsampling {
         return Err(TrainError::NoBilinearBackward);
     }
-    let device = config.inner_device()?.autodiff();
+    // The model and the optimiser live on the first device; with several,
+    // each runs a replica on its share of every batch.
+    let devices: Vec<Device> = config.inner_devices()?.into_iter().map(|d| d.autodiff()).collect();
+    let device = devices[0].clone();
     let (run_dir, ckpt_dir) = (folder.run_dir.clone(), folder.checkpoints.clone());
     let run_toml = config.to_toml();
 
@@ -387,7 +394,7 @@ pub fn train_in(
     let start = Instant::now();
     let deadline = config.train.max_minutes.map(|m| m * 60.0);
     let gamma = config.optim.gamma as f32;
-    let batch_items = config.train.batch_size as f64;
+    let batch_items = config.effective_batch() as f64;
     let first_step = state.step;
     bar.reset_eta();
 
@@ -398,10 +405,8 @@ pub fn train_in(
         // BatchNorm folds each forward's batch statistics into its running
         // ones: a skipped step must take them back.
         let statistics: Vec<_> = model.batch_norms().iter().map(|bn| bn.statistics()).collect();
-        let prediction = model.forward(&batch.views, config.data.iterations, Upsampling::EveryIteration);
-        let loss = sequence_loss(&prediction.depths, batch.gt, gamma);
-        let loss_value = loss.clone().into_scalar::<f32>() as f64;
-        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+        let StepGradients { loss, mut grads } = step_gradients(&model, batch, &devices, config.data.iterations, gamma)?;
+        let loss_value = loss.into_scalar::<f32>() as f64;
         let norm = clip_global_norm(&model, &mut grads, config.optim.clip_norm);
         let finite = loss_value.is_finite() && norm.is_finite();
         if finite {
