@@ -60,12 +60,12 @@ pub fn run(args: Args) -> Result<()> {
         .with_context(|| format!("--device {} --precision {}", args.device, args.precision))?;
     let config = RamDepthConfig::preset(&args.model).with_context(|| format!("unknown model preset `{}`", args.model))?;
     println!(
-        "model {}, device {} ({}), median of {} runs; convolutions: {}",
+        "model {}, device {} ({}), median of {} runs; operations: {}",
         args.model,
         args.device,
         args.precision,
         args.repeats,
-        ramdepth_model::ops::onednn_status()
+        ramdepth_model::ops::path_note(&device)
     );
     if let Some(note) = ramdepth_model::device::precision_note(&args.device, &args.precision) {
         println!("note: {note}");

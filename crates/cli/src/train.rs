@@ -80,9 +80,7 @@ pub fn run(args: Args) -> Result<()> {
         val.len(),
         config.run_dir().display()
     );
-    if config.device == "flex" {
-        info!("convolutions: {}", ramdepth_model::ops::onednn_status());
-    }
+    info!("operations: {}", ramdepth_model::ops::path_note(&inner));
     if let Some(note) = ramdepth_model::device::precision_note(&config.device, config.precision.as_str()) {
         tracing::warn!("{note}");
     }

@@ -90,6 +90,18 @@ pub fn onednn_status() -> String {
     onednn::status()
 }
 
+/// The path a forward on `device` takes, for logs and `ramdepth bench`:
+/// on flex with oneDNN's status, since bf16 and f16 leave the (f32) fast
+/// kernels and oneDNN for burn's own operations.
+pub fn path_note(device: &Device) -> String {
+    let path = Ops::for_device(device).path();
+    match (path, is_flex(device)) {
+        (Path::Flex | Path::FlexOnednn, _) => format!("{} ({})", path.name(), onednn_status()),
+        (Path::Burn, true) => format!("{} (the fast kernels and oneDNN are f32 only)", path.name()),
+        (Path::Burn, false) => path.name().to_string(),
+    }
+}
+
 /// Whether a run requires oneDNN (`RAMDEPTH_REQUIRE_ONEDNN=1`, which
 /// `.ci/run` sets after installing it): its tests then fail instead of
 /// being skipped where the library does not load.

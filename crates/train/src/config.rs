@@ -18,8 +18,9 @@ pub struct RunConfig {
     #[serde(default = "default_device")]
     pub device: String,
     /// Float precision: `f32` (default), `bf16` or `f16`, where the device
-    /// computes in it. burn 0.22 has no autocast, so this is the precision
-    /// of everything, weights and AdamW state included.
+    /// computes in it: the type of the learned features. The weights, their
+    /// gradients and AdamW's state stay f32, and so do the parts the
+    /// precision policy keeps there (`ramdepth_model::precision`).
     #[serde(default)]
     pub precision: Precision,
     #[serde(default = "default_output")]
