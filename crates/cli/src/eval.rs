@@ -15,6 +15,10 @@ pub struct Args {
     /// Backend, overriding the config: flex, ndarray or wgpu.
     #[arg(long)]
     device: Option<String>,
+    /// Float precision of the features: f32 (default), bf16 or f16 (the
+    /// weights stay f32).
+    #[arg(long, default_value = "f32")]
+    precision: String,
     /// Evaluate only the first N samples, overriding the config.
     #[arg(long)]
     max_samples: Option<usize>,
@@ -36,7 +40,7 @@ pub fn run(args: Args) -> Result<()> {
     if args.max_samples.is_some() {
         config.data.max_samples = args.max_samples;
     }
-    let device = ramdepth_model::device_by_name(&config.device).context(device_from)?;
+    let device = crate::weights::precision_device(&config.device, &args.precision).context(device_from)?;
     let expected = config.model.as_ref().map(|m| m.resolve()).transpose().with_context(|| format!("the [model] of {}", args.config.display()))?;
     let (model, _) = load_model(&args.checkpoint, expected.as_ref(), &device).context("loading the weights")?;
     println!(

@@ -17,11 +17,15 @@ pub struct Weights {
     /// Backend: flex (default), ndarray or wgpu.
     #[arg(long, default_value = "flex")]
     pub device: String,
+    /// Float precision of the features: f32 (default), bf16 or f16 (the
+    /// weights stay f32; `ramdepth_model::precision`).
+    #[arg(long, default_value = "f32")]
+    pub precision: String,
 }
 
 impl Weights {
     pub fn load(&self) -> Result<(RamDepth, RamDepthConfig, burn::tensor::Device)> {
-        let device = ramdepth_model::device_by_name(&self.device).with_context(|| format!("--device {}", self.device))?;
+        let device = precision_device(&self.device, &self.precision)?;
         let expected = self
             .model
             .as_deref()
@@ -30,6 +34,16 @@ impl Weights {
         let (model, config) = ramdepth_apps::interchange::load_model(&self.checkpoint, expected.as_ref(), &device).context("loading the weights")?;
         Ok((model, config, device))
     }
+}
+
+/// The device `name` computing in `precision`, with a warning where that
+/// precision is slow there (bf16 on a CPU).
+pub fn precision_device(name: &str, precision: &str) -> Result<burn::tensor::Device> {
+    let device = ramdepth_model::device::device_with_precision(name, precision).with_context(|| format!("--device {name} --precision {precision}"))?;
+    if let Some(note) = ramdepth_model::device::precision_note(name, precision) {
+        tracing::warn!("{note}");
+    }
+    Ok(device)
 }
 
 /// The images folder of a COLMAP model folder: `--images`, else `images`

@@ -1,5 +1,6 @@
-//! `ramdepth train --devices` as a user runs it: data-parallel training on
-//! two replicas of the CPU, and bad device lists refused with the reason.
+//! Devices and precisions as a user asks for them: data-parallel training
+//! on two replicas of the CPU (`ramdepth train --devices`), and bad device
+//! lists and precisions refused with the reason.
 
 use std::process::{Command, Stdio};
 
@@ -66,4 +67,22 @@ fn many_steps_lose_no_graph_node() {
     let out = ramdepth().env("RAYON_NUM_THREADS", "2").args(["train", "--quiet", "--config"]).arg(&path).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success() && !stderr.contains("panicked"), "{stderr}");
+}
+
+/// `--precision` on the commands that load weights: an unknown precision,
+/// or one the device cannot compute in, is refused with the flag and the
+/// reason, before any weights or data are read.
+#[test]
+fn predict_and_eval_refuse_a_precision_they_cannot_run() {
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/eval/sample_general.toml");
+    let cases: [(&[&str], &str); 3] = [
+        (&["predict", "--checkpoint", "missing.bpk", "--colmap", "missing", "--precision", "f64"], "unknown precision `f64`"),
+        (&["predict", "--checkpoint", "missing.bpk", "--colmap", "missing", "--device", "ndarray", "--precision", "bf16"], "cannot compute in bf16"),
+        (&["eval", "--checkpoint", "missing.bpk", "--config", config, "--precision", "f64"], "unknown precision `f64`"),
+    ];
+    for (args, expected) in cases {
+        let out = ramdepth().args(args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && stderr.contains("--precision") && stderr.contains(expected) && !stderr.contains("panicked"), "{args:?}: {stderr}");
+    }
 }
