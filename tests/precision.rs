@@ -196,3 +196,47 @@ fn a_bf16_run_killed_and_resumed_matches_an_uninterrupted_one() {
         assert_eq!(x, y, "tensor {i} differs between the uninterrupted and the resumed run");
     }
 }
+
+/// A bf16 convolution (the model's operations on a bf16 device: features
+/// in bf16, the f32 master weights cast to bf16 where used) against the
+/// same convolution in f32, forward and both gradients. bf16 rounds to
+/// 2⁻⁹ of a value; a sum of 72 rounded products, and its gradients, stay
+/// within 1 % relative L2 (measured 1.6·10⁻³ for all three on flex).
+#[test]
+fn bf16_convolutions_and_their_gradients_agree_with_f32() {
+    let _serial = one_thread();
+    use burn::nn::conv::Conv2dConfig;
+    use burn::nn::PaddingConfig2d;
+    use burn::tensor::module::conv2d;
+    use burn::tensor::ops::ConvOptions;
+    use burn::tensor::{Distribution, Tensor};
+    use ramdepth_tests::{host, relative_l2};
+    let device = ramdepth_model::device::device_with_precision("flex", "bf16").unwrap().autodiff();
+    device.seed(7);
+    let conv = Conv2dConfig::new([8, 16], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)).init(&device);
+    let conv = ramdepth_model::precision::master_weights(conv);
+    assert_eq!(conv.weight.val().dtype(), DType::F32, "master weights");
+    let x = Tensor::<4>::random([2, 8, 12, 16], Distribution::Normal(0.0, 1.0), &device);
+    assert_eq!(x.dtype(), DType::BF16, "features in the run's precision");
+    let upstream = Tensor::<4>::random([2, 16, 12, 16], Distribution::Normal(0.0, 1.0), &device).cast(FloatDType::F32);
+
+    let ops = ramdepth_model::Ops::for_device(&device);
+    let x16 = x.clone().detach().require_grad();
+    let y16 = ops.conv(&conv, x16.clone(), ramdepth_model::ops::Activation::Identity);
+    assert_eq!(y16.dtype(), DType::BF16);
+    let g16 = (y16.clone().cast(FloatDType::F32) * upstream.clone()).sum().backward();
+
+    let x32 = x.cast(FloatDType::F32).detach().require_grad();
+    let (w32, b32) = (conv.weight.val(), conv.bias.as_ref().unwrap().val());
+    let y32 = conv2d(x32.clone(), w32.clone(), Some(b32), ConvOptions::new([1, 1], [1, 1], [1, 1], 1));
+    let g32 = (y32.clone() * upstream).sum().backward();
+
+    let output = relative_l2(&host(&y16.cast(FloatDType::F32)), &host(&y32));
+    let weight = relative_l2(&host(&conv.weight.val().grad(&g16).unwrap()), &host(&w32.grad(&g32).unwrap()));
+    let input = relative_l2(&host(&x16.grad(&g16).unwrap().cast(FloatDType::F32)), &host(&x32.grad(&g32).unwrap()));
+    println!("bf16 convolution against f32, relative L2: output {output:.2e}, weight gradient {weight:.2e}, input gradient {input:.2e}");
+    for (what, error) in [("output", output), ("weight gradient", weight), ("input gradient", input)] {
+        assert!(error < 1e-2, "{what}: relative L2 {error:.2e}");
+        assert!(error > 0.0, "{what}: identical to f32, so not computed in bf16");
+    }
+}
