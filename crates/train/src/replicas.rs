@@ -5,10 +5,10 @@
 //! replica of the network (`Module::fork`, as burn-train's multi-device
 //! strategy does), in a thread of its own, the threads taking turns to
 //! queue their operations (`SyncMember::take_turn` says why). Their
-//! BatchNorms normalise by
-//! the statistics of the whole batch ([`ramdepth_model::batch_sync`]), and
-//! the loss is that of the whole batch, Σ sums / Σ items over the shares:
-//! so the step computes the same update as one device with the whole batch.
+//! BatchNorms normalise by the statistics of the whole batch
+//! ([`ramdepth_model::batch_sync`]), and the loss is that of the whole
+//! batch, Σ sums / Σ items over the shares: so the step computes the same
+//! update as one device with the whole batch.
 //! One backward through that loss gives each replica's parameters their
 //! gradients; burn's `GradientsParams::to_device` brings them to the main
 //! device and its `GradientsAccumulator` sums them there, where they are
