@@ -61,14 +61,11 @@ impl Part {
     }
 }
 
-/// `tensor` in the type of `like`, unchanged where it has it already (a
-/// cast is a node of the autodiff graph even when it changes nothing):
-/// how the operations meet f32 weights with features of the run's type.
+/// `tensor` in the type of `like` (burn returns it unchanged where it has
+/// that type already): how the operations meet f32 weights with features
+/// of the run's type.
 pub fn like<const D: usize, const E: usize>(tensor: Tensor<D>, like: &Tensor<E>) -> Tensor<D> {
-    match (tensor.dtype(), like.dtype()) {
-        (from, to) if from == to => tensor,
-        (_, to) => tensor.cast(FloatDType::from(to)),
-    }
+    tensor.cast(FloatDType::from(like.dtype()))
 }
 
 /// `module` with its weights and running statistics in f32 (the master
