@@ -915,6 +915,17 @@ mod tests {
                         let err = max_scaled_error(ours.clone(), reference.clone());
                         assert!(err < 1e-4, "{what}: error {err}");
                         if training {
+                            // Where a pre-activation lies within rounding of
+                            // zero, ReLU's derivative may flip between the two
+                            // sums (one flip among these ~10³ outputs is a few
+                            // per cent of the gradient: seen once on CI). The
+                            // subgradient at a tie is a free choice, so the
+                            // reference takes our side of it, as the kernels'
+                            // own test does; the outputs are compared above.
+                            let reference = match activation {
+                                Activation::Relu => burn.conv(&conv, x.clone(), Activation::Identity) * ours.clone().detach().greater_elem(0.0).float(),
+                                _ => reference,
+                            };
                             let g = Tensor::<4>::random(ours.dims(), Distribution::Normal(0.0, 1.0), &device);
                             let (go, gr) = ((ours * g.clone()).sum().backward(), (reference.clone() * g).sum().backward());
                             let w = conv.weight.val();
