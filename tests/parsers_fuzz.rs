@@ -295,7 +295,8 @@ fn model() -> (Vec<ColmapCamera>, Vec<ColmapImage>, Vec<ColmapPoint>) {
 fn binary_depth_and_point_formats() {
     let pfm1 = Pfm { width: 3, height: 2, channels: 1, data: (0..6).map(|i| i as f32).collect() };
     let pfm3 = Pfm { width: 2, height: 2, channels: 3, data: (0..12).map(|i| i as f32 * 0.5).collect() };
-    let pfm_seeds = vec![encode_pfm(&pfm1, true), encode_pfm(&pfm3, false), b"Pf\n2147483648 2147483648\n-1\n\0\0\0\0".to_vec()];
+    let pfm_seeds =
+        vec![encode_pfm(&pfm1, true), encode_pfm(&pfm3, false), b"Pf\n2147483648 2147483648\n-1\n\0\0\0\0".to_vec(), b"Pf\n1 1\nnan\n\0\0\0\0".to_vec()];
     fuzz_bytes("pfm", &pfm_seeds, plain_bound, |b| drop(decode_pfm(b, p())));
 
     let npy_seeds = vec![encode_npy_f32(&[3, 4], &[0.5; 12]), encode_npy_f32(&[2, 2, 1], &[1.0; 4]), encode_npy_f32(&[1], &[2.0])];

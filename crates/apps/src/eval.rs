@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use indicatif::{ProgressBar, ProgressStyle};
+use ramdepth_data::error::write_bytes;
 use ramdepth_data::{Fit, MultiViewDataset, Pipeline};
 use ramdepth_model::RamDepth;
 use serde::{Deserialize, Serialize};
@@ -228,6 +229,37 @@ pub struct EvalSettings {
     /// Source images from another scene (see [`EvalData::foreign_sources`]).
     pub foreign_sources: bool,
     pub quiet: bool,
+    /// Where each image's result goes as it is finished, one JSON line
+    /// ([`IMAGES_LOG`]), so that an evaluation stopped part way keeps the
+    /// images it measured. The file is started anew.
+    pub images_log: Option<PathBuf>,
+}
+
+/// The per-image log an evaluation writes into its run folder.
+pub const IMAGES_LOG: &str = "images.jsonl";
+
+/// Appends one whole line per call: a line is written by one `write`, which
+/// a signal does not split, so a stopped run leaves only whole lines.
+struct LineLog {
+    path: PathBuf,
+    file: std::fs::File,
+}
+
+impl LineLog {
+    fn create(path: &Path) -> Result<Self, AppError> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(AppError::io("creating", dir))?;
+        }
+        let file = std::fs::File::create(path).map_err(AppError::io("creating", path))?;
+        Ok(Self { path: path.to_path_buf(), file })
+    }
+
+    fn append(&mut self, value: &impl Serialize) -> Result<(), AppError> {
+        use std::io::Write;
+        let mut line = serde_json::to_string(value).expect("a result serialises");
+        line.push('\n');
+        self.file.write_all(line.as_bytes()).map_err(AppError::io("writing", &self.path))
+    }
 }
 
 /// Runs `model` (in inference mode) over `dataset` and measures it.
@@ -242,6 +274,7 @@ pub fn evaluate(model: &RamDepth, dataset: &dyn MultiViewDataset, settings: &Eva
     let start = std::time::Instant::now();
     let mut results = Vec::with_capacity(count);
     let mut running = MetricsMean::default();
+    let mut log = settings.images_log.as_deref().map(LineLog::create).transpose()?;
     for i in 0..count {
         let load = |index: usize| dataset.sample(index).map_err(|source| AppError::Sample { index, id: dataset.sample_id(index).to_string(), source });
         let mut sample = load(i)?;
@@ -267,7 +300,11 @@ pub fn evaluate(model: &RamDepth, dataset: &dyn MultiViewDataset, settings: &Eva
         if let Some(m) = running.mean() {
             bar.set_message(format!("MAE {:.4} RMSE {:.4}", m.mae, m.rmse));
         }
-        results.push(ImageResult { id: p.sample.id.to_string(), scene: p.sample.id.scene.clone(), metrics, oracle_constant });
+        let result = ImageResult { id: p.sample.id.to_string(), scene: p.sample.id.scene.clone(), metrics, oracle_constant };
+        if let Some(log) = &mut log {
+            log.append(&result)?;
+        }
+        results.push(result);
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -295,7 +332,8 @@ pub fn summarise(images: &[ImageResult]) -> (Option<DepthMetrics>, BTreeMap<Stri
 }
 
 /// Evaluates as `config` says and writes `metrics.json` and `metrics.csv`
-/// into its run folder.
+/// into its run folder, and each image's row into [`IMAGES_LOG`] as soon
+/// as it is measured.
 pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet: bool) -> Result<EvalReport, AppError> {
     let dataset = config.open()?;
     let settings = EvalSettings {
@@ -305,6 +343,7 @@ pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet:
         max_samples: config.data.max_samples,
         foreign_sources: config.data.foreign_sources,
         quiet,
+        images_log: Some(config.run_dir().join(IMAGES_LOG)),
     };
     let (images, seconds) = evaluate(&model.valid(), &*dataset, &settings)?;
     let (overall, scenes) = summarise(&images);
@@ -329,8 +368,8 @@ pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet:
 /// and the overall mean; empty cells where no pixel was valid).
 pub fn write_report(report: &EvalReport, dir: &Path) -> Result<(), AppError> {
     std::fs::create_dir_all(dir).map_err(AppError::io("creating", dir))?;
-    let json = dir.join("metrics.json");
-    std::fs::write(&json, serde_json::to_string_pretty(report).expect("report serialises")).map_err(AppError::io("writing", &json))?;
+    // Each file whole or not at all, a stopped run included.
+    write_bytes(&dir.join("metrics.json"), serde_json::to_string_pretty(report).expect("report serialises").as_bytes())?;
     let mut csv = String::from("level,name,scene,images,pixels,mae,rmse,rel_mae,above_1,above_2,above_3,above_4,above_8\n");
     let mut row = |level: &str, name: &str, scene: &str, m: &Option<DepthMetrics>| {
         csv += &format!("{level},{name},{scene},");
@@ -353,8 +392,7 @@ pub fn write_report(report: &EvalReport, dir: &Path) -> Result<(), AppError> {
     }
     row("reference", "oracle_constant", "", &report.oracle_constant);
     row("overall", "overall", "", &report.overall);
-    let path = dir.join("metrics.csv");
-    std::fs::write(&path, csv).map_err(AppError::io("writing", &path))
+    Ok(write_bytes(&dir.join("metrics.csv"), csv.as_bytes())?)
 }
 
 /// The table `ramdepth eval` prints: overall, then each scene.

@@ -234,8 +234,7 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
         point_cloud = Some(path);
     }
     let report = PredictReport { views, skipped, point_cloud, points, seconds: start.elapsed().as_secs_f64() };
-    let json = out.join("predict.json");
-    std::fs::write(&json, serde_json::to_string_pretty(&report).expect("report serialises")).map_err(AppError::io("writing", &json))?;
+    ramdepth_data::error::write_bytes(&out.join("predict.json"), serde_json::to_string_pretty(&report).expect("report serialises").as_bytes())?;
     Ok(report)
 }
 

@@ -150,8 +150,7 @@ pub fn pruning_csv(rows: &[PruningRow]) -> String {
 /// Writes `pruning.csv` and `pruning.svg` (RMSE against views kept).
 pub fn write_pruning(rows: &[PruningRow], dir: &std::path::Path) -> Result<(), AppError> {
     std::fs::create_dir_all(dir).map_err(AppError::io("creating", dir))?;
-    let csv = dir.join("pruning.csv");
-    std::fs::write(&csv, pruning_csv(rows)).map_err(AppError::io("writing", &csv))?;
+    ramdepth_data::error::write_bytes(&dir.join("pruning.csv"), pruning_csv(rows).as_bytes())?;
     let series = |f: fn(&PruningRow) -> f64| rows.iter().map(|r| (r.views as f64, f(r))).collect::<Vec<_>>();
     Ok(ramdepth_train::plot::line_chart(
         "view pruning: RMSE keeping the best-ranked sources (blue) or random ones (orange)",

@@ -7,6 +7,7 @@ mod export;
 mod log;
 mod predict;
 mod rank;
+mod stop;
 mod synth;
 mod train;
 mod weights;
@@ -74,6 +75,10 @@ fn main() {
         Command::Synth(args) => synth::run(args),
     };
     if let Err(e) = result {
+        if let Some(stopped) = e.downcast_ref::<stop::Stopped>() {
+            eprintln!("{stopped}");
+            std::process::exit(stopped.exit_code);
+        }
         // The whole chain: what was being done, then each cause.
         eprintln!("error: {e:#}");
         std::process::exit(1);

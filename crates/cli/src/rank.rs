@@ -111,7 +111,7 @@ pub fn run(args: Args) -> Result<()> {
     print_ranking(&reference, &ranked);
     let json = args.out.join("rank.json");
     let value = serde_json::json!({ "reference": reference, "sources": ranked });
-    std::fs::write(&json, serde_json::to_string_pretty(&value).expect("json")).with_context(|| format!("writing {}", json.display()))?;
+    ramdepth_data::error::write_bytes(&json, serde_json::to_string_pretty(&value).expect("json").as_bytes())?;
     println!("\nwritten {}", json.display());
     Ok(())
 }

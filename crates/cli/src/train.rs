@@ -2,6 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use ramdepth_train::config::RunConfig;
+use ramdepth_train::error::TrainError;
 use ramdepth_train::metrics::table;
 use ramdepth_train::trainer::{train_in, RunFolder, StartOptions};
 use tracing::info;
@@ -12,8 +13,16 @@ pub struct Args {
     #[arg(long)]
     config: PathBuf,
     /// Continue from the newest checkpoint of the run folder.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "auto_resume")]
     resume: bool,
+    /// Continue if the run folder has a checkpoint, else start afresh: one
+    /// command line for a job that a scheduler may requeue.
+    #[arg(long)]
+    auto_resume: bool,
+    /// Exit status of a run stopped by SIGTERM or SIGINT after writing its
+    /// checkpoint (the status to tell a scheduler to requeue on).
+    #[arg(long, default_value_t = crate::stop::STOPPED_EXIT_CODE, value_parser = clap::value_parser!(i32).range(1..=255))]
+    stop_exit_code: i32,
     /// Start from other weights: a checkpoint folder, .safetensors, .bpk or
     /// PyTorch .pth of the run's model (e.g. the BlendedMVS checkpoint for
     /// DTU); unused with --resume.
@@ -63,8 +72,9 @@ pub fn run(args: Args) -> Result<()> {
     let model_config = config.model.resolve().with_context(|| format!("the [model] of {}", args.config.display()))?;
     // Before anything runs on the device: a precision is set only once.
     let inner = config.inner_device().with_context(|| format!("the device and precision of {}", args.config.display()))?;
+    let resume = args.resume || (args.auto_resume && !ramdepth_train::checkpoint::step_checkpoints(&config.run_dir().join("checkpoints")).is_empty());
     // Accepted and locked before anything else is written.
-    let folder = RunFolder::open(&config, args.resume).with_context(|| format!("training {}", config.run_dir().display()))?;
+    let folder = RunFolder::open(&config, resume).with_context(|| format!("training {}", config.run_dir().display()))?;
     crate::log::also_to(&folder.log_path()).with_context(|| format!("opening {}", folder.log_path().display()))?;
     if ramdepth_train::data::ensure_generated(&config.data).context("generating the synthetic dataset")? {
         info!("generated a synthetic {:?} dataset at {}", config.data.kind, config.data.root.display());
@@ -86,15 +96,37 @@ pub fn run(args: Args) -> Result<()> {
     }
     // With --init the starting point is those weights, not an untrained model.
     let start = if args.init.is_some() { "at --init" } else { "untrained" };
-    let init = match (&args.init, args.resume) {
+    let init = match (&args.init, resume) {
         (Some(path), false) => {
             let (model, _) = ramdepth_apps::interchange::load_model(path, Some(&model_config), &inner.clone().autodiff()).context("loading --init")?;
             Some(model)
         }
         _ => None,
     };
-    let options = StartOptions { resume: args.resume, init, stop_after: None, quiet: args.quiet };
-    let report = train_in(&folder, &config, &model_config, &mut source, &val, &options).with_context(|| format!("training {}", config.run_dir().display()))?;
+    // From here on a signal stops the run at a step boundary, with a
+    // checkpoint; before, it ends the process as usual (nothing is lost).
+    let (stop, received) = crate::stop::stop_on_signals()?;
+    let options = StartOptions { resume, init, stop_after: None, quiet: args.quiet, stop };
+    let report = match train_in(&folder, &config, &model_config, &mut source, &val, &options) {
+        Ok(report) => report,
+        Err(TrainError::Stopped { step, checkpoint }) => {
+            let why = received.name().map_or("on request".to_string(), |s| format!("on {s}"));
+            let cwd = std::env::current_dir().map_or(String::new(), |d| format!(" (from {})", d.display()));
+            let message = match checkpoint {
+                Some(c) => format!(
+                    "stopped at step {step} {why}: checkpoint {}\nresume with{cwd}:\n  {}",
+                    c.display(),
+                    crate::stop::resume_command(std::env::args_os(), true)
+                ),
+                None => format!(
+                    "stopped at step {step} {why}, before any step was trained: nothing to save\nstart again with{cwd}:\n  {}",
+                    crate::stop::resume_command(std::env::args_os(), false)
+                ),
+            };
+            return Err(crate::stop::Stopped { message, exit_code: args.stop_exit_code }.into());
+        }
+        Err(e) => return Err(anyhow::Error::new(e).context(format!("training {}", config.run_dir().display()))),
+    };
     println!("\n{} steps in {:.0} s ({} skipped as non-finite)", report.steps, report.seconds, report.skipped_steps);
     println!("validation on scenes never trained on:\n");
     let mut rows = vec![(start.to_string(), report.initial_validation.clone()), ("trained".into(), report.final_validation.clone())];

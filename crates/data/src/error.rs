@@ -141,10 +141,55 @@ pub fn read_text(path: &Path) -> Result<String> {
     String::from_utf8(bytes).map_err(|_| DataError::format(path, "not UTF-8 text"))
 }
 
-/// Writes a file, creating its parent folders.
+/// Writes a file whole or not at all, creating its parent folders: see
+/// [`write_atomically`].
 pub fn write_bytes(path: &Path, bytes: &[u8]) -> Result<()> {
-    if let Some(parent) = path.parent() {
+    write_atomically(path, |tmp| std::fs::write(tmp, bytes).map_err(|e| DataError::io(tmp, e)))
+}
+
+/// The hidden file beside `path` that [`write_atomically`] writes first.
+pub fn temporary_path(path: &Path) -> PathBuf {
+    let name = path.file_name().map_or_else(|| "out".into(), |n| n.to_string_lossy().into_owned());
+    path.with_file_name(format!(".{name}.tmp"))
+}
+
+/// Has `write` fill a temporary file beside `path`, then renames it into
+/// place: a process stopped at any moment (a signal, a full disk) leaves
+/// either the whole new file or none under its name, never half of one.
+/// A failed write removes its temporary file, so a full disk gets its
+/// space back.
+pub fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
     }
-    std::fs::write(path, bytes).map_err(|e| DataError::io(path, e))
+    let tmp = temporary_path(path);
+    let done = write(&tmp).and_then(|()| std::fs::rename(&tmp, path).map_err(|e| DataError::io(path, e)));
+    if done.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    done
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_failed_write_leaves_the_old_file_and_no_temporary() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("sub/depth.pfm");
+        write_bytes(&path, b"old").unwrap();
+        let err = write_atomically(&path, |tmp| {
+            std::fs::write(tmp, b"half").unwrap();
+            Err(DataError::format(tmp, "disk full"))
+        })
+        .unwrap_err();
+        assert!(err.to_string().contains("disk full"), "{err}");
+        assert_eq!(std::fs::read(&path).unwrap(), b"old");
+        assert!(!temporary_path(&path).exists(), "the temporary file is removed");
+        write_bytes(&path, b"new").unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), b"new");
+        let names: Vec<_> = std::fs::read_dir(path.parent().unwrap()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(names, ["depth.pfm"], "nothing but the file itself");
+    }
 }

@@ -84,6 +84,37 @@ pub fn save_checkpoint(
         fs::remove_dir_all(&tmp).map_err(TrainError::io("removing", &tmp))?;
     }
     fs::create_dir_all(&tmp).map_err(TrainError::io("creating", &tmp))?;
+    // A failed save (a full disk, say) leaves neither a partial checkpoint
+    // nor the space its partial files took.
+    let written = write_checkpoint_files(&tmp, model, average, model_config, optimizer, state, run_config_toml);
+    if let Err(e) = written {
+        let _ = fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    let target = dir.join(name);
+    if target.exists() {
+        // Renaming over a non-empty directory is not atomic: move it aside first.
+        let old = dir.join(format!(".{name}.old"));
+        let _ = fs::remove_dir_all(&old);
+        fs::rename(&target, &old).map_err(TrainError::io("moving aside", &target))?;
+        fs::rename(&tmp, &target).map_err(TrainError::io("renaming into place", &target))?;
+        let _ = fs::remove_dir_all(&old);
+    } else {
+        fs::rename(&tmp, &target).map_err(TrainError::io("renaming into place", &target))?;
+    }
+    Ok(target)
+}
+
+/// The files of a checkpoint, written into the folder `tmp`.
+fn write_checkpoint_files(
+    tmp: &Path,
+    model: &RamDepth,
+    average: Option<&RamDepth>,
+    model_config: &RamDepthConfig,
+    optimizer: &ModuleOptimizer,
+    state: &TrainState,
+    run_config_toml: &str,
+) -> Result<(), TrainError> {
     settle_running_statistics(model);
     for (file, m) in [(MODEL, Some(model)), (AVERAGE, average)] {
         let Some(m) = m else { continue };
@@ -107,19 +138,7 @@ pub fn save_checkpoint(
             entries.push(file_entry(&path)?);
         }
     }
-    write(MANIFEST, serde_json::to_string_pretty(&entries).expect("manifest serialises"))?;
-    let target = dir.join(name);
-    if target.exists() {
-        // Renaming over a non-empty directory is not atomic: move it aside first.
-        let old = dir.join(format!(".{name}.old"));
-        let _ = fs::remove_dir_all(&old);
-        fs::rename(&target, &old).map_err(TrainError::io("moving aside", &target))?;
-        fs::rename(&tmp, &target).map_err(TrainError::io("renaming into place", &target))?;
-        let _ = fs::remove_dir_all(&old);
-    } else {
-        fs::rename(&tmp, &target).map_err(TrainError::io("renaming into place", &target))?;
-    }
-    Ok(target)
+    write(MANIFEST, serde_json::to_string_pretty(&entries).expect("manifest serialises"))
 }
 
 /// Checkpoint directory name for a step, sortable.
@@ -211,6 +230,34 @@ pub fn recover_interrupted(dir: &Path, name: &str) -> Result<Option<String>, Tra
         return Ok(Some(format!("{} was missing after an interrupted save: restored the previous copy", target.display())));
     }
     Ok(None)
+}
+
+/// Settles what interrupted saves left in `dir` (a kill between the files
+/// and the rename, or a save that failed and could not clean up): a
+/// complete copy whose checkpoint is missing is put in place as
+/// [`recover_interrupted`] does, and every other `.step-*.tmp` or
+/// `.step-*.old` folder is removed. Returns what it did, one line each.
+pub fn sweep_interrupted(dir: &Path) -> Result<Vec<String>, TrainError> {
+    let mut done = Vec::new();
+    let leftovers: Vec<PathBuf> = fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(".step-") && (n.ends_with(".tmp") || n.ends_with(".old"))))
+        .collect();
+    for path in leftovers {
+        let file_name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        let name = &file_name[1..file_name.len() - 4];
+        if let Some(what) = recover_interrupted(dir, name)? {
+            done.push(what);
+        }
+        if path.exists() {
+            fs::remove_dir_all(&path).map_err(TrainError::io("removing", &path))?;
+            done.push(format!("removed {}, left by an interrupted save", path.display()));
+        }
+    }
+    Ok(done)
 }
 
 /// The train state a checkpoint holds.

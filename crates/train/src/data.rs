@@ -61,7 +61,16 @@ pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&Gen
         rig,
         ..SynthConfig::default()
     };
-    ramdepth_data::write_dataset(format, &config, root)?;
+    // Written beside the root and renamed into place when whole: a run
+    // stopped while generating would otherwise leave a partial dataset
+    // that every later run takes as it is (the check above is existence).
+    let name = root.file_name().map_or_else(|| "dataset".into(), |n| n.to_string_lossy().into_owned());
+    let partial = root.with_file_name(format!(".{name}.partial"));
+    if partial.exists() {
+        std::fs::remove_dir_all(&partial).map_err(TrainError::io("removing", &partial))?;
+    }
+    ramdepth_data::write_dataset(format, &config, &partial)?;
+    std::fs::rename(&partial, root).map_err(TrainError::io("renaming into place", root))?;
     Ok(true)
 }
 

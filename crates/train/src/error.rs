@@ -103,6 +103,14 @@ pub enum TrainError {
         last_checkpoint.as_deref().map_or("none".into(), Path::to_string_lossy)
     )]
     NonFinite { count: usize, last_checkpoint: Option<PathBuf> },
+    /// A stop asked for through [`crate::stop::StopRequest`]: the run
+    /// stopped at `step`, and `checkpoint` is where it resumes (none when
+    /// no step was trained).
+    #[error(
+        "stopped on request at step {step} ({})",
+        checkpoint.as_deref().map_or("no step trained, nothing to save".into(), |c| format!("checkpoint {}", c.display()))
+    )]
+    Stopped { step: usize, checkpoint: Option<PathBuf> },
 }
 
 impl TrainError {

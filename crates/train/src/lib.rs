@@ -13,6 +13,7 @@ pub mod plot;
 pub mod progress;
 pub mod replicas;
 pub mod schedule;
+pub mod stop;
 pub mod trainer;
 
 pub use loss::{sequence_loss, SequenceLoss};

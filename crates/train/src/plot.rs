@@ -31,8 +31,9 @@ fn header(title: &str) -> String {
     )
 }
 
+/// Whole or not at all: the curve is rewritten while a run may be stopped.
 fn write(out: &Path, svg: String) -> Result<(), TrainError> {
-    std::fs::write(out, svg).map_err(TrainError::io("writing", out))
+    Ok(ramdepth_data::error::write_bytes(out, svg.as_bytes())?)
 }
 
 /// One line of a chart: label, colour and (x, y) points.

@@ -25,6 +25,7 @@ use crate::metrics::{image_metrics, oracle_constant_metrics, DepthMetrics, Metri
 use crate::plot::plot_curves;
 use crate::progress;
 use crate::replicas::{step_gradients, StepGradients};
+use crate::stop::StopRequest;
 
 /// A training batch as the model consumes it. With pose normalisation the
 /// poses and `gt` are already divided by each item's scale.
@@ -71,6 +72,9 @@ pub struct StartOptions {
     pub stop_after: Option<usize>,
     /// Hide the progress bar (it draws only on a terminal in any case).
     pub quiet: bool,
+    /// Read between steps: once set, the run writes a checkpoint at the
+    /// step it reached and returns [`TrainError::Stopped`].
+    pub stop: StopRequest,
 }
 
 /// A run folder taken by one run: accepted (a fresh start over no
@@ -352,6 +356,9 @@ pub fn train_in(
         if let Some(what) = checkpoint::recover_interrupted(&run_dir, "best")? {
             warn!("{what}");
         }
+        for what in checkpoint::sweep_interrupted(&ckpt_dir)? {
+            warn!("{what}");
+        }
         let r = resume_from_newest_intact(&ckpt_dir, model_config, config, &device)?;
         (model, resumed_average, optim, state) = (r.model, r.average, r.optim, r.state);
         if state.best_mae.is_some() && !run_dir.join("best").join("state.json").is_file() {
@@ -399,6 +406,10 @@ pub fn train_in(
     bar.reset_eta();
 
     while state.step < end {
+        if options.stop.is_requested() {
+            bar.finish_and_clear();
+            return Err(stop_here(&ckpt_dir, &model, &average, model_config, &optim, &state, &run_toml, config, first_step)?);
+        }
         let step = state.step;
         let lr = config.schedule.lr(config.optim.lr, step, total);
         let batch = source.batch(step, &device)?;
@@ -462,14 +473,8 @@ pub fn train_in(
             plot_curves(&log_path, &run_dir.join("loss.svg"))?;
         }
         if state.step.is_multiple_of(config.train.checkpoint_every) || last_step || stopping {
-            if weights_finite(&model) {
-                let averaged = average.as_ref().map(|a| a.averaged(&model));
-                let name = checkpoint::step_name(state.step);
-                checkpoint::save_checkpoint(&ckpt_dir, &name, &model, averaged.as_ref(), model_config, &optim, &state, &run_toml)?;
-                checkpoint::prune(&ckpt_dir, config.train.keep_last)?;
-                info!("step {}/{total}: checkpoint {name} (loss {loss_value:.4}, {speed:.1} samples/s)", state.step);
-            } else {
-                warn!("step {}: the weights are no longer finite; no checkpoint written", state.step);
+            if let Some(name) = write_step_checkpoint(&ckpt_dir, &model, &average, model_config, &optim, &state, &run_toml, config)? {
+                info!("step {}/{total}: checkpoint {} (loss {loss_value:.4}, {speed:.1} samples/s)", state.step, name.display());
             }
         }
         if out_of_time {
@@ -478,6 +483,11 @@ pub fn train_in(
         }
     }
     bar.finish_and_clear();
+    // The last step's checkpoint is written: a stop now skips only the
+    // final measurements, which a resume at the end repeats.
+    if options.stop.is_requested() {
+        return Err(stop_here(&ckpt_dir, &model, &average, model_config, &optim, &state, &run_toml, config, first_step)?);
+    }
     let checked = validated(&model, &average);
     let final_validation = validate(&checked, val, val_iterations);
     let final_foreign = validate_foreign(&checked, val, val_iterations);
@@ -507,6 +517,59 @@ pub fn train_in(
         oracle_constant: oracle_constant(val),
         run_dir,
     })
+}
+
+/// Writes the step checkpoint of `state.step` (with the average, if any)
+/// and prunes the older ones; `None`, with a warning, when the weights are
+/// no longer finite.
+#[allow(clippy::too_many_arguments)]
+fn write_step_checkpoint(
+    ckpt_dir: &Path,
+    model: &RamDepth,
+    average: &Option<WeightAverage>,
+    model_config: &RamDepthConfig,
+    optim: &ModuleOptimizer,
+    state: &TrainState,
+    run_toml: &str,
+    config: &RunConfig,
+) -> Result<Option<PathBuf>, TrainError> {
+    if !weights_finite(model) {
+        warn!("step {}: the weights are no longer finite; no checkpoint written", state.step);
+        return Ok(None);
+    }
+    let averaged = average.as_ref().map(|a| a.averaged(model));
+    let name = checkpoint::step_name(state.step);
+    let path = checkpoint::save_checkpoint(ckpt_dir, &name, model, averaged.as_ref(), model_config, optim, state, run_toml)?;
+    checkpoint::prune(ckpt_dir, config.train.keep_last)?;
+    Ok(Some(path))
+}
+
+/// A requested stop at `state.step`: its checkpoint, unless one is there
+/// already (written by this step, or the one resumed from) or no step ran.
+#[allow(clippy::too_many_arguments)]
+fn stop_here(
+    ckpt_dir: &Path,
+    model: &RamDepth,
+    average: &Option<WeightAverage>,
+    model_config: &RamDepthConfig,
+    optim: &ModuleOptimizer,
+    state: &TrainState,
+    run_toml: &str,
+    config: &RunConfig,
+    first_step: usize,
+) -> Result<TrainError, TrainError> {
+    let newest = checkpoint::step_checkpoints(ckpt_dir).pop();
+    let at_step = newest.as_ref().filter(|c| c.file_name().is_some_and(|n| *n == *checkpoint::step_name(state.step)));
+    let checkpoint = match at_step {
+        Some(c) => Some(c.clone()),
+        None if state.step == first_step => newest,
+        None => {
+            let written = write_step_checkpoint(ckpt_dir, model, average, model_config, optim, state, run_toml, config)?;
+            written.or_else(|| checkpoint::step_checkpoints(ckpt_dir).pop())
+        }
+    };
+    info!("stopped on request at step {}{}", state.step, checkpoint.as_ref().map_or(String::new(), |c| format!("; checkpoint {}", c.display())));
+    Ok(TrainError::Stopped { step: state.step, checkpoint })
 }
 
 fn foreign_note(foreign: &Option<DepthMetrics>) -> String {

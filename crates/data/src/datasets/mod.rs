@@ -53,9 +53,6 @@ pub enum DropReason {
         /// The loader's `num_sources`.
         wanted: usize,
     },
-    /// A TartanAir frame with an image in `image_left/` but no line in
-    /// `pose_left.txt`.
-    NoPoseLine,
     /// A frame with fewer than `wanted` earlier frames to take its sources
     /// from (TartanAir, UnrealStereo4K video).
     FewPreviousFrames {
@@ -71,7 +68,6 @@ impl std::fmt::Display for DropReason {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             DropReason::FewPairSources { wanted } => write!(f, "reference(s) with fewer than {wanted} sources in pair.txt"),
-            DropReason::NoPoseLine => write!(f, "frame(s) with an image but no line in pose_left.txt"),
             DropReason::FewPreviousFrames { wanted } => write!(f, "frame(s) with fewer than {wanted} previous frames"),
             DropReason::NoSuccessor => write!(f, "listed frame(s) without a successor frame"),
         }
@@ -81,8 +77,8 @@ impl std::fmt::Display for DropReason {
 /// What a loader left out of its split, counted by reason: returned by each
 /// loader's `dropped()` and [`MultiViewDataset::drop_report`], and carried
 /// by [`DataError::EmptySplit`]. Its `Display` is one line, e.g. `3
-/// reference(s) with fewer than 4 sources in pair.txt, 2 frame(s) with an
-/// image but no line in pose_left.txt`.
+/// reference(s) with fewer than 4 sources in pair.txt, 2 listed frame(s)
+/// without a successor frame`.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct DropReport {
     /// (reason, count), each reason once, in the order first met.

@@ -148,9 +148,12 @@ fn find_trajectories(root: &std::path::Path) -> Result<Vec<String>> {
 
 impl TartanAir {
     /// Finds the split's trajectories and reads their pose files. Frames
-    /// with fewer than `num_sources` predecessors, and frames whose image has
-    /// no pose line, are left out and counted in [`Self::dropped`]; a split
-    /// left with no sample is [`DataError::EmptySplit`].
+    /// with fewer than `num_sources` predecessors are left out and counted
+    /// in [`Self::dropped`]; a split left with no sample is
+    /// [`DataError::EmptySplit`]. A pose file shorter than its image folder
+    /// is refused, naming the first frame without a pose: its images would
+    /// otherwise be evaluated against the wrong cameras, or silently not at
+    /// all.
     pub fn open(options: TartanAirOptions) -> Result<Self> {
         check_num_sources(options.num_sources)?;
         let root = &options.root;
@@ -167,13 +170,24 @@ impl TartanAir {
         let mut entries = Vec::new();
         let mut dropped = DropReport::default();
         for name in names {
-            let poses = read_tartanair_poses(&root.join(&name).join("pose_left.txt"))?;
+            let pose_file = root.join(&name).join("pose_left.txt");
+            let poses = read_tartanair_poses(&pose_file)?;
+            let unposed: Vec<usize> = image_frames(&root.join(&name).join("image_left"))?.into_iter().filter(|&f| f >= poses.len()).collect();
+            if let Some(first) = unposed.iter().min() {
+                return Err(DataError::format(
+                    &pose_file,
+                    format!(
+                        "{} pose line(s), but image_left/{first:06}_left.png has no pose (line {} is missing; {} image(s) without one)",
+                        poses.len(),
+                        first + 1,
+                        unposed.len()
+                    ),
+                ));
+            }
             for t in options.num_sources..poses.len() {
                 entries.push((trajectories.len(), t));
             }
             dropped.add(DropReason::FewPreviousFrames { wanted: options.num_sources }, options.num_sources.min(poses.len()));
-            let unposed = image_frames(&root.join(&name).join("image_left"))?.into_iter().filter(|&f| f >= poses.len()).count();
-            dropped.add(DropReason::NoPoseLine, unposed);
             trajectories.push(Trajectory { name, poses });
         }
         check_not_empty(entries.len(), "TartanAir", root, &options.split, &dropped)?;

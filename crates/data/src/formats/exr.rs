@@ -61,11 +61,10 @@ pub fn decode_exr_depth(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<
 /// Writes depth as a single f32 channel `Z`.
 pub fn write_exr_depth(path: &Path, width: usize, height: usize, data: &[f32]) -> Result<()> {
     assert_eq!(data.len(), width * height, "EXR depth size");
-    if let Some(parent) = path.parent() {
-        std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
-    }
     let channels = SpecificChannels::build().with_channel("Z").with_pixel_fn(|p: Vec2<usize>| (data[p.y() * width + p.x()],));
-    Image::from_channels((width, height), channels).write().to_file(path).map_err(|e| DataError::format(path, format!("cannot write EXR: {e}")))
+    crate::error::write_atomically(path, |tmp| {
+        Image::from_channels((width, height), channels).write().to_file(tmp).map_err(|e| DataError::format(path, format!("cannot write EXR: {e}")))
+    })
 }
 
 #[cfg(test)]

@@ -46,9 +46,11 @@ pub fn decode_pfm(bytes: &[u8], path: &Path) -> Result<Pfm> {
     }
     let (width, height) = (wh[0], wh[1]);
     let scale_line = next_line("scale")?;
-    let scale: f64 = scale_line.parse().map_err(|_| DataError::format(path, format!("bad scale line `{scale_line}`")))?;
-    if scale == 0.0 {
-        return Err(DataError::format(path, "scale 0 gives no endianness"));
+    let scale: f64 = scale_line.parse().map_err(|_| DataError::parse(path, 3, format!("bad scale `{scale_line}`, expected a number")))?;
+    // Its sign is the byte order: NaN has none, and an infinite or zero
+    // scale is no file's that was written as one.
+    if !scale.is_finite() || scale == 0.0 {
+        return Err(DataError::parse(path, 3, format!("scale `{scale_line}`: expected a finite non-zero number (negative: little-endian)")));
     }
     let little = scale < 0.0;
     let body = &bytes[pos..];
@@ -120,6 +122,18 @@ mod tests {
                 assert_eq!(back, p, "channels {channels} little {little}");
             }
         }
+    }
+
+    #[test]
+    fn a_scale_without_a_byte_order_is_refused_naming_the_line() {
+        for scale in ["nan", "NaN", "-nan", "inf", "-inf", "0", "-0.0", "1e400"] {
+            let mut bytes = format!("Pf\n1 1\n{scale}\n").into_bytes();
+            bytes.extend_from_slice(&1.0f32.to_le_bytes());
+            let err = decode_pfm(&bytes, Path::new("d.pfm")).unwrap_err().to_string();
+            assert!(err.starts_with("d.pfm:3: scale") && err.contains("finite non-zero"), "{scale}: {err}");
+        }
+        let err = decode_pfm(b"Pf\n1 1\nbig\n\0\0\0\0", Path::new("d.pfm")).unwrap_err().to_string();
+        assert!(err.starts_with("d.pfm:3: bad scale `big`"), "{err}");
     }
 
     #[test]

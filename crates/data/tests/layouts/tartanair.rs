@@ -85,26 +85,35 @@ fn splits_and_names() {
 }
 
 #[test]
-fn frames_without_a_pose_line_are_counted_and_an_empty_split_says_why() {
+fn frames_without_a_pose_line_are_refused_and_an_empty_split_says_why() {
     let dir = tempfile::tempdir().unwrap();
     let data = write(Format::TartanAir, &small(1, 8, 32, 24), dir.path());
     let poses = dir.path().join(&data.scenes[0].name).join("pose_left.txt");
     let text = std::fs::read_to_string(&poses).unwrap();
     let keep = |n: usize| text.lines().take(n).map(|l| format!("{l}\n")).collect::<String>();
-    // 8 images, 6 pose lines: frames 4 and 5 are references, 6 and 7 have no pose.
+    // 8 images, 6 pose lines: frames 6 and 7 have no pose, and the file is
+    // refused naming the first of them.
     std::fs::write(&poses, keep(6)).unwrap();
+    match TartanAir::open(TartanAirOptions::new(dir.path(), Split::All)) {
+        Err(e @ DataError::Format { .. }) => {
+            let msg = e.to_string();
+            assert!(msg.starts_with(&poses.display().to_string()), "{msg}");
+            assert!(msg.contains("6 pose line(s), but image_left/000006_left.png has no pose (line 7 is missing; 2 image(s) without one)"), "{msg}");
+        }
+        other => panic!("{other:?}"),
+    }
+    // Every frame posed but none with 8 predecessors: nothing left, and the
+    // error says why.
+    std::fs::write(&poses, keep(8)).unwrap();
     let ds = TartanAir::open(TartanAirOptions::new(dir.path(), Split::All)).unwrap();
-    assert_eq!(ds.len(), 2);
-    assert_eq!(ds.dropped().count(DropReason::NoPoseLine), 2);
+    assert_eq!(ds.len(), 4);
     assert_eq!(ds.dropped().count(DropReason::FewPreviousFrames { wanted: 4 }), 4);
     assert_eq!(ds.drop_report(), *ds.dropped());
-    assert_eq!(ds.dropped().to_string(), "4 frame(s) with fewer than 4 previous frames, 2 frame(s) with an image but no line in pose_left.txt");
-    // 3 pose lines: nothing left, and the error says why.
-    std::fs::write(&poses, keep(3)).unwrap();
-    match TartanAir::open(TartanAirOptions::new(dir.path(), Split::All)) {
+    assert_eq!(ds.dropped().to_string(), "4 frame(s) with fewer than 4 previous frames");
+    match TartanAir::open(TartanAirOptions { num_sources: 8, ..TartanAirOptions::new(dir.path(), Split::All) }) {
         Err(e @ DataError::EmptySplit { .. }) => {
             let msg = e.to_string();
-            assert!(msg.contains("TartanAir") && msg.contains("3 frame(s) with fewer than 4 previous frames, 5 frame(s) with an image but no line"), "{msg}");
+            assert!(msg.contains("TartanAir") && msg.contains("8 frame(s) with fewer than 8 previous frames"), "{msg}");
         }
         other => panic!("{other:?}"),
     }
