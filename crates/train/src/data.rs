@@ -343,3 +343,25 @@ pub fn prepare(data: &DataSection, batch_size: usize, seed: u64, device: &Device
     let val = validation_samples(&*val, data, device)?;
     Ok((source, val))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_generated_dataset_appears_whole_and_replaces_an_interrupted_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("synthetic/tiny");
+        // What a run stopped while generating leaves: a partial copy beside
+        // the root, never the root itself.
+        let partial = dir.path().join("synthetic/.tiny.partial");
+        std::fs::create_dir_all(partial.join("half-written-scene")).unwrap();
+        let generate: GenerateSection = toml::from_str("scenes = 2\nviews = 3\nheight = 16\nwidth = 24\n").unwrap();
+        assert!(ensure_generated_at(DatasetKind::Blendedmvs, &root, Some(&generate)).unwrap());
+        assert!(!partial.exists(), "the partial copy is gone");
+        assert!(!root.join("half-written-scene").exists(), "nothing of it was kept");
+        let opened = open_spec(&DatasetSpec::new(DatasetKind::Blendedmvs, root.clone(), "all", 2)).unwrap();
+        assert!(!opened.is_empty(), "the generated scenes open");
+        assert!(!ensure_generated_at(DatasetKind::Blendedmvs, &root, Some(&generate)).unwrap(), "generated once");
+    }
+}
