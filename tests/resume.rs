@@ -1,8 +1,9 @@
 //! A run killed after a checkpoint and resumed ends where an uninterrupted
 //! one does: the same weights, BatchNorm statistics, averaged weights,
 //! losses and validation figures, also when the checkpoint follows a
-//! validation, when the newest checkpoint is damaged, and when a crash
-//! left `best/` half-replaced.
+//! validation, when the newest checkpoint is damaged, when a crash left
+//! `best/` half-replaced, and when another thread asked it to stop
+//! ([`StopRequest`], what the `ramdepth` command's signal handlers set).
 //!
 //! Bitwise reproducibility needs a fixed reduction order: flex's
 //! rayon-parallel reductions split work by stealing, so two runs on a busy
@@ -15,6 +16,8 @@ use ramdepth_model::RamDepth;
 use ramdepth_tests::{flat_parameters, logged_losses, train_quietly, training_config};
 use ramdepth_train::checkpoint::{load_checkpoint_average, load_checkpoint_model, step_checkpoints};
 use ramdepth_train::config::RunConfig;
+use ramdepth_train::error::TrainError;
+use ramdepth_train::stop::StopRequest;
 use ramdepth_train::trainer::{train, StartOptions, TrainReport};
 
 /// One rayon thread for the whole binary, whichever test comes first, and
@@ -111,6 +114,49 @@ fn a_damaged_newest_checkpoint_falls_back_to_the_newest_intact_one() {
     let (mut s, v) = ramdepth_train::data::prepare(&split.data, 1, split.seed, &Device::flex()).unwrap();
     let e = train(&split, &model_config, &mut s, &v, &StartOptions { resume: true, quiet: true, ..Default::default() }).unwrap_err();
     assert!(e.to_string().contains("no intact checkpoint"), "{e}");
+}
+
+#[test]
+fn a_stop_requested_from_another_thread_checkpoints_its_step_and_resumes_the_same() {
+    let _serial = one_thread();
+    let tmp = tempfile::tempdir().unwrap();
+    let whole = config(tmp.path(), "whole", 4, 4);
+    let whole_report = train_quietly(&whole, StartOptions::default());
+    let split = config(tmp.path(), "split", 4, 4);
+    let model_config = split.model.resolve().unwrap();
+    let run = |options: StartOptions| {
+        let (mut s, v) = ramdepth_train::data::prepare(&split.data, 1, split.seed, &Device::flex()).unwrap();
+        train(&split, &model_config, &mut s, &v, &StartOptions { quiet: true, ..options })
+    };
+    // Asked before the first step: nothing trained, nothing saved.
+    let stop = StopRequest::new();
+    stop.request();
+    match run(StartOptions { stop, ..Default::default() }) {
+        Err(TrainError::Stopped { step: 0, checkpoint: None }) => {}
+        other => panic!("expected a stop at step 0 without a checkpoint, got {:?}", other.map(|r| r.steps)),
+    }
+    assert!(step_checkpoints(&split.run_dir().join("checkpoints")).is_empty());
+    // Asked once the log shows step 5, between the checkpoints of steps 4 and 8.
+    let stop = StopRequest::new();
+    let asker = {
+        let (stop, log) = (stop.clone(), split.run_dir().join("metrics.jsonl"));
+        std::thread::spawn(move || {
+            let losses = || std::fs::read_to_string(&log).unwrap_or_default().lines().filter(|l| l.contains("\"loss\"")).count();
+            while losses() < 5 {
+                std::thread::sleep(std::time::Duration::from_millis(1));
+            }
+            stop.request();
+        })
+    };
+    let (step, checkpoint) = match run(StartOptions { stop, ..Default::default() }) {
+        Err(TrainError::Stopped { step, checkpoint: Some(c) }) => (step, c),
+        other => panic!("expected a stop with a checkpoint, got {:?}", other.map(|r| r.steps)),
+    };
+    asker.join().unwrap();
+    assert!(step >= 5, "stopped at step {step}, before it was asked");
+    assert_eq!(checkpoint, split.run_dir().join("checkpoints").join(ramdepth_train::checkpoint::step_name(step)), "the checkpoint of the step it stopped on");
+    let resumed = train_quietly(&split, StartOptions { resume: true, ..Default::default() });
+    assert_same_run(&format!("stopped on request at step {step}"), (&whole, &whole_report), (&split, &resumed));
 }
 
 #[test]

@@ -79,13 +79,18 @@ fn assert_same_as_whole(config: &Path, what: &str) {
     assert_eq!(whole_vals, vals, "{what}: the validations");
 }
 
-fn run_to_end(config: &Path, resume: bool) {
+/// `ramdepth train` of `config`, continuing it with `resume`.
+fn train(config: &Path, resume: bool) -> Command {
     let mut c = ramdepth();
     c.args(["train", "--quiet", "--config"]).arg(config);
     if resume {
         c.arg("--resume");
     }
-    let out = c.output().unwrap();
+    c
+}
+
+fn run_to_end(config: &Path, resume: bool) {
+    let out = train(config, resume).output().unwrap();
     assert!(out.status.success(), "ramdepth train failed:\n{}", String::from_utf8_lossy(&out.stderr));
 }
 
@@ -128,12 +133,7 @@ fn killed_at_random_moments_and_resumed_it_ends_as_an_uninterrupted_run() {
         state = state.wrapping_mul(1_103_515_245).wrapping_add(12_345);
         let delay = Duration::from_millis(u64::from((state >> 8) % 40));
         let resume = !step_checkpoints(&checkpoints).is_empty();
-        let mut c = ramdepth();
-        c.args(["train", "--quiet", "--config"]).arg(&killed);
-        if resume {
-            c.arg("--resume");
-        }
-        let mut child = c.spawn().unwrap();
+        let mut child = train(&killed, resume).spawn().unwrap();
         wait_for_step(&run, target, &mut child);
         std::thread::sleep(delay);
         if let Some(status) = child.try_wait().unwrap() {
@@ -234,12 +234,7 @@ fn a_second_signal_ends_the_run_at_once_and_leaves_only_whole_checkpoints() {
     let checkpoints = run.join("checkpoints");
     for (target, wait_ms) in [(5, 0), (12, 3)] {
         let resume = !step_checkpoints(&checkpoints).is_empty();
-        let mut c = ramdepth();
-        c.args(["train", "--quiet", "--config"]).arg(&config);
-        if resume {
-            c.arg("--resume");
-        }
-        let mut child = c.spawn().unwrap();
+        let mut child = train(&config, resume).spawn().unwrap();
         wait_for_step(&run, target, &mut child);
         signal(&child, libc::SIGTERM);
         std::thread::sleep(Duration::from_millis(wait_ms));
@@ -279,7 +274,7 @@ fn a_full_disk_fails_the_checkpoint_cleanly_and_the_resume_is_exact() {
     let run = tmp.path().join("runs/full");
     let checkpoints = run.join("checkpoints");
     // A first checkpoint to keep: stop the run early.
-    let mut child = ramdepth().args(["train", "--quiet", "--config"]).arg(&config).spawn().unwrap();
+    let mut child = train(&config, false).spawn().unwrap();
     wait_for_step(&run, 3, &mut child);
     signal(&child, libc::SIGTERM);
     let (step, _) = stopped_at(&child.wait_with_output().unwrap());

@@ -86,7 +86,32 @@ pub fn save_checkpoint(
     fs::create_dir_all(&tmp).map_err(TrainError::io("creating", &tmp))?;
     // A failed save (a full disk, say) leaves neither a partial checkpoint
     // nor the space its partial files took.
-    let written = write_checkpoint_files(&tmp, model, average, model_config, optimizer, state, run_config_toml);
+    let written = (|| -> Result<(), TrainError> {
+        settle_running_statistics(model);
+        for (file, m) in [(MODEL, Some(model)), (AVERAGE, average)] {
+            let Some(m) = m else { continue };
+            let path = tmp.join(file);
+            let mut store = BurnpackStore::from_file(&path).overwrite(true);
+            m.save_into(&mut store).map_err(|source| TrainError::ModelRecord { action: "saving", path, source })?;
+        }
+        let path = tmp.join(OPTIMIZER);
+        optimizer.save(&path).map_err(|source| TrainError::OptimizerRecord { action: "saving", path, source })?;
+        let write = |file: &str, text: String| {
+            let path = tmp.join(file);
+            fs::write(&path, text).map_err(TrainError::io("writing", &path))
+        };
+        write(STATE, serde_json::to_string_pretty(state).expect("state serialises"))?;
+        write(MODEL_CONFIG, serde_json::to_string_pretty(model_config).expect("config serialises"))?;
+        write(RUN_CONFIG, run_config_toml.to_string())?;
+        let mut entries = Vec::new();
+        for file in [MODEL, AVERAGE, OPTIMIZER, STATE, MODEL_CONFIG, RUN_CONFIG] {
+            let path = tmp.join(file);
+            if path.is_file() {
+                entries.push(file_entry(&path)?);
+            }
+        }
+        write(MANIFEST, serde_json::to_string_pretty(&entries).expect("manifest serialises"))
+    })();
     if let Err(e) = written {
         let _ = fs::remove_dir_all(&tmp);
         return Err(e);
@@ -103,42 +128,6 @@ pub fn save_checkpoint(
         fs::rename(&tmp, &target).map_err(TrainError::io("renaming into place", &target))?;
     }
     Ok(target)
-}
-
-/// The files of a checkpoint, written into the folder `tmp`.
-fn write_checkpoint_files(
-    tmp: &Path,
-    model: &RamDepth,
-    average: Option<&RamDepth>,
-    model_config: &RamDepthConfig,
-    optimizer: &ModuleOptimizer,
-    state: &TrainState,
-    run_config_toml: &str,
-) -> Result<(), TrainError> {
-    settle_running_statistics(model);
-    for (file, m) in [(MODEL, Some(model)), (AVERAGE, average)] {
-        let Some(m) = m else { continue };
-        let path = tmp.join(file);
-        let mut store = BurnpackStore::from_file(&path).overwrite(true);
-        m.save_into(&mut store).map_err(|source| TrainError::ModelRecord { action: "saving", path, source })?;
-    }
-    let path = tmp.join(OPTIMIZER);
-    optimizer.save(&path).map_err(|source| TrainError::OptimizerRecord { action: "saving", path, source })?;
-    let write = |file: &str, text: String| {
-        let path = tmp.join(file);
-        fs::write(&path, text).map_err(TrainError::io("writing", &path))
-    };
-    write(STATE, serde_json::to_string_pretty(state).expect("state serialises"))?;
-    write(MODEL_CONFIG, serde_json::to_string_pretty(model_config).expect("config serialises"))?;
-    write(RUN_CONFIG, run_config_toml.to_string())?;
-    let mut entries = Vec::new();
-    for file in [MODEL, AVERAGE, OPTIMIZER, STATE, MODEL_CONFIG, RUN_CONFIG] {
-        let path = tmp.join(file);
-        if path.is_file() {
-            entries.push(file_entry(&path)?);
-        }
-    }
-    write(MANIFEST, serde_json::to_string_pretty(&entries).expect("manifest serialises"))
 }
 
 /// Checkpoint directory name for a step, sortable.

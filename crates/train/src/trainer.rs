@@ -408,7 +408,9 @@ pub fn train_in(
     while state.step < end {
         if options.stop.is_requested() {
             bar.finish_and_clear();
-            return Err(stop_here(&ckpt_dir, &model, &average, model_config, &optim, &state, &run_toml, config, first_step)?);
+            return Err(stop_here(&ckpt_dir, state.step, first_step, || {
+                write_step_checkpoint(&ckpt_dir, &model, &average, model_config, &optim, &state, &run_toml, config)
+            })?);
         }
         let step = state.step;
         let lr = config.schedule.lr(config.optim.lr, step, total);
@@ -486,7 +488,9 @@ pub fn train_in(
     // The last step's checkpoint is written: a stop now skips only the
     // final measurements, which a resume at the end repeats.
     if options.stop.is_requested() {
-        return Err(stop_here(&ckpt_dir, &model, &average, model_config, &optim, &state, &run_toml, config, first_step)?);
+        return Err(stop_here(&ckpt_dir, state.step, first_step, || {
+            write_step_checkpoint(&ckpt_dir, &model, &average, model_config, &optim, &state, &run_toml, config)
+        })?);
     }
     let checked = validated(&model, &average);
     let final_validation = validate(&checked, val, val_iterations);
@@ -544,32 +548,20 @@ fn write_step_checkpoint(
     Ok(Some(path))
 }
 
-/// A requested stop at `state.step`: its checkpoint, unless one is there
-/// already (written by this step, or the one resumed from) or no step ran.
-#[allow(clippy::too_many_arguments)]
-fn stop_here(
-    ckpt_dir: &Path,
-    model: &RamDepth,
-    average: &Option<WeightAverage>,
-    model_config: &RamDepthConfig,
-    optim: &ModuleOptimizer,
-    state: &TrainState,
-    run_toml: &str,
-    config: &RunConfig,
-    first_step: usize,
-) -> Result<TrainError, TrainError> {
+/// A requested stop at `step`: its checkpoint, written by `save` unless one
+/// is there already (written by this step, or the one resumed from) or no
+/// step ran in this process (`step == first_step`).
+fn stop_here(ckpt_dir: &Path, step: usize, first_step: usize, save: impl FnOnce() -> Result<Option<PathBuf>, TrainError>) -> Result<TrainError, TrainError> {
     let newest = checkpoint::step_checkpoints(ckpt_dir).pop();
-    let at_step = newest.as_ref().filter(|c| c.file_name().is_some_and(|n| *n == *checkpoint::step_name(state.step)));
+    let at_step = newest.as_ref().filter(|c| c.file_name().is_some_and(|n| *n == *checkpoint::step_name(step)));
     let checkpoint = match at_step {
         Some(c) => Some(c.clone()),
-        None if state.step == first_step => newest,
-        None => {
-            let written = write_step_checkpoint(ckpt_dir, model, average, model_config, optim, state, run_toml, config)?;
-            written.or_else(|| checkpoint::step_checkpoints(ckpt_dir).pop())
-        }
+        None if step == first_step => newest,
+        // Weights no longer finite are not saved: the newest is then where to resume.
+        None => save()?.or_else(|| checkpoint::step_checkpoints(ckpt_dir).pop()),
     };
-    info!("stopped on request at step {}{}", state.step, checkpoint.as_ref().map_or(String::new(), |c| format!("; checkpoint {}", c.display())));
-    Ok(TrainError::Stopped { step: state.step, checkpoint })
+    info!("stopped on request at step {step}{}", checkpoint.as_ref().map_or(String::new(), |c| format!("; checkpoint {}", c.display())));
+    Ok(TrainError::Stopped { step, checkpoint })
 }
 
 fn foreign_note(foreign: &Option<DepthMetrics>) -> String {
