@@ -13,9 +13,11 @@
 //! rest of the line, so names may contain spaces.
 //!
 //! Only the camera models ramdepth can turn into a pinhole camera are read:
-//! SIMPLE_PINHOLE and PINHOLE directly, SIMPLE_RADIAL, RADIAL and OPENCV by
-//! resampling the image ([`undistort_image`]) to a pinhole camera with the
-//! same focal lengths and principal point. Fisheye and the other models are
+//! SIMPLE_PINHOLE and PINHOLE directly, SIMPLE_RADIAL, RADIAL, OPENCV and
+//! FULL_OPENCV (OPENCV with k3 and the rational k4–k6; a nerfstudio
+//! `transforms.json` with `k3` becomes one) by resampling the image
+//! ([`undistort_image`], depth maps [`undistort_depth`]) to a pinhole camera
+//! with the same focal lengths and principal point. Fisheye and the other models are
 //! refused with a pointer to `colmap image_undistorter`.
 //!
 //! The binary format (COLMAP's default) is read and written by
@@ -45,8 +47,7 @@ pub const POINTS3D_TXT: &str = "points3D.txt";
 /// Camera models COLMAP defines that ramdepth does not undistort, with their
 /// parameter counts (the names are refused with a clear error rather than
 /// reported as unknown).
-const UNSUPPORTED_MODELS: &[&str] =
-    &["OPENCV_FISHEYE", "FULL_OPENCV", "FOV", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "THIN_PRISM_FISHEYE", "RAD_TAN_THIN_PRISM_FISHEYE"];
+const UNSUPPORTED_MODELS: &[&str] = &["OPENCV_FISHEYE", "FOV", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "THIN_PRISM_FISHEYE", "RAD_TAN_THIN_PRISM_FISHEYE"];
 
 /// Every `CameraModelId` COLMAP defines: (id, name, number of parameters).
 /// The binary format needs the counts to lay out a camera record.
@@ -78,11 +79,14 @@ pub enum CameraModel {
     Radial,
     /// `fx, fy, cx, cy, k1, k2, p1, p2` (radial and tangential).
     OpenCv,
+    /// `fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6` (OpenCV's rational model).
+    FullOpenCv,
 }
 
 impl CameraModel {
     /// Every supported model.
-    pub const ALL: [CameraModel; 5] = [CameraModel::SimplePinhole, CameraModel::Pinhole, CameraModel::SimpleRadial, CameraModel::Radial, CameraModel::OpenCv];
+    pub const ALL: [CameraModel; 6] =
+        [CameraModel::SimplePinhole, CameraModel::Pinhole, CameraModel::SimpleRadial, CameraModel::Radial, CameraModel::OpenCv, CameraModel::FullOpenCv];
 
     /// COLMAP's name of the model.
     pub fn name(self) -> &'static str {
@@ -92,6 +96,7 @@ impl CameraModel {
             CameraModel::SimpleRadial => "SIMPLE_RADIAL",
             CameraModel::Radial => "RADIAL",
             CameraModel::OpenCv => "OPENCV",
+            CameraModel::FullOpenCv => "FULL_OPENCV",
         }
     }
 
@@ -108,6 +113,7 @@ impl CameraModel {
             CameraModel::SimpleRadial => "f, cx, cy, k",
             CameraModel::Radial => "f, cx, cy, k1, k2",
             CameraModel::OpenCv => "fx, fy, cx, cy, k1, k2, p1, p2",
+            CameraModel::FullOpenCv => "fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6",
         }
     }
 
@@ -119,6 +125,7 @@ impl CameraModel {
             CameraModel::SimpleRadial => 2,
             CameraModel::Radial => 3,
             CameraModel::OpenCv => 4,
+            CameraModel::FullOpenCv => 6,
         }
     }
 
@@ -134,6 +141,7 @@ impl CameraModel {
             CameraModel::Pinhole | CameraModel::SimpleRadial => 4,
             CameraModel::Radial => 5,
             CameraModel::OpenCv => 8,
+            CameraModel::FullOpenCv => 12,
         }
     }
 }
@@ -166,18 +174,20 @@ impl ColmapCamera {
         let p = &self.params;
         match self.model {
             CameraModel::SimplePinhole | CameraModel::SimpleRadial | CameraModel::Radial => (p[0], p[0], p[1], p[2]),
-            CameraModel::Pinhole | CameraModel::OpenCv => (p[0], p[1], p[2], p[3]),
+            CameraModel::Pinhole | CameraModel::OpenCv | CameraModel::FullOpenCv => (p[0], p[1], p[2], p[3]),
         }
     }
 
-    /// Distortion as OPENCV's (k1, k2, p1, p2); zeros for pinhole models.
-    pub fn distortion(&self) -> [f64; 4] {
+    /// Distortion as FULL_OPENCV's (k1, k2, p1, p2, k3, k4, k5, k6); zeros
+    /// for pinhole models.
+    pub fn distortion(&self) -> [f64; 8] {
         let p = &self.params;
         match self.model {
-            CameraModel::SimplePinhole | CameraModel::Pinhole => [0.0; 4],
-            CameraModel::SimpleRadial => [p[3], 0.0, 0.0, 0.0],
-            CameraModel::Radial => [p[3], p[4], 0.0, 0.0],
-            CameraModel::OpenCv => [p[4], p[5], p[6], p[7]],
+            CameraModel::SimplePinhole | CameraModel::Pinhole => [0.0; 8],
+            CameraModel::SimpleRadial => [p[3], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            CameraModel::Radial => [p[3], p[4], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            CameraModel::OpenCv => [p[4], p[5], p[6], p[7], 0.0, 0.0, 0.0, 0.0],
+            CameraModel::FullOpenCv => std::array::from_fn(|i| p[4 + i]),
         }
     }
 
@@ -237,10 +247,17 @@ impl ColmapCamera {
 
 /// OPENCV's distortion of a normalised point (COLMAP's formula; the simpler
 /// radial models are the special cases with zero coefficients).
-fn distort_normalised([k1, k2, p1, p2]: [f64; 4], u: f64, v: f64) -> (f64, f64) {
+fn distort_normalised([k1, k2, p1, p2, k3, k4, k5, k6]: [f64; 8], u: f64, v: f64) -> (f64, f64) {
     let (u2, uv, v2) = (u * u, u * v, v * v);
     let r2 = u2 + v2;
-    let radial = k1 * r2 + k2 * r2 * r2;
+    let (r4, r6) = (r2 * r2, r2 * r2 * r2);
+    // COLMAP's FULL_OPENCV: (1 + k1 r² + k2 r⁴ + k3 r⁶) / (1 + k4 r² + k5 r⁴ + k6 r⁶) − 1,
+    // which is OPENCV's k1 r² + k2 r⁴ when k3–k6 are 0.
+    let radial = if k4 == 0.0 && k5 == 0.0 && k6 == 0.0 {
+        k1 * r2 + k2 * r4 + k3 * r6
+    } else {
+        (1.0 + k1 * r2 + k2 * r4 + k3 * r6) / (1.0 + k4 * r2 + k5 * r4 + k6 * r6) - 1.0
+    };
     let du = u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2);
     let dv = v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2);
     (u + du, v + dv)
@@ -275,6 +292,32 @@ pub fn undistort_image(camera: &ColmapCamera, image: &Image) -> Image {
                 let bottom = p[y1 * w + x0] * (1.0 - ax) + p[y1 * w + x1] * ax;
                 out.data[ch * plane + r * w + c] = top * (1.0 - ay) + bottom * ay;
             }
+        }
+    }
+    out
+}
+
+/// Resamples a depth map of `camera` to its pinhole camera as
+/// [`undistort_image`] does the image, but nearest: interpolating across a
+/// depth edge would invent depth. Distortion moves pixels, not the camera
+/// centre, so the values (depth along the optical axis) are kept. Pinhole
+/// pixels mapping outside are invalid.
+pub fn undistort_depth(camera: &ColmapCamera, depth: &crate::sample::DepthMap) -> crate::sample::DepthMap {
+    assert_eq!((depth.width, depth.height), (camera.width, camera.height), "depth size is not camera {}'s", camera.id);
+    if !camera.is_distorted() {
+        return depth.clone();
+    }
+    let (w, h) = (depth.width, depth.height);
+    let mut out = crate::sample::DepthMap::empty(w, h);
+    for r in 0..h {
+        for c in 0..w {
+            let (x, y) = camera.distort_pixel(c as f64, r as f64);
+            if !(x >= -0.5 && y >= -0.5 && x < w as f64 - 0.5 && y < h as f64 - 0.5) {
+                continue;
+            }
+            let (x, y) = ((x.round() as usize).min(w - 1), (y.round() as usize).min(h - 1));
+            out.values[r * w + c] = depth.values[y * w + x];
+            out.valid[r * w + c] = depth.valid[y * w + x];
         }
     }
     out
@@ -560,7 +603,7 @@ pub fn parse_cameras_txt(text: &str, path: &Path) -> Result<Vec<ColmapCamera>> {
 /// The refusal of a camera model COLMAP defines but ramdepth does not undistort.
 pub(crate) fn unsupported_model(id: u32, name: &str) -> String {
     format!(
-        "camera {id}: camera model {name} is not supported (only SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL and OPENCV); \
+        "camera {id}: camera model {name} is not supported (only SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV and FULL_OPENCV); \
          undistort the images first with `colmap image_undistorter`, which writes PINHOLE cameras"
     )
 }
