@@ -9,6 +9,8 @@ pub mod npy;
 pub mod pair;
 pub mod pfm;
 pub mod ply;
+pub mod posed_video;
 pub mod raster;
 pub mod tartanair_pose;
+pub mod transforms_json;
 pub mod unreal;
