@@ -2,8 +2,9 @@
 //! DTU, TartanAir and UnrealStereo4K (`docs/datasets.md`), a common
 //! multi-view sample, transforms, batching into burn tensors, seeded
 //! multi-threaded loading, and a synthetic writer of all four layouts; and
-//! for depth of a user's own photos, COLMAP models (text or binary), source selection by
-//! pose overlap, depth fusion into PLY point clouds and depth previews.
+//! for depth of a user's own photos, COLMAP models (text or binary),
+//! nerfstudio / instant-ngp `transforms.json` and posed video folders
+//! (`K.txt`, `poses.txt`), source selection by pose overlap, depth fusion into PLY point clouds and depth previews.
 //!
 //! Conventions: images RGB in [0, 1] until batching normalises them;
 //! intrinsics in pixels of the sample's resolution (u = column, v = row,
@@ -29,10 +30,10 @@ pub mod view_selection;
 
 pub use augment::{flip_horizontal, ColorJitter};
 pub use batch::{normalise_imagenet, HostBatch, MultiViewBatch, MultiViewBatcher, IMAGENET_MEAN, IMAGENET_STD};
-pub use colmap_scene::{ColmapScene, ColmapView};
+pub use colmap_scene::{ColmapScene, ColmapView, DepthFile, SceneInput, SizeFit};
 pub use datasets::{
-    BlendedMvs, BlendedMvsOptions, DropReason, DropReport, Dtu, DtuDepthSource, DtuLayout, DtuLight, DtuOptions, MultiViewDataset, QuarterDepth, Split,
-    TartanAir, TartanAirOptions, UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k,
+    BlendedMvs, BlendedMvsOptions, DropReason, DropReport, Dtu, DtuDepthSource, DtuLayout, DtuLight, DtuOptions, MultiViewDataset, PosedDataset, QuarterDepth,
+    Split, TartanAir, TartanAirOptions, UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k,
 };
 pub use error::{DataError, Result};
 pub use formats::colmap::{

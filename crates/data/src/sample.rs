@@ -93,6 +93,10 @@ pub enum DatasetKind {
     UnrealStereo4k,
     /// A COLMAP reconstruction (a user's own posed photos, no ground truth).
     Colmap,
+    /// A nerfstudio / instant-ngp `transforms.json` (optional depth).
+    Nerfstudio,
+    /// A posed video folder: frames, `K.txt`, `poses.txt` (optional depth).
+    PosedVideo,
 }
 
 impl DatasetKind {
@@ -104,6 +108,8 @@ impl DatasetKind {
             DatasetKind::TartanAir => "tartanair",
             DatasetKind::UnrealStereo4k => "unrealstereo4k",
             DatasetKind::Colmap => "colmap",
+            DatasetKind::Nerfstudio => "nerfstudio",
+            DatasetKind::PosedVideo => "posed-video",
         }
     }
 }

@@ -4,6 +4,7 @@
 
 pub mod blendedmvs;
 pub mod dtu;
+pub mod posed;
 pub mod tartanair;
 pub mod unreal;
 
@@ -14,6 +15,7 @@ use crate::sample::{DepthMap, MultiViewSample, SampleId};
 
 pub use blendedmvs::{BlendedMvs, BlendedMvsOptions};
 pub use dtu::{Dtu, DtuDepthSource, DtuLayout, DtuLight, DtuOptions, QuarterDepth};
+pub use posed::PosedDataset;
 pub use tartanair::{TartanAir, TartanAirOptions};
 pub use unreal::{UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k};
 
@@ -62,6 +64,16 @@ pub enum DropReason {
     /// A listed UnrealStereo4K frame that is its scene's last, so has no
     /// successor to target.
     NoSuccessor,
+    /// A view of a posed scene (transforms.json, posed video) without a
+    /// depth file.
+    NoDepthFile,
+    /// A view of a posed scene with fewer than `wanted` views overlapping it.
+    FewOverlappingViews {
+        /// The loader's `num_sources`.
+        wanted: usize,
+    },
+    /// A posed video frame whose pose is not finite (lost tracking).
+    NonFinitePose,
 }
 
 impl std::fmt::Display for DropReason {
@@ -70,6 +82,9 @@ impl std::fmt::Display for DropReason {
             DropReason::FewPairSources { wanted } => write!(f, "reference(s) with fewer than {wanted} sources in pair.txt"),
             DropReason::FewPreviousFrames { wanted } => write!(f, "frame(s) with fewer than {wanted} previous frames"),
             DropReason::NoSuccessor => write!(f, "listed frame(s) without a successor frame"),
+            DropReason::NoDepthFile => write!(f, "view(s) without a depth file"),
+            DropReason::FewOverlappingViews { wanted } => write!(f, "view(s) with fewer than {wanted} overlapping views"),
+            DropReason::NonFinitePose => write!(f, "frame(s) with a non-finite pose"),
         }
     }
 }

@@ -1,7 +1,9 @@
 //! Synthetic scenes written in the four real on-disk layouts, with their
 //! units and conventions, so every loader can be exercised (and a model
-//! trained) without the real downloads; and as a COLMAP text model
-//! ([`colmap`]) for `ramdepth predict`.
+//! trained) without the real downloads; and as the inputs of `ramdepth
+//! predict`: a COLMAP text model ([`colmap`]), one whose images differ in
+//! size as `colmap image_undistorter` writes them, a nerfstudio
+//! `transforms.json` and a posed video folder ([`posed`]).
 //!
 //! Scenes are textured boxes ray-cast on the CPU with exact depth and
 //! supersampled colour; [`generate`] renders them in memory (tests compare
@@ -12,6 +14,7 @@ pub mod blendedmvs;
 pub mod camera;
 pub mod colmap;
 pub mod dtu;
+pub mod posed;
 pub mod render;
 pub mod scene;
 pub mod tartanair;
@@ -46,6 +49,14 @@ pub enum Format {
     /// A COLMAP text model with its images (and our `depth_gt/`), as a
     /// user's own reconstruction for `ramdepth predict`.
     Colmap,
+    /// The COLMAP layout with each image a few pixels smaller than
+    /// rendered and its own PINHOLE camera, as `colmap image_undistorter`
+    /// writes them.
+    ColmapUndistorted,
+    /// A nerfstudio `transforms.json` with images and 16-bit depth PNGs.
+    Nerfstudio,
+    /// A posed video folder: frames, `K.txt`, `poses.txt`, 16-bit depth PNGs.
+    PosedVideo,
 }
 
 impl Format {
@@ -57,6 +68,9 @@ impl Format {
             Format::TartanAir => "tartanair",
             Format::UnrealStereo4k => "unreal",
             Format::Colmap => "colmap",
+            Format::ColmapUndistorted => "colmap-undistorted",
+            Format::Nerfstudio => "nerfstudio",
+            Format::PosedVideo => "posed-video",
         }
     }
 
@@ -64,12 +78,13 @@ impl Format {
     /// orders of magnitude (its units are arbitrary), TartanAir and
     /// UnrealStereo4K stay in metres well inside TartanAir's 100 m limit,
     /// DTU is in millimetres (one draw for the whole dataset, its cameras
-    /// being shared by all scans).
+    /// being shared by all scans). The layouts with millimetre PNG depth
+    /// (nerfstudio, posed video) stay in metres too.
     pub fn default_scale_range(self) -> (f64, f64) {
         match self {
-            Format::BlendedMvs | Format::Colmap => (0.1, 100.0),
+            Format::BlendedMvs | Format::Colmap | Format::ColmapUndistorted => (0.1, 100.0),
             Format::Dtu => (150.0, 150.0),
-            Format::TartanAir | Format::UnrealStereo4k => (0.5, 4.0),
+            Format::TartanAir | Format::UnrealStereo4k | Format::Nerfstudio | Format::PosedVideo => (0.5, 4.0),
         }
     }
 }
@@ -83,7 +98,12 @@ impl std::str::FromStr for Format {
             "tartanair" => Ok(Format::TartanAir),
             "unreal" | "unrealstereo4k" => Ok(Format::UnrealStereo4k),
             "colmap" => Ok(Format::Colmap),
-            other => Err(format!("unknown format `{other}`: expected blendedmvs, dtu, tartanair, unreal or colmap")),
+            "colmap-undistorted" => Ok(Format::ColmapUndistorted),
+            "nerfstudio" | "transforms" => Ok(Format::Nerfstudio),
+            "posed-video" => Ok(Format::PosedVideo),
+            other => {
+                Err(format!("unknown format `{other}`: expected blendedmvs, dtu, tartanair, unreal, colmap, colmap-undistorted, nerfstudio or posed-video"))
+            }
         }
     }
 }
@@ -297,7 +317,8 @@ pub fn generate(format: Format, config: &SynthConfig) -> Result<SynthDataset> {
         Format::Dtu => dtu::generate(config, range, &mut rng)?,
         Format::TartanAir => tartanair::generate(config, range, &mut rng),
         Format::UnrealStereo4k => unreal::generate(config, range, &mut rng),
-        Format::Colmap => colmap::generate(config, range, &mut rng),
+        Format::Colmap | Format::Nerfstudio | Format::PosedVideo => colmap::generate(config, range, &mut rng),
+        Format::ColmapUndistorted => posed::generate_undistorted(config, range, &mut rng),
     };
     Ok(SynthDataset { format, config: config.clone(), scenes })
 }
@@ -324,7 +345,9 @@ pub fn write(dataset: &SynthDataset, out: &Path) -> Result<SynthSummary> {
         Format::Dtu => dtu::write(dataset, out, &mut files)?,
         Format::TartanAir => tartanair::write(dataset, out, &mut files)?,
         Format::UnrealStereo4k => unreal::write(dataset, out, &mut files)?,
-        Format::Colmap => colmap::write(dataset, out, &mut files)?,
+        Format::Colmap | Format::ColmapUndistorted => colmap::write(dataset, out, &mut files)?,
+        Format::Nerfstudio => posed::write_transforms(dataset, out, &mut files)?,
+        Format::PosedVideo => posed::write_posed_video(dataset, out, &mut files)?,
     }
     let names = |s: Split| dataset.scenes.iter().filter(|sc| sc.split == s).map(|sc| sc.name.clone()).collect();
     Ok(SynthSummary {
@@ -363,7 +386,16 @@ mod tests {
 
     #[test]
     fn format_and_kind_names_parse() {
-        for f in [Format::BlendedMvs, Format::Dtu, Format::TartanAir, Format::UnrealStereo4k, Format::Colmap] {
+        for f in [
+            Format::BlendedMvs,
+            Format::Dtu,
+            Format::TartanAir,
+            Format::UnrealStereo4k,
+            Format::Colmap,
+            Format::ColmapUndistorted,
+            Format::Nerfstudio,
+            Format::PosedVideo,
+        ] {
             assert_eq!(f.name().parse::<Format>().unwrap(), f);
         }
         assert!("eth3d".parse::<Format>().unwrap_err().contains("colmap"));
