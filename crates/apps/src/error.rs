@@ -105,7 +105,7 @@ pub enum AppError {
     },
     #[error("predict needs at least one source per reference")]
     NoSources,
-    #[error("{}: no image named `{name}` in images.txt", model.display())]
+    #[error("{}: no view named `{name}`", model.display())]
     UnknownImage { model: PathBuf, name: String },
     #[error("{name}: no usable source (no other view overlaps it)")]
     NoUsableSource { name: String },

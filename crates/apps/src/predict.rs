@@ -1,9 +1,12 @@
-//! `ramdepth predict`: depth for a user's own posed photos (a COLMAP text
-//! model). For each reference: candidate sources by pose overlap, refined
+//! `ramdepth predict`: depth for a user's own posed photos (a COLMAP model,
+//! a nerfstudio / instant-ngp `transforms.json` or a posed video folder,
+//! see [`ColmapScene::detect`]). For each reference: candidate sources by pose overlap, refined
 //! by keyframe score (a first pass over all candidates ranks them, the best
 //! N are kept), then the final pass; depth written as PFM, EXR, `.npy` and
-//! a colour-mapped PNG; at the end a point cloud fused from all depth maps
-//! with a geometric-consistency filter.
+//! a colour-mapped PNG, at the photo's own size unless it was scaled down
+//! (`max_side`, `size`); at the end a point cloud fused from all depth maps
+//! with a geometric-consistency filter. Where the input carries depth, each
+//! view is measured against it.
 
 use std::path::{Path, PathBuf};
 
@@ -13,11 +16,13 @@ use indicatif::{ProgressBar, ProgressStyle};
 use ramdepth_data::formats::{exr, npy, pfm};
 use ramdepth_data::fusion::fuse_view;
 use ramdepth_data::synth::Camera;
+use ramdepth_data::transforms::{resize_depth, window_depth, window_image};
 use ramdepth_data::{write_depth_png, write_ply, ColmapScene, DepthMap, Fit, FusionOptions, Image, Pipeline, PointCloud, ViewSelectionOptions};
 use ramdepth_model::RamDepth;
 use serde::Serialize;
 
 use ramdepth_train::data::prepare_sample;
+use ramdepth_train::metrics::{image_metrics, DepthMetrics, MetricsMean};
 
 use crate::error::AppError;
 use crate::rank::{infer_ranked, rank_sample, RankedSource};
@@ -61,8 +66,8 @@ pub struct PredictOptions {
     pub candidates: usize,
     /// Iterations = cycles × sources (the paper's default: 10).
     pub cycles: usize,
-    /// Inference size (W, H), multiples of 8; `None`: the images' own size
-    /// (scaled down to `max_side`) cropped to a multiple of 8.
+    /// Inference size (W, H), multiples of 8; `None`: each reference's own
+    /// size (scaled down to `max_side`) cropped to a multiple of 8.
     pub size: Option<(usize, usize)>,
     /// Without `size`: scale images whose longest side is longer down to
     /// this (a phone photo's 4000 px would need tens of GB).
@@ -113,6 +118,10 @@ pub struct ViewReport {
     pub files: Vec<PathBuf>,
     /// Median predicted depth, in the model's units.
     pub median_depth: f32,
+    /// Against the input's own depth file (a transforms.json's
+    /// `depth_file_path`, a posed video's `depth/`), over the predicted
+    /// pixels; `None` without one.
+    pub metrics: Option<DepthMetrics>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -122,6 +131,8 @@ pub struct PredictReport {
     pub skipped: Vec<String>,
     pub point_cloud: Option<PathBuf>,
     pub points: usize,
+    /// Mean of the views' [`ViewReport::metrics`]; `None` without depth files.
+    pub metrics: Option<DepthMetrics>,
     pub seconds: f64,
 }
 
@@ -151,10 +162,13 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
             .map(|n| scene.index_of(n).ok_or_else(|| AppError::UnknownImage { model: scene.model_dir().to_path_buf(), name: n.clone() }))
             .collect::<Result<_, _>>()?
     };
-    // One size for the scene: the largest camera's, fitted to `max_side`.
+    // Each reference is predicted at its own size (its sources brought to
+    // it, see `ColmapScene::sample`), fitted to `max_side`; the memory
+    // estimate is the largest camera's.
+    let inference_size =
+        |width: usize, height: usize| options.size.or_else(|| options.max_side.map(|m| fit_longest_side(width, height, m)).filter(|&s| s != (width, height)));
     let (width, height) = (0..scene.len()).map(|i| scene.colmap_camera(i)).fold((0, 0), |(w, h), c| (w.max(c.width), h.max(c.height)));
-    let size = options.size.or_else(|| options.max_side.map(|m| fit_longest_side(width, height, m)).filter(|&s| s != (width, height)));
-    let (w, h) = size.unwrap_or((width, height));
+    let (w, h) = inference_size(width, height).unwrap_or((width, height));
     let sources = options.sources.max(options.candidates);
     let config = options.model_config.clone().unwrap_or_else(ramdepth_model::RamDepthConfig::paper);
     let need =
@@ -165,16 +179,20 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
     }
     let depth_dir = out.join("depth");
     std::fs::create_dir_all(&depth_dir).map_err(AppError::io("creating", &depth_dir))?;
-    let pipeline = Pipeline { resize: size, fit_multiple: Some((8, Fit::Crop)), normalise_poses: options.normalize_poses, ..Pipeline::default() };
+    let base = Pipeline { fit_multiple: Some((8, Fit::Crop)), normalise_poses: options.normalize_poses, ..Pipeline::default() };
     let model = model.valid();
     let bar = if options.quiet { ProgressBar::hidden() } else { ProgressBar::new(references.len() as u64) };
     let _shown = ramdepth_train::progress::show(&bar);
     bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("template"));
     let start = std::time::Instant::now();
     let (mut views, mut skipped, mut predicted) = (Vec::new(), Vec::new(), Vec::new());
+    let mut mean = MetricsMean::default();
 
     for &r in &references {
-        let name = scene.views()[r].name.clone();
+        let view = &scene.views()[r];
+        let name = view.name.clone();
+        let size = inference_size(view.width, view.height);
+        let pipeline = Pipeline { resize: size, ..base.clone() };
         bar.set_message(name.clone());
         let selection = ViewSelectionOptions::default();
         let candidates: Vec<_> =
@@ -199,18 +217,33 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
             indices.clone()
         };
         let p = prepare_sample(scene.sample(r, &chosen)?, &pipeline, 0, device)?;
-        let camera = Camera { k: p.sample.intrinsics[0], e: scene.views()[r].extrinsic, width: p.sample.width(), height: p.sample.height() };
         let (depth, ranked) = infer_ranked(&model, &p, options.cycles * chosen.len());
-        let image = p.sample.reference;
-        let (w, h) = (camera.width, camera.height);
-        let depth = DepthMap::from_raw(w, h, depth);
+        let (mut depth, mut image) = (DepthMap::from_raw(p.sample.width(), p.sample.height(), depth), p.sample.reference);
+        if size.is_none() {
+            // Back at the photo's own size: the rows and columns that the
+            // crop to a multiple of 8 took (bottom, right; K unchanged) have no depth.
+            depth = window_depth(&depth, 0, 0, view.width, view.height);
+            image = window_image(&image, 0, 0, view.width, view.height);
+        }
+        let camera = Camera { k: p.sample.intrinsics[0], e: view.extrinsic, width: depth.width, height: depth.height };
         let files = write_depth(&depth_dir, &stem(&name), &depth, options.outputs)?;
         let mut sorted: Vec<f32> = depth.values.iter().copied().filter(|d| *d > 0.0).collect();
         sorted.sort_by(f32::total_cmp);
         let median_depth = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0);
         let sources = ranked.into_iter().map(|s| RankedSource { view: scene.views()[chosen[s.source]].name.clone(), ..s }).collect();
         let candidates = candidates.iter().map(|c| (scene.views()[c.index].name.clone(), c.score)).collect();
-        views.push(ViewReport { name, candidates, sources, files, median_depth });
+        let metrics = match scene.load_depth(r)? {
+            Some(gt) => {
+                let gt = resize_depth(&gt, depth.width, depth.height);
+                let gt: Vec<f32> = gt.values.iter().zip(&depth.valid).map(|(&g, &predicted)| if predicted { g } else { 0.0 }).collect();
+                image_metrics(&depth.values, &gt)
+            }
+            None => None,
+        };
+        if let Some(m) = &metrics {
+            mean.add(m);
+        }
+        views.push(ViewReport { name, candidates, sources, files, median_depth, metrics });
         predicted.push(Predicted { camera, depth, image });
         bar.inc(1);
     }
@@ -233,7 +266,7 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
         points = cloud.len();
         point_cloud = Some(path);
     }
-    let report = PredictReport { views, skipped, point_cloud, points, seconds: start.elapsed().as_secs_f64() };
+    let report = PredictReport { views, skipped, point_cloud, points, metrics: mean.mean(), seconds: start.elapsed().as_secs_f64() };
     ramdepth_data::error::write_bytes(&out.join("predict.json"), serde_json::to_string_pretty(&report).expect("report serialises").as_bytes())?;
     Ok(report)
 }

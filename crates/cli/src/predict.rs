@@ -8,17 +8,19 @@ use ramdepth_data::{ColmapScene, DepthMap, FusionOptions};
 use ramdepth_train::data::prepare_sample;
 use ramdepth_train::metrics::{image_metrics, table};
 
-use crate::weights::{images_dir, size, Weights};
+use crate::weights::{size, Weights};
 
 #[derive(clap::Args)]
 pub struct Args {
     #[command(flatten)]
     weights: Weights,
-    /// A COLMAP text model: the folder with cameras.txt and images.txt (or
-    /// its sparse/ or sparse/0/).
-    #[arg(long, conflicts_with = "config")]
-    colmap: Option<PathBuf>,
-    /// Images folder of the COLMAP model (default: `images` beside it).
+    /// Posed photos: a COLMAP model (the folder with cameras.txt/images.txt
+    /// or .bin, or its sparse/ or sparse/0/), a nerfstudio / instant-ngp
+    /// transforms.json (the file or its folder), or a posed video folder
+    /// (frames, K.txt, poses.txt); told apart by what the folder holds.
+    #[arg(long, visible_alias = "colmap", conflicts_with = "config")]
+    scene: Option<PathBuf>,
+    /// Images folder of a COLMAP model (default: `images` beside it).
     #[arg(long)]
     images: Option<PathBuf>,
     /// Or a dataset sample: an eval config (configs/eval/) and --sample.
@@ -103,8 +105,11 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(config) = &args.config {
         return predict_sample(&args, config, &model, &device, outputs);
     }
-    let colmap = args.colmap.as_ref().context("give --colmap DIR (a COLMAP text model) or --config EVAL.toml --sample I")?;
-    let scene = ColmapScene::open(colmap, &images_dir(colmap, args.images.as_deref())?).context("opening the COLMAP model")?;
+    let path = args.scene.as_ref().context("give --scene DIR (a COLMAP model, a transforms.json or a posed video folder) or --config EVAL.toml --sample I")?;
+    let scene = ColmapScene::detect(path, args.images.as_deref()).with_context(|| format!("opening {}", path.display()))?;
+    if scene.unposed() > 0 {
+        println!("left out {} frame(s) whose pose in poses.txt is not finite (lost tracking)", scene.unposed());
+    }
     let options = PredictOptions {
         sources: args.sources,
         candidates: args.candidates,
@@ -125,9 +130,10 @@ pub fn run(args: Args) -> Result<()> {
         quiet: args.quiet,
     };
     println!(
-        "predicting {} view(s) of {} with {} sources each",
+        "predicting {} view(s) of {} ({}) with {} sources each",
         if args.reference.is_empty() { scene.len() } else { args.reference.len() },
         scene.name(),
+        scene.input().describe(),
         args.sources
     );
     let report = predict_scene(&model, &scene, &options, &args.out, &device).with_context(|| format!("predicting {}", scene.name()))?;
@@ -135,6 +141,9 @@ pub fn run(args: Args) -> Result<()> {
     for v in &report.views {
         let sources: Vec<String> = v.sources.iter().map(|s| format!("{} ({:.3})", s.view, s.score)).collect();
         println!("| {} | {} | {:.4} |", v.name, sources.join(", "), v.median_depth);
+    }
+    if let Some(m) = &report.metrics {
+        println!("against the input's depth files ({} view(s)): MAE {:.4}, RMSE {:.4}, relative MAE {:.3}", m.images, m.mae, m.rmse, m.rel_mae);
     }
     if !report.skipped.is_empty() {
         println!("skipped (no usable source): {}", report.skipped.join(", "));

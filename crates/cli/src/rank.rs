@@ -5,27 +5,29 @@ use ramdepth_apps::eval::EvalConfig;
 use ramdepth_apps::rank::{pruning_experiment, rank_sample, write_pruning, RankedSource};
 use ramdepth_data::{ColmapScene, ViewSelectionOptions};
 
-use crate::weights::{images_dir, Weights};
+use crate::weights::Weights;
 
 #[derive(clap::Args)]
 pub struct Args {
     #[command(flatten)]
     weights: Weights,
     /// A dataset: an eval config (configs/eval/); --sources overrides its count.
-    #[arg(long, conflicts_with = "colmap")]
+    #[arg(long, conflicts_with = "scene")]
     config: Option<PathBuf>,
     /// Sample index in the eval config's split.
     #[arg(long, default_value_t = 0)]
     sample: usize,
-    /// Or a COLMAP text model with --reference.
-    #[arg(long)]
-    colmap: Option<PathBuf>,
+    /// Or posed photos with --reference: a COLMAP model, a transforms.json
+    /// or a posed video folder (as `predict --scene`).
+    #[arg(long, visible_alias = "colmap")]
+    scene: Option<PathBuf>,
+    /// Images folder of a COLMAP model (default: `images` beside it).
     #[arg(long)]
     images: Option<PathBuf>,
-    /// Reference image name (COLMAP).
+    /// Reference image name (as the scene names its views).
     #[arg(long)]
     reference: Option<String>,
-    /// Sources to rank (COLMAP: the best by pose overlap; dataset: overrides the config).
+    /// Sources to rank (posed photos: the best by pose overlap; dataset: overrides the config).
     #[arg(long)]
     sources: Option<usize>,
     /// Iterations = cycles × sources.
@@ -85,13 +87,13 @@ pub fn run(args: Args) -> Result<()> {
         }
         (id, ranked)
     } else {
-        let colmap = args.colmap.as_ref().context("give --config EVAL.toml [--sample I] or --colmap DIR --reference NAME")?;
+        let path = args.scene.as_ref().context("give --config EVAL.toml [--sample I] or --scene DIR --reference NAME")?;
         if args.prune {
             bail!("--prune needs a dataset with ground truth (--config)");
         }
-        let name = args.reference.as_ref().context("--colmap needs --reference NAME")?;
-        let scene = ColmapScene::open(colmap, &images_dir(colmap, args.images.as_deref())?).context("opening the COLMAP model")?;
-        let r = scene.index_of(name).with_context(|| format!("{}: no image named `{name}` in images.txt", colmap.display()))?;
+        let name = args.reference.as_ref().context("--scene needs --reference NAME")?;
+        let scene = ColmapScene::detect(path, args.images.as_deref()).with_context(|| format!("opening {}", path.display()))?;
+        let r = scene.index_of(name).with_context(|| format!("{}: no view named `{name}`", path.display()))?;
         let candidates: Vec<usize> = scene
             .select_sources(r, &ViewSelectionOptions::default())
             .into_iter()

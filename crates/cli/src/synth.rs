@@ -5,7 +5,11 @@ use ramdepth_data::{Format, Rig, SceneKind, SynthConfig};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Layout: blendedmvs, dtu, tartanair, unreal or colmap (a COLMAP text model with ground-truth depth).
+    /// Layout: blendedmvs, dtu, tartanair, unreal; or an input of `predict`:
+    /// colmap (a COLMAP text model with ground-truth depth), colmap-undistorted
+    /// (its images a few pixels apart in size, as `colmap image_undistorter`
+    /// writes them), nerfstudio (transforms.json with depth PNGs) or
+    /// posed-video (frames, K.txt, poses.txt, depth/).
     #[arg(long)]
     format: Format,
     /// Output folder (the dataset root).
@@ -24,11 +28,11 @@ pub struct Args {
     /// room (floating objects in textured walls) or ground-boxes.
     #[arg(long, default_value = "room")]
     scene: SceneKind,
-    /// BlendedMVS and COLMAP layouts: half-angle (radians) of the cone the
+    /// BlendedMVS and the predict inputs: half-angle (radians) of the cone the
     /// views sit in, i.e. the baseline relative to depth.
     #[arg(long, default_value_t = 0.55)]
     spread: f64,
-    /// BlendedMVS and COLMAP layouts: orbit (views in the cone),
+    /// BlendedMVS and the predict inputs: orbit (views in the cone),
     /// ground-ring (a camera on a mast, views on a small ring) or
     /// ground-track (the mast moved sideways, sources to each view's right);
     /// the last two need --scene ground-boxes.

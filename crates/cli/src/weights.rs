@@ -1,6 +1,6 @@
 //! Options shared by the commands that load weights.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use ramdepth_model::{RamDepth, RamDepthConfig};
@@ -44,20 +44,6 @@ pub fn precision_device(name: &str, precision: &str) -> Result<burn::tensor::Dev
         tracing::warn!("{note}");
     }
     Ok(device)
-}
-
-/// The images folder of a COLMAP model folder: `--images`, else `images`
-/// beside the model or one or two levels up (`<scene>/sparse/0`).
-pub fn images_dir(colmap: &Path, images: Option<&Path>) -> Result<PathBuf> {
-    if let Some(i) = images {
-        return Ok(i.to_path_buf());
-    }
-    colmap
-        .ancestors()
-        .take(3)
-        .map(|d| d.join("images"))
-        .find(|d| d.is_dir())
-        .with_context(|| format!("{}: no images folder found beside the model; pass --images", colmap.display()))
 }
 
 /// "WxH" → (W, H), multiples of 8.
