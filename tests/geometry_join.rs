@@ -4,10 +4,17 @@
 //! `ramdepth_model::geometry` and reading the source image there must
 //! reproduce the reference image far better than a wrong depth does. The
 //! data crate checks its own geometry; this checks the conventions agree
-//! (pose direction, intrinsics scaling, pose normalisation, resize).
+//! (pose direction, intrinsics scaling, pose normalisation, resize), for
+//! the training layouts and for the inputs of `predict` (transforms.json's
+//! OpenGL axes, the posed video's camera-to-world poses, sources of
+//! another size than their reference).
 
 use burn::tensor::{Device, Tensor, TensorData};
-use ramdepth_data::{flip_horizontal, write_dataset, Fit, Format, Pipeline, SynthConfig};
+use ramdepth_data::formats::pfm::read_pfm;
+use ramdepth_data::{
+    flip_horizontal, write_dataset, ColmapScene, DepthMap, Fit, Format, MultiViewDataset, MultiViewSample, Pipeline, PosedDataset, SynthConfig,
+    ViewSelectionOptions,
+};
 use ramdepth_model::geometry::{project, source_geometries, SCALE};
 use ramdepth_train::config::DatasetKind;
 use ramdepth_train::data::{open_spec, prepare_sample, DatasetSpec};
@@ -80,22 +87,70 @@ fn ground_truth_depth_warps_the_sources_onto_the_reference_in_the_models_project
             let sample = dataset.sample(i).unwrap();
             let sample = if flipped { flip_horizontal(&sample) } else { sample };
             let p = prepare_sample(sample, &pipeline, i, &device).unwrap();
-            // The depth the network is trained to predict (normalised units).
-            let depth: Vec<f32> = p.gt.iter().map(|d| d / p.scale).collect();
-            for s in 0..2 {
-                let (right, n) = photometric_error(&p.views, &depth, s, 1.0);
-                // TartanAir's forward motion has little parallax: the wrong
-                // depths are far enough off (0.6×, 1.6×) to show in every layout.
-                let (near, _) = photometric_error(&p.views, &depth, s, 0.6);
-                let (far, _) = photometric_error(&p.views, &depth, s, 1.6);
-                let (near_ish, _) = photometric_error(&p.views, &depth, s, 0.9);
-                let (far_ish, _) = photometric_error(&p.views, &depth, s, 1.1);
-                let what = format!("{} sample {i}{} source {s}", format.name(), if flipped { " mirrored" } else { "" });
-                eprintln!("{what}: error {right:.3} at the truth ({n} px); {near:.3}, {near_ish:.3}, {far_ish:.3}, {far:.3} at 0.6, 0.9, 1.1, 1.6×");
-                assert!(n > 40, "{what}: only {n} pixels project into the source");
-                assert!(right < near_ish.min(far_ish), "{what}: truth {right:.3} is not below 0.9× {near_ish:.3} / 1.1× {far_ish:.3}");
-                assert!(right < 0.75 * near.min(far), "{what}: truth {right:.3} is not clearly better than 0.6× {near:.3} / 1.6× {far:.3}");
-            }
+            let what = format!("{} sample {i}{}", format.name(), if flipped { " mirrored" } else { "" });
+            assert_truth_warps_best(&what, &p);
+        }
+    }
+}
+
+/// The checks of one prepared sample: for each of its first two sources,
+/// the truth's photometric error is below that of depths 10 % off, and
+/// clearly below that of depths 0.6× and 1.6× the truth.
+fn assert_truth_warps_best(what: &str, p: &ramdepth_train::data::Prepared) {
+    // The depth the network is trained to predict (normalised units).
+    let depth: Vec<f32> = p.gt.iter().map(|d| d / p.scale).collect();
+    for s in 0..2 {
+        let (right, n) = photometric_error(&p.views, &depth, s, 1.0);
+        // TartanAir's forward motion has little parallax: the wrong
+        // depths are far enough off (0.6×, 1.6×) to show in every layout.
+        let (near, _) = photometric_error(&p.views, &depth, s, 0.6);
+        let (far, _) = photometric_error(&p.views, &depth, s, 1.6);
+        let (near_ish, _) = photometric_error(&p.views, &depth, s, 0.9);
+        let (far_ish, _) = photometric_error(&p.views, &depth, s, 1.1);
+        let what = format!("{what} source {s}");
+        eprintln!("{what}: error {right:.3} at the truth ({n} px); {near:.3}, {near_ish:.3}, {far_ish:.3}, {far:.3} at 0.6, 0.9, 1.1, 1.6×");
+        assert!(n > 40, "{what}: only {n} pixels project into the source");
+        assert!(right < near_ish.min(far_ish), "{what}: truth {right:.3} is not below 0.9× {near_ish:.3} / 1.1× {far_ish:.3}");
+        assert!(right < 0.75 * near.min(far), "{what}: truth {right:.3} is not clearly better than 0.6× {near:.3} / 1.6× {far:.3}");
+    }
+}
+
+/// The inputs of `predict` read as the loaders are: a transforms.json and
+/// a posed video through [`PosedDataset`] (their depth PNGs as ground
+/// truth), and a COLMAP model whose images differ in size by a few pixels
+/// (each source cropped or padded to its reference) with the rendered
+/// `depth_gt/` of the reference.
+#[test]
+fn ground_truth_depth_of_the_predict_inputs_warps_the_sources_onto_the_reference() {
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    let synth = SynthConfig { scenes: 1, views: 5, width: 160, height: 120, ..SynthConfig::default() };
+    for format in [Format::Nerfstudio, Format::PosedVideo, Format::ColmapUndistorted] {
+        let root = dir.path().join(format.name());
+        write_dataset(format, &synth, &root).unwrap();
+        let scene_dir = root.join("scene000");
+        let samples: Vec<MultiViewSample> = if format == Format::ColmapUndistorted {
+            let scene = ColmapScene::detect(&scene_dir, None).unwrap();
+            (0..3)
+                .map(|r| {
+                    let sources: Vec<usize> = scene.select_sources(r, &ViewSelectionOptions::default()).iter().take(2).map(|c| c.index).collect();
+                    let mut sample = scene.sample(r, &sources).unwrap();
+                    let stem = std::path::Path::new(&scene.views()[r].name).with_extension("pfm");
+                    let pfm = read_pfm(&scene_dir.join("depth_gt").join(stem)).unwrap();
+                    sample.depth = DepthMap::from_raw(pfm.width, pfm.height, pfm.data);
+                    sample
+                })
+                .collect()
+        } else {
+            let dataset = PosedDataset::open(&scene_dir, 2).unwrap();
+            assert_eq!(dataset.len(), 5, "{}: {}", format.name(), dataset.dropped());
+            (0..3).map(|i| dataset.sample(i).unwrap()).collect()
+        };
+        let pipeline = Pipeline { resize: Some((128, 96)), fit_multiple: Some((8, Fit::Crop)), normalise_poses: true, ..Pipeline::default() };
+        for (i, sample) in samples.into_iter().enumerate() {
+            sample.check().unwrap();
+            let p = prepare_sample(sample, &pipeline, i, &device).unwrap();
+            assert_truth_warps_best(&format!("{} sample {i}", format.name()), &p);
         }
     }
 }

@@ -1,5 +1,5 @@
-//! Every parser against hostile bytes (the data layer's formats, run
-//! configs and checkpoints): random lengths and
+//! Every parser against hostile bytes (the data layer's formats, among them
+//! transforms.json, K.txt and poses.txt; run configs and checkpoints): random lengths and
 //! contents, and mutations (single bytes, runs of digits, 8-byte integers)
 //! and truncations of valid files, from a seeded xorshift generator. No input
 //! may panic (checked with `catch_unwind`), and none may allocate more than
@@ -47,8 +47,10 @@ use ramdepth_data::formats::npy::{decode_npy, encode_npy_f32};
 use ramdepth_data::formats::pair::{format_pair, parse_pair, PairEntry};
 use ramdepth_data::formats::pfm::{decode_pfm, encode_pfm, Pfm};
 use ramdepth_data::formats::ply::{decode_ply, decode_ply_header, encode_ply};
+use ramdepth_data::formats::posed_video::{format_k_txt, format_poses_txt, parse_k_txt, parse_poses_txt};
 use ramdepth_data::formats::raster::{decode_image, decode_png_u16, encode_png, write_jpeg, write_png_u16, MAX_EXPANSION};
 use ramdepth_data::formats::tartanair_pose::parse_tartanair_poses;
+use ramdepth_data::formats::transforms_json::{format_transforms, parse_transforms, FrameToWrite};
 use ramdepth_data::formats::unreal::parse_unreal_camera;
 use ramdepth_data::{CameraModel, Image};
 
@@ -345,6 +347,28 @@ fn text_formats() {
     fuzz_text("cameras.txt", &[format_cameras_txt(&cameras)], |t| drop(parse_cameras_txt(t, p())));
     fuzz_text("images.txt", &[format_images_txt(&images)], |t| drop(parse_images_txt(t, p(), &cameras)));
     fuzz_text("points3D.txt", &[format_points3d_txt(&points)], |t| drop(parse_points3d_txt(t, p())));
+
+    // nerfstudio's own writing (per-frame intrinsics, distortion, depth) and
+    // an instant-ngp / Blender file (shared field of view, no size, no extension).
+    let e = [[0.0, -1.0, 0.0, 1.5], [1.0, 0.0, 0.0, -2.0], [0.0, 0.0, 1.0, 0.25], [0.0, 0.0, 0.0, 1.0]];
+    let written = format_transforms(&[
+        FrameToWrite { file_path: "images/frame_00001.png", depth_file_path: Some("depth/frame_00001.png"), camera: &cameras[1], extrinsic: e },
+        FrameToWrite { file_path: "images/frame_00002.png", depth_file_path: None, camera: &cameras[0], extrinsic: e },
+    ]);
+    let blender = "{\"camera_angle_x\": 0.6911, \"frames\": [{\"file_path\": \"./train/r_0\", \"rotation\": 0.0126, \"transform_matrix\": \
+                   [[-0.9999, 0.0042, -0.0137, -0.0553], [-0.0143, -0.2963, 0.9550, 3.8496], [0.0, 0.9551, 0.2963, 1.1942], [0.0, 0.0, 0.0, 1.0]]}]}";
+    fuzz_text("transforms.json", &[written, blender.into()], |t| {
+        if let Ok(parsed) = parse_transforms(t, p()) {
+            for f in &parsed.frames {
+                drop(f.camera(1, Some((64, 48)), p()).map(|c| c.pinhole_k()));
+                let _ = f.extrinsic();
+            }
+        }
+    });
+    let k = [[495.56, 0.0, 269.5], [0.0, 495.48, 169.19], [0.0, 0.0, 1.0]];
+    fuzz_text("K.txt", &[format_k_txt(&k)], |t| drop(parse_k_txt(t, p())));
+    let lost = "-inf ".repeat(16) + "\n";
+    fuzz_text("poses.txt", &[format_poses_txt(&[e, ramdepth_data::geometry::IDENTITY4]) + &lost], |t| drop(parse_poses_txt(t, p())));
 }
 
 #[test]

@@ -1,7 +1,8 @@
 //! `predict` and `rank` end to end with a briefly trained tiny model
 //! (trained once, shared by the tests of this binary): a generated scene
-//! written as a COLMAP text model is predicted close to its true depth, the
-//! fused PLY has the reported vertex count, a corrupted source drops in the
+//! written as a COLMAP text model (and as a transforms.json, a posed video
+//! and a COLMAP model of images a few pixels apart in size) is predicted
+//! close to its true depth, the fused PLY has the reported vertex count, a corrupted source drops in the
 //! keyframe ranking, and bad inputs give errors naming what is wrong.
 
 use std::path::{Path, PathBuf};
@@ -124,6 +125,61 @@ fn colmap_round_trip_predicts_the_scene_depth_and_a_ply() {
     assert!(report.points > 0, "the consistency filter kept no point");
     let (points, colors) = ramdepth_data::formats::ply::read_ply(ply).unwrap();
     assert_eq!((points.len(), colors.len()), (report.points, report.points));
+}
+
+/// The other inputs of `predict`, written from the same rendered scene as
+/// the COLMAP test's (seed 11): a nerfstudio `transforms.json` (OpenGL
+/// camera-to-world, depth PNGs), a posed video (K.txt, poses.txt) and a
+/// COLMAP model whose images differ in size by a few pixels. Each is found
+/// by what its folder holds, predicted end to end at each photo's own size
+/// (the pixels the crop to a multiple of 8 took have no depth), and as
+/// close to its ground truth as the COLMAP scene is.
+#[test]
+fn transforms_json_posed_video_and_undistorted_colmap_predict_end_to_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    let model = trained();
+    for format in [Format::Nerfstudio, Format::PosedVideo, Format::ColmapUndistorted] {
+        let root = dir.path().join(format.name());
+        let config = SynthConfig { scenes: 1, views: 5, width: SIZE.0, height: SIZE.1, seed: 11, ..SynthConfig::default() };
+        write_dataset(format, &config, &root).unwrap();
+        let scene_dir = root.join("scene000");
+        let scene = ColmapScene::detect(&scene_dir, None).unwrap();
+        let out = dir.path().join(format!("out-{}", format.name()));
+        let report = predict_scene(&model, &scene, &PredictOptions { fusion: None, ..options() }, &out, &device).unwrap();
+        assert_eq!(report.views.len(), 5, "{}", format.name());
+        let mut per_view = Vec::new();
+        for (i, (v, view)) in report.views.iter().zip(scene.views()).enumerate() {
+            assert_eq!(v.name, view.name);
+            let stem = Path::new(&v.name).with_extension("").to_string_lossy().replace('/', "_");
+            let pred = read_pfm(&out.join("depth").join(format!("{stem}.pfm"))).unwrap();
+            assert_eq!((pred.width, pred.height), (view.width, view.height), "{} {}: not at the photo's size", format.name(), v.name);
+            // Depth everywhere but in the rows and columns past the last multiple of 8.
+            let (w8, h8) = (view.width / 8 * 8, view.height / 8 * 8);
+            for y in 0..view.height {
+                for x in 0..view.width {
+                    let d = pred.data[y * view.width + x];
+                    assert_eq!(d > 0.0, x < w8 && y < h8, "{} {} ({x}, {y}): depth {d}", format.name(), v.name);
+                }
+            }
+            let gt: Vec<f32> = match scene.load_depth(i).unwrap() {
+                Some(d) => d.values,
+                None => read_pfm(&scene_dir.join("depth_gt").join(format!("{stem}.pfm"))).unwrap().data,
+            };
+            let (err, sum) =
+                pred.data.iter().zip(&gt).filter(|(p, g)| **p > 0.0 && **g > 0.0).fold((0.0, 0.0), |(e, s), (p, g)| (e + (p - g).abs() as f64, s + *g as f64));
+            per_view.push(err / sum);
+        }
+        let error = per_view.iter().sum::<f64>() / per_view.len() as f64;
+        eprintln!("relative depth error on the {} scene: {error:.3}", format.name());
+        // The inputs with depth files are measured against them by predict itself.
+        match (format, &report.metrics) {
+            (Format::ColmapUndistorted, m) => assert!(m.is_none()),
+            (_, Some(m)) => assert!(m.images == 5 && (m.rel_mae - error).abs() < 1e-6, "{}: {m:?} vs {error}", format.name()),
+            (_, None) => panic!("{}: no metrics against the depth files", format.name()),
+        }
+        assert!(error < REL_TOL, "{}: relative error {error:.3} ≥ {REL_TOL}", format.name());
+    }
 }
 
 /// A heavy box blur: what a motion-blurred keyframe looks like to matching.
