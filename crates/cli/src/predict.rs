@@ -106,7 +106,7 @@ pub fn run(args: Args) -> Result<()> {
         return predict_sample(&args, config, &model, &device, outputs);
     }
     let path = args.scene.as_ref().context("give --scene DIR (a COLMAP model, a transforms.json or a posed video folder) or --config EVAL.toml --sample I")?;
-    let scene = ColmapScene::detect(path, args.images.as_deref()).with_context(|| format!("opening {}", path.display()))?;
+    let scene = ColmapScene::detect(path, args.images.as_deref()).context("reading the posed photos")?;
     if scene.unposed() > 0 {
         println!("left out {} frame(s) whose pose in poses.txt is not finite (lost tracking)", scene.unposed());
     }

@@ -92,7 +92,7 @@ pub fn run(args: Args) -> Result<()> {
             bail!("--prune needs a dataset with ground truth (--config)");
         }
         let name = args.reference.as_ref().context("--scene needs --reference NAME")?;
-        let scene = ColmapScene::detect(path, args.images.as_deref()).with_context(|| format!("opening {}", path.display()))?;
+        let scene = ColmapScene::detect(path, args.images.as_deref()).context("reading the posed photos")?;
         let r = scene.index_of(name).with_context(|| format!("{}: no view named `{name}`", path.display()))?;
         let candidates: Vec<usize> = scene
             .select_sources(r, &ViewSelectionOptions::default())

@@ -79,7 +79,7 @@ impl SceneInput {
             SceneInput::Colmap(ModelFormat::Text) => "a COLMAP text model",
             SceneInput::Colmap(ModelFormat::Binary) => "a COLMAP binary model",
             SceneInput::Transforms => "a nerfstudio / instant-ngp transforms.json",
-            SceneInput::PosedVideo => "a posed video folder (K.txt, poses.txt)",
+            SceneInput::PosedVideo => "a posed video folder with K.txt and poses.txt",
         }
     }
 }
@@ -335,6 +335,15 @@ impl ColmapScene {
         }
         let model = ColmapModel { cameras: vec![camera], images, points: Vec::new() };
         Ok(Self::from_model(folder_name(dir, "video"), dir.to_path_buf(), SceneInput::PosedVideo, k_path, &frames_dir, model, depth, unposed))
+    }
+
+    /// Whether `path` holds an input [`Self::detect`] reads (by file names
+    /// alone: nothing is parsed).
+    pub fn holds_input(path: &Path) -> bool {
+        (path.is_file() && path.extension().is_some_and(|e| e == "json"))
+            || path.join(TRANSFORMS_JSON).is_file()
+            || (path.join(K_TXT).is_file() && path.join(POSES_TXT).is_file())
+            || find_model(path).is_ok()
     }
 
     /// Opens whatever `path` holds, looked for in this order: a
@@ -995,5 +1004,48 @@ mod tests {
         assert!(matches!(scene.load_depth(2), Err(DataError::SizeMismatch { depth_size: (4, 3), image_size: (48, 36), .. })));
         std::fs::remove_file(root.join(K_TXT)).unwrap();
         assert!(ColmapScene::detect(&root, None).unwrap_err().to_string().contains("no posed photos found"));
+    }
+
+    /// Depth files of a transforms.json in each format read, times
+    /// `depth_unit_scale_factor`; a distorted frame's depth undistorted.
+    #[test]
+    fn transforms_depth_files_in_every_format_read_with_their_unit() {
+        let dir = tempfile::tempdir().unwrap();
+        let (w, h) = (40, 30);
+        let truth: Vec<f32> = (0..w * h).map(|i| 1.0 + (i % 7) as f32 * 0.25).collect();
+        let stored: Vec<f32> = truth.iter().map(|d| d * 1000.0).collect();
+        for n in 0..5 {
+            write_png(&dir.path().join(format!("{n}.png")), &ramp(w, h), false).unwrap();
+        }
+        let millimetres: Vec<u16> = stored.iter().map(|&d| d as u16).collect();
+        crate::formats::raster::write_png_u16(&dir.path().join("d0.png"), w, h, &millimetres).unwrap();
+        crate::formats::npy::write_npy_f32(&dir.path().join("d1.npy"), &[h, w], &stored).unwrap();
+        crate::formats::exr::write_exr_depth(&dir.path().join("d2.exr"), w, h, &stored).unwrap();
+        crate::formats::pfm::write_pfm(&dir.path().join("d3.pfm"), w, h, &stored).unwrap();
+        crate::formats::pfm::write_pfm(&dir.path().join("d4.pfm"), w, h, &stored).unwrap();
+        let gl = "[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]";
+        let frame = |n: usize, extra: &str| format!("{{ \"file_path\": \"{n}.png\", \"depth_file_path\": \"d{n}{extra}, \"transform_matrix\": {gl} }}");
+        let frames = [frame(0, ".png\""), frame(1, ".npy\""), frame(2, ".exr\""), frame(3, ".pfm\""), frame(4, ".pfm\", \"k1\": -0.1")];
+        let json = dir.path().join(TRANSFORMS_JSON);
+        std::fs::write(&json, format!("{{ \"fl_x\": 30, \"w\": 40, \"h\": 30, \"frames\": [{}] }}", frames.join(", "))).unwrap();
+        let scene = ColmapScene::detect(dir.path(), None).unwrap();
+        for i in 0..4 {
+            let d = scene.load_depth(i).unwrap().unwrap();
+            assert_eq!(d.valid_count(), w * h, "depth file {i}");
+            for (a, b) in d.values.iter().zip(&truth) {
+                assert!((a - b).abs() < 1e-5, "depth file {i}: {a} vs {b}");
+            }
+        }
+        let distorted = scene.load_depth(4).unwrap().unwrap();
+        assert_eq!(scene.colmap_camera(4).model, CameraModel::OpenCv);
+        assert_eq!(distorted, undistort_depth(scene.colmap_camera(4), &scene.load_depth(3).unwrap().unwrap()));
+        assert_ne!(distorted.values, truth);
+        // Other units, and file types that are no depth.
+        std::fs::write(&json, format!("{{ \"fl_x\": 30, \"w\": 40, \"h\": 30, \"depth_unit_scale_factor\": 1e-4, \"frames\": [{}] }}", frames[0])).unwrap();
+        let d = ColmapScene::detect(dir.path(), None).unwrap().load_depth(0).unwrap().unwrap();
+        assert!((d.values[1] - truth[1] / 10.0).abs() < 1e-6, "{} vs {}", d.values[1], truth[1] / 10.0);
+        std::fs::write(&json, format!("{{ \"fl_x\": 30, \"w\": 40, \"h\": 30, \"frames\": [{}] }}", frame(0, ".tiff\""))).unwrap();
+        let msg = ColmapScene::detect(dir.path(), None).unwrap().load_depth(0).unwrap_err().to_string();
+        assert!(msg.contains("d0.tiff") && msg.contains("unknown depth file type `.tiff`"), "{msg}");
     }
 }

@@ -27,7 +27,7 @@ pub const POSES_TXT: &str = "poses.txt";
 pub const DEPTH_UNIT: f64 = 1e-3;
 
 /// The numbers of a line, or the token that is not one.
-fn numbers<'a>(line: &'a str) -> std::result::Result<Vec<f64>, &'a str> {
+fn numbers(line: &str) -> std::result::Result<Vec<f64>, &str> {
     line.split_whitespace().map(|t| t.parse::<f64>().map_err(|_| t)).collect()
 }
 
