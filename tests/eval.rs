@@ -30,13 +30,16 @@ fn every_layout_evaluates_with_its_protocol() {
         (Format::TartanAir, "tartanair", "normalize_poses = false", "m", 2),
         (Format::UnrealStereo4k, "unreal", "", "m", 2),
         (Format::UnrealStereo4k, "unreal", "protocol = \"stereo\"", "disparity px", 1),
+        // Posed photos with depth files, as a capture app or ScanNet writes them.
+        (Format::PosedVideo, "posed", "", "m", 2),
+        (Format::Nerfstudio, "posed", "", "m", 2),
     ];
     for (format, kind, extra, unit, sources) in cases {
         let root = dir.path().join(format.name());
         if !root.exists() {
             write_dataset(format, &synth, &root).unwrap();
         }
-        let out = dir.path().join("out").join(format!("{kind}{}", extra.len()));
+        let out = dir.path().join("out").join(format!("{}{}", format.name(), extra.len()));
         let cfg = config(kind, &root, &out, extra);
         assert_eq!((cfg.unit(), cfg.sources(), cfg.iterations()), (unit, sources, if sources == 1 { 40 } else { 20 }));
         let report = run_eval(&cfg, &model, Path::new("untrained"), true).unwrap();
@@ -75,4 +78,25 @@ fn stereo_metrics_are_in_disparity_pixels() {
     let m = depth.overall.unwrap();
     // In metres the error of a near-zero prediction is below the deepest point.
     assert!(m.mae > deepest && m.mae <= max_disp, "stereo MAE {} should be in disparity pixels (deepest {deepest} m, ≤ {max_disp} px)", m.mae);
+}
+
+#[test]
+fn a_posed_dataset_takes_scene_names_or_all_and_refuses_list_names() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("video");
+    write_dataset(Format::PosedVideo, &SynthConfig { scenes: 2, views: 5, width: 80, height: 64, ..SynthConfig::default() }, &root).unwrap();
+    let scene = std::fs::read_dir(&root).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).min().unwrap();
+    let open = |split: &str| {
+        let mut cfg = config("posed", &root, dir.path(), "");
+        cfg.data.split = split.to_string();
+        cfg.open()
+    };
+    let all = open("all").unwrap();
+    let one = open(&scene).unwrap();
+    assert!(!one.is_empty() && one.len() < all.len(), "one scene of two: {} of {}", one.len(), all.len());
+    for list in ["train", "val", "test"] {
+        let e = open(list).err().unwrap_or_else(|| panic!("split `{list}` accepted"));
+        let text = ramdepth_train::error::one_line(&e);
+        assert!(text.contains(&format!("no `{list}` list")) && text.contains("video"), "{text}");
+    }
 }

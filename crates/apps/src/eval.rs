@@ -502,6 +502,6 @@ mod shipped {
                 kinds.insert(format!("{:?}", c.data.kind));
             }
         }
-        assert_eq!(kinds.len(), 4, "one eval config per dataset at least: {kinds:?}");
+        assert_eq!(kinds.len(), 5, "one eval config per dataset kind at least (the four datasets and posed photos): {kinds:?}");
     }
 }

@@ -146,6 +146,12 @@ pub enum DatasetKind {
     Dtu,
     Tartanair,
     Unreal,
+    /// Posed photos with depth files, found by what the root holds: a
+    /// nerfstudio `transforms.json` with `depth_file_path`, a posed video
+    /// folder with `depth/`, or a COLMAP model with `depth_gt/`; the root is
+    /// one scene or a folder of scenes. Splits: `all`, or scene folders by
+    /// name (comma-separated).
+    Posed,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]

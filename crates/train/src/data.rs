@@ -8,6 +8,7 @@ use std::sync::Arc;
 
 use burn::tensor::Device;
 use ramdepth_data::loader::sample_rng;
+use ramdepth_data::{error::DataError, ColmapScene, PosedDataset};
 use ramdepth_data::{
     BlendedMvs, BlendedMvsOptions, ColorJitter, Dtu, DtuDepthSource, DtuOptions, EpochIter, Fit, Format, HostBatch, LoaderConfig, MultiViewBatcher,
     MultiViewDataset, MultiViewSample, Pipeline, SampleLoader, Split, SynthConfig, TartanAir, TartanAirOptions, UnrealOptions, UnrealProtocol, UnrealStereo4k,
@@ -46,6 +47,8 @@ pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&Gen
         DatasetKind::Dtu => Format::Dtu,
         DatasetKind::Tartanair => Format::TartanAir,
         DatasetKind::Unreal => Format::UnrealStereo4k,
+        // Generated as the posed inputs people bring most: a video with depth.
+        DatasetKind::Posed => Format::PosedVideo,
     };
     let (kind, rig) = g.kind_and_rig().map_err(ConfigError::invalid(root))?;
     let config = SynthConfig {
@@ -118,6 +121,24 @@ pub fn open_spec(spec: &DatasetSpec) -> Result<Arc<dyn MultiViewDataset>, TrainE
             let protocol = if spec.stereo { UnrealProtocol::Stereo } else { UnrealProtocol::Video { successor: spec.successor } };
             let options = if spec.quarter_png { UnrealOptions::ramdepth_quarter(root, s, protocol) } else { UnrealOptions::new(root, s, protocol) };
             Arc::new(UnrealStereo4k::open(UnrealOptions { num_sources: n, ..options })?)
+        }
+        DatasetKind::Posed => Arc::new(open_posed(&root, s, n)?),
+    })
+}
+
+/// A posed dataset's split: every scene under the root (`all`) or the
+/// scene folders named. It has no lists of its own, so `train`, `val` and
+/// `test` are refused rather than read as scene names.
+fn open_posed(root: &Path, split: Split, sources: usize) -> Result<PosedDataset, TrainError> {
+    Ok(match split {
+        Split::All => PosedDataset::open(root, sources)?,
+        Split::Scenes(names) => {
+            let scenes = names.iter().map(|n| ColmapScene::detect(&root.join(n), None)).collect::<Result<Vec<_>, _>>()?;
+            PosedDataset::from_scenes(scenes, sources)?
+        }
+        other => {
+            let why = format!("{}: a posed dataset has no `{}` list: name its scene folders (comma-separated) or use `all`", root.display(), other.name());
+            return Err(DataError::Invalid(why).into());
         }
     })
 }
@@ -280,6 +301,7 @@ pub fn protocol_split(kind: DatasetKind) -> &'static str {
     match kind {
         DatasetKind::Blendedmvs => "val",
         DatasetKind::Dtu | DatasetKind::Tartanair | DatasetKind::Unreal => "test",
+        DatasetKind::Posed => "all",
     }
 }
 
