@@ -127,6 +127,46 @@ fn colmap_round_trip_predicts_the_scene_depth_and_a_ply() {
     assert_eq!((points.len(), colors.len()), (report.points, report.points));
 }
 
+/// A photo larger than `max_side` is predicted scaled down (here 128×96 at
+/// 64×48) and its depth brought back to the photo's own size: every pixel
+/// has depth, each value one the scaled prediction made (nearest
+/// sampling), the fused points land on the scene as well as at full size.
+#[test]
+fn a_photo_scaled_down_for_the_model_gets_its_depth_at_its_own_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene_dir = colmap_scene(&dir.path().join("colmap"), 11, 5);
+    let scene = ColmapScene::open(&scene_dir, &scene_dir.join("images")).unwrap();
+    let names: Vec<String> = scene.views().iter().map(|v| v.name.clone()).collect();
+    let device = Device::flex();
+    let model = trained();
+    let fusion = FusionOptions { max_reproj_px: 2.0, max_rel_depth: 0.05, min_views: 1, ..FusionOptions::default() };
+    let scaled_out = dir.path().join("scaled");
+    let scaled =
+        predict_scene(&model, &scene, &PredictOptions { max_side: Some(64), fusion: Some(fusion.clone()), ..options() }, &scaled_out, &device).unwrap();
+    let small_out = dir.path().join("small");
+    predict_scene(&model, &scene, &PredictOptions { size: Some((64, 48)), fusion: None, ..options() }, &small_out, &device).unwrap();
+    for (v, view) in scaled.views.iter().zip(scene.views()) {
+        let stem = Path::new(&v.name).with_extension("");
+        let full = read_pfm(&scaled_out.join("depth").join(&stem).with_extension("pfm")).unwrap();
+        let small = read_pfm(&small_out.join("depth").join(&stem).with_extension("pfm")).unwrap();
+        assert_eq!((full.width, full.height), (view.width, view.height), "{}: not at the photo's size", v.name);
+        assert_eq!((small.width, small.height), (view.width, view.height), "{}: --size is brought back too", v.name);
+        assert_eq!(full.data, small.data, "{}: max_side 64 is the prediction at 64×48", v.name);
+        assert!(full.data.iter().all(|d| *d > 0.0), "{}: every pixel has depth", v.name);
+        // Nearest sampling: each 2×2 block holds one value of the 64×48 prediction.
+        for y in (0..view.height).step_by(2) {
+            for x in (0..view.width).step_by(2) {
+                let d = full.data[y * view.width + x];
+                assert_eq!((full.data[y * view.width + x + 1], full.data[(y + 1) * view.width + x]), (d, d), "{} ({x}, {y})", v.name);
+            }
+        }
+    }
+    let error = relative_error(&scaled_out, &scene_dir, &names);
+    eprintln!("relative depth error at half size, brought back: {error:.3}");
+    assert!(error < REL_TOL, "relative error {error:.3} ≥ {REL_TOL}");
+    assert!(scaled.points > 0, "the photo-size depth maps and cameras fuse");
+}
+
 /// The other inputs of `predict`, written from the same rendered scene as
 /// the COLMAP test's (seed 11): a nerfstudio `transforms.json` (OpenGL
 /// camera-to-world, depth PNGs), a posed video (K.txt, poses.txt) and a

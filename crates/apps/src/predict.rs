@@ -16,7 +16,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use ramdepth_data::formats::{exr, npy, pfm};
 use ramdepth_data::fusion::fuse_view;
 use ramdepth_data::synth::Camera;
-use ramdepth_data::transforms::{resize_depth, window_depth, window_image};
+use ramdepth_data::transforms::{resize_depth, resize_depth_nearest, window_depth, window_image};
 use ramdepth_data::{write_depth_png, write_ply, ColmapScene, DepthMap, Fit, FusionOptions, Image, Pipeline, PointCloud, ViewSelectionOptions};
 use ramdepth_model::RamDepth;
 use serde::Serialize;
@@ -67,7 +67,8 @@ pub struct PredictOptions {
     /// Iterations = cycles × sources (the paper's default: 10).
     pub cycles: usize,
     /// Inference size (W, H), multiples of 8; `None`: each reference's own
-    /// size (scaled down to `max_side`) cropped to a multiple of 8.
+    /// size (scaled down to `max_side`) cropped to a multiple of 8. Depth
+    /// is written at each photo's own size either way.
     pub size: Option<(usize, usize)>,
     /// Without `size`: scale images whose longest side is longer down to
     /// this (a phone photo's 4000 px would need tens of GB).
@@ -224,8 +225,16 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
             // crop to a multiple of 8 took (bottom, right; K unchanged) have no depth.
             depth = window_depth(&depth, 0, 0, view.width, view.height);
             image = window_image(&image, 0, 0, view.width, view.height);
+        } else {
+            // Predicted smaller (`max_side`, `size`: the model's memory and
+            // time grow with the pixels), brought back to the photo's size
+            // by nearest sampling, which invents no depth between a
+            // foreground and a background; its camera is then the photo's.
+            depth = resize_depth_nearest(&depth, view.width, view.height);
+            image = scene.load_image(r)?;
         }
-        let camera = Camera { k: p.sample.intrinsics[0], e: view.extrinsic, width: depth.width, height: depth.height };
+        let k = if size.is_none() { p.sample.intrinsics[0] } else { view.k };
+        let camera = Camera { k, e: view.extrinsic, width: depth.width, height: depth.height };
         let files = write_depth(&depth_dir, &stem(&name), &depth, options.outputs)?;
         let mut sorted: Vec<f32> = depth.values.iter().copied().filter(|d| *d > 0.0).collect();
         sorted.sort_by(f32::total_cmp);

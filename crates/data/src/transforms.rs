@@ -90,6 +90,25 @@ pub fn resize_depth(depth: &DepthMap, width: usize, height: usize) -> DepthMap {
     DepthMap { width, height, values, valid }
 }
 
+/// Resizes a depth map by nearest sampling of pixel centres: output pixel c
+/// takes input pixel ⌊(c + ½)·old/new⌋, so that the image corners stay
+/// where they are, as [`crate::geometry::scale_intrinsics`] scales K. What
+/// `predict` brings a depth map back to a photo's size with (no value is
+/// invented between a foreground and a background). [`resize_depth`] keeps
+/// its own rounding, which the training data was made with.
+pub fn resize_depth_nearest(depth: &DepthMap, width: usize, height: usize) -> DepthMap {
+    let centres = |old: usize, new: usize| -> Vec<usize> { (0..new).map(|c| (((2 * c + 1) * old) / (2 * new)).min(old - 1)).collect() };
+    let (nx, ny) = (centres(depth.width, width), centres(depth.height, height));
+    let mut out = DepthMap::empty(width, height);
+    for (y, &sy) in ny.iter().enumerate() {
+        for (x, &sx) in nx.iter().enumerate() {
+            out.values[y * width + x] = depth.values[sy * depth.width + sx];
+            out.valid[y * width + x] = depth.valid[sy * depth.width + sx];
+        }
+    }
+    out
+}
+
 /// Resizes a whole sample, scaling every K.
 pub fn resize(sample: &MultiViewSample, width: usize, height: usize) -> MultiViewSample {
     let (sx, sy) = (width as f64 / sample.width() as f64, height as f64 / sample.height() as f64);
@@ -252,6 +271,21 @@ impl Pipeline {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn nearest_by_pixel_centres_repeats_blocks_and_keeps_the_corners() {
+        let small = DepthMap { width: 3, height: 2, values: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0], valid: vec![true, true, false, true, true, true] };
+        let big = resize_depth_nearest(&small, 6, 4);
+        let row = |y: usize| big.values[y * 6..(y + 1) * 6].to_vec();
+        assert_eq!((row(0), row(1)), (vec![1.0, 1.0, 2.0, 2.0, 3.0, 3.0], vec![1.0, 1.0, 2.0, 2.0, 3.0, 3.0]));
+        assert_eq!((row(2), row(3)), (vec![4.0, 4.0, 5.0, 5.0, 6.0, 6.0], vec![4.0, 4.0, 5.0, 5.0, 6.0, 6.0]));
+        assert_eq!(&big.valid[..6], &[true, true, true, true, false, false], "validity travels with the value");
+        // Down by 3 in x: the centre pixel of each block of three.
+        let wide = DepthMap { width: 6, height: 1, values: (0..6).map(|v| v as f32).collect(), valid: vec![true; 6] };
+        assert_eq!(resize_depth_nearest(&wide, 2, 1).values, vec![1.0, 4.0]);
+        assert_eq!(resize_depth_nearest(&small, 3, 2), small, "the same size is a copy");
+    }
+
     use super::*;
     use crate::geometry::{backproject, invert3, project, transform_point, IDENTITY4};
     use crate::sample::{DatasetKind, SampleId, ViewId};
