@@ -141,8 +141,7 @@ fn a_photo_scaled_down_for_the_model_gets_its_depth_at_its_own_size() {
     let model = trained();
     let fusion = FusionOptions { max_reproj_px: 2.0, max_rel_depth: 0.05, min_views: 1, ..FusionOptions::default() };
     let scaled_out = dir.path().join("scaled");
-    let scaled =
-        predict_scene(&model, &scene, &PredictOptions { max_side: Some(64), fusion: Some(fusion.clone()), ..options() }, &scaled_out, &device).unwrap();
+    let scaled = predict_scene(&model, &scene, &PredictOptions { max_side: Some(64), fusion: Some(fusion), ..options() }, &scaled_out, &device).unwrap();
     let small_out = dir.path().join("small");
     predict_scene(&model, &scene, &PredictOptions { size: Some((64, 48)), fusion: None, ..options() }, &small_out, &device).unwrap();
     for (v, view) in scaled.views.iter().zip(scene.views()) {
