@@ -33,7 +33,7 @@ pub use batch::{normalise_imagenet, HostBatch, MultiViewBatch, MultiViewBatcher,
 pub use colmap_scene::{ColmapScene, ColmapView, DepthFile, SceneInput, SizeFit};
 pub use datasets::{
     BlendedMvs, BlendedMvsOptions, DropReason, DropReport, Dtu, DtuDepthSource, DtuLayout, DtuLight, DtuOptions, MultiViewDataset, PosedDataset, QuarterDepth,
-    Split, TartanAir, TartanAirOptions, UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k,
+    SourceRule, Split, TartanAir, TartanAirOptions, UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k,
 };
 pub use error::{DataError, Result};
 pub use formats::colmap::{

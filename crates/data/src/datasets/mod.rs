@@ -15,7 +15,7 @@ use crate::sample::{DepthMap, MultiViewSample, SampleId};
 
 pub use blendedmvs::{BlendedMvs, BlendedMvsOptions};
 pub use dtu::{Dtu, DtuDepthSource, DtuLayout, DtuLight, DtuOptions, QuarterDepth};
-pub use posed::PosedDataset;
+pub use posed::{keyframe_sources, pose_distance, PosedDataset, SourceRule, DVMVS_KEYFRAME_DISTANCE};
 pub use tartanair::{TartanAir, TartanAirOptions};
 pub use unreal::{UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k};
 
@@ -74,6 +74,12 @@ pub enum DropReason {
     },
     /// A posed video frame whose pose is not finite (lost tracking).
     NonFinitePose,
+    /// A posed video frame with fewer than `wanted` previous frames that
+    /// pass the keyframe rule ([`posed::keyframe_sources`]).
+    FewKeyframes {
+        /// The loader's `num_sources`.
+        wanted: usize,
+    },
 }
 
 impl std::fmt::Display for DropReason {
@@ -85,6 +91,7 @@ impl std::fmt::Display for DropReason {
             DropReason::NoDepthFile => write!(f, "view(s) without a depth file"),
             DropReason::FewOverlappingViews { wanted } => write!(f, "view(s) with fewer than {wanted} overlapping views"),
             DropReason::NonFinitePose => write!(f, "frame(s) with a non-finite pose"),
+            DropReason::FewKeyframes { wanted } => write!(f, "frame(s) with fewer than {wanted} previous keyframes"),
         }
     }
 }
