@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use burn::tensor::Device;
 use ramdepth_data::loader::sample_rng;
-use ramdepth_data::{error::DataError, ColmapScene, PosedDataset};
+use ramdepth_data::{error::DataError, ColmapScene, PosedDataset, SourceRule};
 use ramdepth_data::{
     BlendedMvs, BlendedMvsOptions, ColorJitter, Dtu, DtuDepthSource, DtuOptions, EpochIter, Fit, Format, HostBatch, LoaderConfig, MultiViewBatcher,
     MultiViewDataset, MultiViewSample, Pipeline, SampleLoader, Split, SynthConfig, TartanAir, TartanAirOptions, UnrealOptions, UnrealProtocol, UnrealStereo4k,
@@ -93,11 +93,23 @@ pub struct DatasetSpec {
     pub quarter_png: bool,
     /// DTU: depth from `Depths_raw` instead of `Depths`.
     pub dtu_raw_depth: bool,
+    /// Posed photos: how each reference's sources are chosen.
+    pub source_rule: SourceRule,
 }
 
 impl DatasetSpec {
     pub fn new(kind: DatasetKind, root: impl Into<std::path::PathBuf>, split: &str, sources: usize) -> Self {
-        Self { kind, root: root.into(), split: split.into(), sources, stereo: false, successor: false, quarter_png: false, dtu_raw_depth: false }
+        Self {
+            kind,
+            root: root.into(),
+            split: split.into(),
+            sources,
+            stereo: false,
+            successor: false,
+            quarter_png: false,
+            dtu_raw_depth: false,
+            source_rule: SourceRule::Overlap,
+        }
     }
 }
 
@@ -122,19 +134,19 @@ pub fn open_spec(spec: &DatasetSpec) -> Result<Arc<dyn MultiViewDataset>, TrainE
             let options = if spec.quarter_png { UnrealOptions::ramdepth_quarter(root, s, protocol) } else { UnrealOptions::new(root, s, protocol) };
             Arc::new(UnrealStereo4k::open(UnrealOptions { num_sources: n, ..options })?)
         }
-        DatasetKind::Posed => Arc::new(open_posed(&root, s, n)?),
+        DatasetKind::Posed => Arc::new(open_posed(&root, s, n, spec.source_rule)?),
     })
 }
 
 /// A posed dataset's split: every scene under the root (`all`) or the
 /// scene folders named. It has no lists of its own, so `train`, `val` and
 /// `test` are refused rather than read as scene names.
-fn open_posed(root: &Path, split: Split, sources: usize) -> Result<PosedDataset, TrainError> {
+fn open_posed(root: &Path, split: Split, sources: usize, rule: SourceRule) -> Result<PosedDataset, TrainError> {
     Ok(match split {
-        Split::All => PosedDataset::open(root, sources)?,
+        Split::All => PosedDataset::open_with(root, sources, rule)?,
         Split::Scenes(names) => {
             let scenes = names.iter().map(|n| ColmapScene::detect(&root.join(n), None)).collect::<Result<Vec<_>, _>>()?;
-            PosedDataset::from_scenes(scenes, sources)?
+            PosedDataset::from_scenes_with(scenes, sources, rule)?
         }
         other => {
             let why = format!("{}: a posed dataset has no `{}` list: name its scene folders (comma-separated) or use `all`", root.display(), other.name());
