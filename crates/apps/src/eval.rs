@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use indicatif::{ProgressBar, ProgressStyle};
+use ramdepth_data::datasets::DVMVS_KEYFRAME_DISTANCE;
 use ramdepth_data::error::write_bytes;
-use ramdepth_data::{Fit, MultiViewDataset, Pipeline};
+use ramdepth_data::{Fit, MultiViewDataset, Pipeline, SourceRule};
 use ramdepth_model::RamDepth;
 use serde::{Deserialize, Serialize};
 
@@ -16,7 +17,10 @@ pub use ramdepth_train::config::Protocol;
 use ramdepth_train::config::{default_device, DatasetKind, GenerateSection, ModelSection};
 use ramdepth_train::data::{self, DatasetSpec};
 use ramdepth_train::error::{ConfigError, InvalidValue, TrainError};
-use ramdepth_train::metrics::{image_metrics, oracle_constant_metrics, table, DepthMetrics, MetricsMean};
+use ramdepth_train::metrics::{
+    image_metrics, oracle_constant_metrics, oracle_constant_relative_metrics, relative_metrics, relative_table, table, DepthMetrics, MetricsMean,
+    RelativeDepthMetrics, RelativeMean,
+};
 
 use crate::error::AppError;
 
@@ -74,8 +78,41 @@ pub struct EvalData {
     /// that guesses from the reference alone does not.
     #[serde(default)]
     pub foreign_sources: bool,
+    /// Posed photos: how each reference's sources are chosen, `overlap`
+    /// (the default: the best views by pose overlap, earlier or later) or
+    /// `keyframes` (the most recent previous frames that pass DeepVideoMVS's
+    /// keyframe test, [`ramdepth_data::datasets::keyframe_sources`]).
+    #[serde(default)]
+    pub sources_rule: SourcesRule,
+    /// The keyframe test's combined pose distance (translation in the
+    /// dataset's units plus rotation); DeepVideoMVS's 0.1 by default.
+    pub keyframe_distance: Option<f64>,
+    /// Which metrics: `depth` (MAE, RMSE, fractions above thresholds) or
+    /// `mvd` (those and the multi-view depth benchmarks' relative errors,
+    /// unscaled and median-scaled). `mvd` by default for posed photos,
+    /// `depth` otherwise.
+    pub metrics: Option<MetricsSet>,
     /// Generate a synthetic dataset at `root` first if it does not exist.
     pub generate: Option<GenerateSection>,
+}
+
+/// The key `data.sources_rule`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SourcesRule {
+    #[default]
+    Overlap,
+    Keyframes,
+}
+
+/// The key `data.metrics`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MetricsSet {
+    /// MAE, RMSE, relative MAE and the fractions above thresholds.
+    Depth,
+    /// [`MetricsSet::Depth`] and [`RelativeDepthMetrics`] (Robust MVD Benchmark).
+    Mvd,
 }
 
 fn default_output() -> PathBuf {
@@ -123,6 +160,17 @@ impl EvalConfig {
         if d.protocol == Protocol::Stereo && d.kind != DatasetKind::Unreal {
             return Err(err("data.protocol = \"stereo\" exists for UnrealStereo4K only".into()));
         }
+        if d.sources_rule == SourcesRule::Keyframes && d.kind != DatasetKind::Posed {
+            return Err(err("data.sources_rule = \"keyframes\" exists for posed photos (data.kind = \"posed\") only".into()));
+        }
+        if let Some(k) = d.keyframe_distance {
+            if d.sources_rule != SourcesRule::Keyframes {
+                return Err(err("data.keyframe_distance goes with data.sources_rule = \"keyframes\"".into()));
+            }
+            if !(k.is_finite() && k >= 0.0) {
+                return Err(err(format!("data.keyframe_distance must be a finite distance ≥ 0, not {k}")));
+            }
+        }
         if !ramdepth_model::device::DEVICE_NAMES.contains(&config.device.as_str()) {
             return Err(err(format!("device: unknown device `{}` (expected one of {:?})", config.device, ramdepth_model::device::DEVICE_NAMES)));
         }
@@ -157,9 +205,33 @@ impl EvalConfig {
         }
     }
 
+    /// How sources are chosen (overlap unless `sources_rule = "keyframes"`).
+    pub fn source_rule(&self) -> SourceRule {
+        match self.data.sources_rule {
+            SourcesRule::Overlap => SourceRule::Overlap,
+            SourcesRule::Keyframes => SourceRule::Keyframes { distance: self.data.keyframe_distance.unwrap_or(DVMVS_KEYFRAME_DISTANCE) },
+        }
+    }
+
+    /// The metrics reported: `data.metrics`, else `mvd` for posed photos.
+    pub fn metrics(&self) -> MetricsSet {
+        self.data.metrics.unwrap_or(if self.data.kind == DatasetKind::Posed { MetricsSet::Mvd } else { MetricsSet::Depth })
+    }
+
+    /// How the sources are chosen, in words: the posed photos' rule, else the
+    /// dataset's own protocol.
+    pub fn sources_description(&self) -> String {
+        if self.data.kind == DatasetKind::Posed {
+            self.source_rule().to_string()
+        } else {
+            "the dataset's protocol".into()
+        }
+    }
+
     pub fn spec(&self) -> DatasetSpec {
         let d = &self.data;
         DatasetSpec {
+            source_rule: self.source_rule(),
             stereo: d.protocol == Protocol::Stereo,
             successor: d.successor,
             quarter_png: d.quarter_png,
@@ -197,6 +269,20 @@ pub struct ImageResult {
     /// The image predicted as its own true median (a reference, see
     /// [`ramdepth_train::metrics::oracle_constant_metrics`]).
     pub oracle_constant: Option<DepthMetrics>,
+    /// The multi-view depth benchmarks' metrics (`metrics = "mvd"`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub relative: Option<RelativeDepthMetrics>,
+    /// The same of the oracle constant.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub relative_oracle_constant: Option<RelativeDepthMetrics>,
+}
+
+/// Means of [`RelativeDepthMetrics`] over the images (`metrics = "mvd"`).
+#[derive(Clone, Debug, Serialize)]
+pub struct RelativeReport {
+    pub overall: Option<RelativeDepthMetrics>,
+    pub oracle_constant: Option<RelativeDepthMetrics>,
+    pub scenes: BTreeMap<String, Option<RelativeDepthMetrics>>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -206,6 +292,11 @@ pub struct EvalReport {
     pub unit: String,
     pub iterations: usize,
     pub sources: usize,
+    /// How the sources were chosen ([`EvalConfig::sources_description`]).
+    pub sources_rule: String,
+    /// Source images from another scene (the control).
+    pub foreign_sources: bool,
+    pub metrics: MetricsSet,
     /// Mean over images with at least one valid pixel; `None` if there is none.
     pub overall: Option<DepthMetrics>,
     /// Every image predicted as its own true median depth: a reference for
@@ -214,6 +305,9 @@ pub struct EvalReport {
     pub scenes: BTreeMap<String, Option<DepthMetrics>>,
     /// Images left out for having no valid pixel.
     pub images_without_valid_pixels: usize,
+    /// The multi-view depth benchmarks' metrics (`metrics = "mvd"`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub relative: Option<RelativeReport>,
     pub images: Vec<ImageResult>,
     pub seconds: f64,
 }
@@ -228,6 +322,8 @@ pub struct EvalSettings {
     pub max_samples: Option<usize>,
     /// Source images from another scene (see [`EvalData::foreign_sources`]).
     pub foreign_sources: bool,
+    /// Also measure [`RelativeDepthMetrics`].
+    pub relative: bool,
     pub quiet: bool,
     /// Where each image's result goes as it is finished, one JSON line
     /// ([`IMAGES_LOG`]), so that an evaluation stopped part way keeps the
@@ -294,13 +390,16 @@ pub fn evaluate(model: &RamDepth, dataset: &dyn MultiViewDataset, settings: &Eva
         }
         let metrics = image_metrics(&pred, &gt);
         let oracle_constant = oracle_constant_metrics(&gt);
+        let relative = settings.relative.then(|| relative_metrics(&pred, &gt)).flatten();
+        let relative_oracle_constant = settings.relative.then(|| oracle_constant_relative_metrics(&gt)).flatten();
         if let Some(m) = &metrics {
             running.add(m);
         }
         if let Some(m) = running.mean() {
             bar.set_message(format!("MAE {:.4} RMSE {:.4}", m.mae, m.rmse));
         }
-        let result = ImageResult { id: p.sample.id.to_string(), scene: p.sample.id.scene.clone(), metrics, oracle_constant };
+        let result =
+            ImageResult { id: p.sample.id.to_string(), scene: p.sample.id.scene.clone(), metrics, oracle_constant, relative, relative_oracle_constant };
         if let Some(log) = &mut log {
             log.append(&result)?;
         }
@@ -331,6 +430,23 @@ pub fn summarise(images: &[ImageResult]) -> (Option<DepthMetrics>, BTreeMap<Stri
     (overall.mean(), scenes.into_iter().map(|(k, v)| (k, v.mean())).collect())
 }
 
+/// Overall, oracle-constant and per-scene means of the images'
+/// [`RelativeDepthMetrics`].
+pub fn summarise_relative(images: &[ImageResult]) -> RelativeReport {
+    let mut scenes: BTreeMap<String, RelativeMean> = BTreeMap::new();
+    for r in images {
+        let scene = scenes.entry(r.scene.clone()).or_default();
+        if let Some(m) = &r.relative {
+            scene.add(m);
+        }
+    }
+    RelativeReport {
+        overall: RelativeMean::over(images.iter().filter_map(|r| r.relative.as_ref())),
+        oracle_constant: RelativeMean::over(images.iter().filter_map(|r| r.relative_oracle_constant.as_ref())),
+        scenes: scenes.into_iter().map(|(k, v)| (k, v.mean())).collect(),
+    }
+}
+
 /// Evaluates as `config` says and writes `metrics.json` and `metrics.csv`
 /// into its run folder, and each image's row into [`IMAGES_LOG`] as soon
 /// as it is measured.
@@ -342,6 +458,7 @@ pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet:
         stereo: config.data.protocol == Protocol::Stereo,
         max_samples: config.data.max_samples,
         foreign_sources: config.data.foreign_sources,
+        relative: config.metrics() == MetricsSet::Mvd,
         quiet,
         images_log: Some(config.run_dir().join(IMAGES_LOG)),
     };
@@ -353,10 +470,14 @@ pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet:
         unit: config.unit().into(),
         iterations: settings.iterations,
         sources: config.sources(),
+        sources_rule: config.sources_description(),
+        foreign_sources: config.data.foreign_sources,
+        metrics: config.metrics(),
         overall,
         oracle_constant: MetricsMean::over(images.iter().filter_map(|r| r.oracle_constant.as_ref())),
         scenes,
         images_without_valid_pixels: images.iter().filter(|r| r.metrics.is_none()).count(),
+        relative: settings.relative.then(|| summarise_relative(&images)),
         images,
         seconds,
     };
@@ -365,13 +486,21 @@ pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet:
 }
 
 /// `metrics.json` (everything) and `metrics.csv` (one row per image, scene
-/// and the overall mean; empty cells where no pixel was valid).
+/// and the overall mean; empty cells where no pixel was valid; with
+/// `metrics = "mvd"` the [`RelativeDepthMetrics`] columns follow,
+/// [`RELATIVE_CSV_COLUMNS`]).
 pub fn write_report(report: &EvalReport, dir: &Path) -> Result<(), AppError> {
     std::fs::create_dir_all(dir).map_err(AppError::io("creating", dir))?;
     // Each file whole or not at all, a stopped run included.
     write_bytes(&dir.join("metrics.json"), serde_json::to_string_pretty(report).expect("report serialises").as_bytes())?;
-    let mut csv = String::from("level,name,scene,images,pixels,mae,rmse,rel_mae,above_1,above_2,above_3,above_4,above_8\n");
-    let mut row = |level: &str, name: &str, scene: &str, m: &Option<DepthMetrics>| {
+    let relative = report.relative.as_ref();
+    let mut csv = String::from("level,name,scene,images,pixels,mae,rmse,rel_mae,above_1,above_2,above_3,above_4,above_8");
+    if relative.is_some() {
+        csv += ",";
+        csv += RELATIVE_CSV_COLUMNS;
+    }
+    csv += "\n";
+    let mut row = |level: &str, name: &str, scene: &str, m: &Option<DepthMetrics>, r: Option<&Option<RelativeDepthMetrics>>| {
         csv += &format!("{level},{name},{scene},");
         match m {
             Some(m) => {
@@ -382,25 +511,62 @@ pub fn write_report(report: &EvalReport, dir: &Path) -> Result<(), AppError> {
             }
             None => csv += "0,0,,,,,,,,",
         }
+        match r {
+            Some(Some(r)) => {
+                for e in [&r.raw, &r.median_scaled] {
+                    csv += &format!(",{},{},{},{},{}", e.abs_rel, e.sq_rel, e.rmse, e.delta_1_25, e.inlier_1_03);
+                }
+                csv += &format!(",{}", r.scale);
+            }
+            Some(None) => csv += &",".repeat(11),
+            None => {}
+        }
         csv += "\n";
     };
+    let some = |r: &Option<RelativeDepthMetrics>| relative.map(|_| r.clone());
     for r in &report.images {
-        row("image", &r.id.replace(',', ";"), &r.scene, &r.metrics);
+        row("image", &r.id.replace(',', ";"), &r.scene, &r.metrics, some(&r.relative).as_ref());
     }
     for (scene, m) in &report.scenes {
-        row("scene", scene, scene, m);
+        let r = relative.map(|rel| rel.scenes.get(scene).cloned().flatten());
+        row("scene", scene, scene, m, r.as_ref());
     }
-    row("reference", "oracle_constant", "", &report.oracle_constant);
-    row("overall", "overall", "", &report.overall);
+    row("reference", "oracle_constant", "", &report.oracle_constant, relative.map(|r| &r.oracle_constant));
+    row("overall", "overall", "", &report.overall, relative.map(|r| &r.overall));
     Ok(write_bytes(&dir.join("metrics.csv"), csv.as_bytes())?)
 }
 
-/// The table `ramdepth eval` prints: overall, then each scene.
+/// The [`RelativeDepthMetrics`] columns of `metrics.csv`: unscaled
+/// (`raw_`), median-scaled (`med_`), then the median-scaling factor.
+pub const RELATIVE_CSV_COLUMNS: &str = "raw_abs_rel,raw_sq_rel,raw_rmse,raw_delta_1_25,raw_inlier_1_03,\
+    med_abs_rel,med_sq_rel,med_rmse,med_delta_1_25,med_inlier_1_03,med_scale";
+
+/// The label of the overall row: says when the sources were another scene's.
+fn overall_label(report: &EvalReport) -> String {
+    if report.foreign_sources {
+        "overall (foreign sources)".into()
+    } else {
+        "overall".into()
+    }
+}
+
+/// The table `ramdepth eval` prints: overall, then each scene, then the
+/// oracle constant; with `metrics = "mvd"` a second table of the relative
+/// metrics in the same rows.
 pub fn report_table(report: &EvalReport) -> String {
-    let mut rows = vec![("overall".to_string(), report.overall.clone())];
+    const ORACLE: &str = "oracle constant (each image's true median)";
+    let mut rows = vec![(overall_label(report), report.overall.clone())];
     rows.extend(report.scenes.iter().map(|(k, v)| (k.clone(), v.clone())));
-    rows.push(("oracle constant (each image's true median)".into(), report.oracle_constant.clone()));
-    table(&rows)
+    rows.push((ORACLE.into(), report.oracle_constant.clone()));
+    let mut out = table(&rows);
+    if let Some(r) = &report.relative {
+        let mut rows = vec![(overall_label(report), r.overall.clone())];
+        rows.extend(r.scenes.iter().map(|(k, v)| (k.clone(), v.clone())));
+        rows.push((ORACLE.into(), r.oracle_constant.clone()));
+        out += "\nmulti-view depth benchmark metrics (Robust MVD), unscaled and median-scaled (med.):\n\n";
+        out += &relative_table(&rows);
+    }
+    out
 }
 
 #[cfg(test)]
@@ -435,6 +601,86 @@ protocol = "stereo"
     }
 
     #[test]
+    fn posed_photos_take_a_sources_rule_and_default_to_mvd_metrics() {
+        let posed = GOOD.replace("unreal", "posed").replace("protocol = \"stereo\"", "");
+        let c = EvalConfig::from_toml(&posed, Path::new("e.toml")).unwrap();
+        assert_eq!((c.source_rule(), c.metrics()), (SourceRule::Overlap, MetricsSet::Mvd));
+        assert_eq!(c.sources_description(), "overlap");
+        let k = EvalConfig::from_toml(&format!("{posed}sources_rule = \"keyframes\"\n"), Path::new("e.toml")).unwrap();
+        assert_eq!(k.source_rule(), SourceRule::Keyframes { distance: DVMVS_KEYFRAME_DISTANCE });
+        assert_eq!(k.spec().source_rule, k.source_rule());
+        assert!(k.sources_description().starts_with("keyframes"), "{}", k.sources_description());
+        let k = EvalConfig::from_toml(&format!("{posed}sources_rule = \"keyframes\"\nkeyframe_distance = 0.25\nmetrics = \"depth\"\n"), Path::new("e.toml"))
+            .unwrap();
+        assert_eq!((k.source_rule(), k.metrics()), (SourceRule::Keyframes { distance: 0.25 }, MetricsSet::Depth));
+        let unreal = EvalConfig::from_toml(&GOOD.replace("protocol = \"stereo\"", "metrics = \"mvd\""), Path::new("e.toml")).unwrap();
+        assert_eq!((unreal.metrics(), unreal.sources_description().as_str()), (MetricsSet::Mvd, "the dataset's protocol"));
+        assert_eq!(EvalConfig::from_toml(GOOD, Path::new("e.toml")).unwrap().metrics(), MetricsSet::Depth);
+        // Refused, naming the key.
+        for (extra, key) in [
+            ("sources_rule = \"nearest\"", "sources_rule"),
+            ("metrics = \"kitti\"", "metrics"),
+            ("keyframe_distance = 0.2", "keyframe_distance"),
+            ("sources_rule = \"keyframes\"\nkeyframe_distance = -1.0", "keyframe_distance"),
+        ] {
+            let e = chain(&EvalConfig::from_toml(&format!("{posed}{extra}\n"), Path::new("e.toml")).unwrap_err());
+            assert!(e.contains(key) && e.contains("e.toml"), "{extra}: {e}");
+        }
+        let e = chain(&EvalConfig::from_toml(&GOOD.replace("protocol = \"stereo\"", "sources_rule = \"keyframes\""), Path::new("e.toml")).unwrap_err());
+        assert!(e.contains("sources_rule") && e.contains("posed"), "{e}");
+    }
+
+    #[test]
+    fn csv_and_table_carry_the_relative_metrics() {
+        let dir = tempfile::tempdir().unwrap();
+        let gt = [1.0, 2.0, 4.0];
+        let image = |id: &str, scene: &str, pred: &[f32]| ImageResult {
+            id: id.into(),
+            scene: scene.into(),
+            metrics: image_metrics(pred, &gt),
+            oracle_constant: oracle_constant_metrics(&gt),
+            relative: relative_metrics(pred, &gt),
+            relative_oracle_constant: oracle_constant_relative_metrics(&gt),
+        };
+        let images = vec![image("a0", "a", &[2.0, 4.0, 8.0]), image("b0", "b", &[1.0, 2.0, 4.0])];
+        let (overall, scenes) = summarise(&images);
+        let relative = summarise_relative(&images);
+        assert!((relative.overall.as_ref().unwrap().raw.abs_rel - 0.5).abs() < 1e-12);
+        assert_eq!(relative.overall.as_ref().unwrap().median_scaled.abs_rel, 0.0);
+        let report = EvalReport {
+            name: "t".into(),
+            checkpoint: "c".into(),
+            unit: "m".into(),
+            iterations: 1,
+            sources: 1,
+            sources_rule: "keyframes".into(),
+            foreign_sources: true,
+            metrics: MetricsSet::Mvd,
+            overall,
+            oracle_constant: MetricsMean::over(images.iter().filter_map(|r| r.oracle_constant.as_ref())),
+            scenes,
+            images_without_valid_pixels: 0,
+            relative: Some(relative),
+            images,
+            seconds: 0.0,
+        };
+        write_report(&report, dir.path()).unwrap();
+        let csv = std::fs::read_to_string(dir.path().join("metrics.csv")).unwrap();
+        let header = csv.lines().next().unwrap();
+        assert!(header.ends_with(RELATIVE_CSV_COLUMNS), "{header}");
+        let width = header.split(',').count();
+        assert!(csv.lines().all(|l| l.split(',').count() == width), "{csv}");
+        let overall_row = csv.lines().last().unwrap();
+        assert!(overall_row.starts_with("overall,overall,,2,6,") && overall_row.contains(",0.5,"), "{overall_row}");
+        let table = report_table(&report);
+        assert!(table.contains("overall (foreign sources)") && table.contains("Robust MVD") && table.contains("| a | 1 |"), "{table}");
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("metrics.json")).unwrap()).unwrap();
+        assert_eq!((json["metrics"].as_str(), json["sources_rule"].as_str()), (Some("mvd"), Some("keyframes")));
+        assert!(json["relative"]["oracle_constant"]["median_scaled"]["delta_1_25"].is_number());
+        assert!(json["images"][0]["relative"]["raw"]["abs_rel"].is_number());
+    }
+
+    #[test]
     fn stereo_disparity_conversion() {
         let d = depth_to_disparity(&[2.0, 0.05, 0.0], 100.0, 0.5);
         assert_eq!(d, vec![25.0, 500.0, 0.0]);
@@ -444,10 +690,10 @@ protocol = "stereo"
     fn summary_skips_images_without_valid_pixels() {
         let m = |mae| Some(DepthMetrics { mae, rmse: mae, images: 1, pixels: 1, ..Default::default() });
         let images = vec![
-            ImageResult { id: "a0".into(), scene: "a".into(), metrics: m(1.0), oracle_constant: None },
-            ImageResult { id: "a1".into(), scene: "a".into(), metrics: None, oracle_constant: None },
-            ImageResult { id: "b0".into(), scene: "b".into(), metrics: m(3.0), oracle_constant: None },
-            ImageResult { id: "c0".into(), scene: "c".into(), metrics: None, oracle_constant: None },
+            ImageResult { id: "a0".into(), scene: "a".into(), metrics: m(1.0), oracle_constant: None, relative: None, relative_oracle_constant: None },
+            ImageResult { id: "a1".into(), scene: "a".into(), metrics: None, oracle_constant: None, relative: None, relative_oracle_constant: None },
+            ImageResult { id: "b0".into(), scene: "b".into(), metrics: m(3.0), oracle_constant: None, relative: None, relative_oracle_constant: None },
+            ImageResult { id: "c0".into(), scene: "c".into(), metrics: None, oracle_constant: None, relative: None, relative_oracle_constant: None },
         ];
         let (overall, scenes) = summarise(&images);
         let overall = overall.unwrap();
@@ -461,7 +707,8 @@ protocol = "stereo"
     #[test]
     fn csv_leaves_empty_cells_for_no_pixels() {
         let dir = tempfile::tempdir().unwrap();
-        let images = vec![ImageResult { id: "x".into(), scene: "s".into(), metrics: None, oracle_constant: None }];
+        let images =
+            vec![ImageResult { id: "x".into(), scene: "s".into(), metrics: None, oracle_constant: None, relative: None, relative_oracle_constant: None }];
         let (overall, scenes) = summarise(&images);
         let report = EvalReport {
             name: "t".into(),
@@ -469,10 +716,14 @@ protocol = "stereo"
             unit: "m".into(),
             iterations: 1,
             sources: 1,
+            sources_rule: "overlap".into(),
+            foreign_sources: false,
+            metrics: MetricsSet::Depth,
             overall,
             oracle_constant: None,
             scenes,
             images_without_valid_pixels: 1,
+            relative: None,
             images,
             seconds: 0.0,
         };

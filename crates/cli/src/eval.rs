@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use ramdepth_apps::eval::{report_table, run_eval, EvalConfig};
+use ramdepth_apps::eval::{report_table, run_eval, EvalConfig, MetricsSet};
 use ramdepth_apps::interchange::load_model;
 
 #[derive(clap::Args)]
@@ -44,14 +44,20 @@ pub fn run(args: Args) -> Result<()> {
     let expected = config.model.as_ref().map(|m| m.resolve()).transpose().with_context(|| format!("the [model] of {}", args.config.display()))?;
     let (model, _) = load_model(&args.checkpoint, expected.as_ref(), &device).context("loading the weights")?;
     println!(
-        "evaluating {} ({} parameters) on {:?} `{}` at {}: {} sources, {} iterations, metrics in {}",
+        "evaluating {} ({} parameters) on {:?} `{}` at {}: {} sources by {}{}, {} iterations, {} metrics in {}",
         args.checkpoint.display(),
         model.parameter_count(),
         config.data.kind,
         config.data.split,
         config.data.root.display(),
         config.sources(),
+        config.sources_description(),
+        if config.data.foreign_sources { ", images from another scene (foreign sources)" } else { "" },
         config.iterations(),
+        match config.metrics() {
+            MetricsSet::Depth => "depth",
+            MetricsSet::Mvd => "depth and multi-view benchmark (mvd)",
+        },
         config.unit()
     );
     let report = run_eval(&config, &model, &args.checkpoint, args.quiet).with_context(|| format!("evaluating {}", args.checkpoint.display()))?;
