@@ -5,8 +5,10 @@
 use std::path::Path;
 
 use burn::tensor::Device;
-use ramdepth_apps::eval::{run_eval, EvalConfig};
-use ramdepth_data::{write_dataset, Format, SynthConfig};
+use ramdepth_apps::eval::{report_table, run_eval, EvalConfig, MetricsSet, IMAGES_LOG};
+use ramdepth_data::datasets::keyframe_sources;
+use ramdepth_data::geometry::Mat4;
+use ramdepth_data::{write_dataset, Format, MultiViewDataset, PosedDataset, SourceRule, SynthConfig};
 use ramdepth_model::RamDepthConfig;
 
 fn config(kind: &str, root: &Path, out: &Path, extra: &str) -> EvalConfig {
@@ -98,5 +100,87 @@ fn a_posed_dataset_takes_scene_names_or_all_and_refuses_list_names() {
         let e = open(list).err().unwrap_or_else(|| panic!("split `{list}` accepted"));
         let text = ramdepth_train::error::one_line(&e);
         assert!(text.contains(&format!("no `{list}` list")) && text.contains("video"), "{text}");
+    }
+}
+
+#[test]
+fn posed_video_by_the_keyframe_rule_with_the_benchmark_metrics() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("video");
+    write_dataset(Format::PosedVideo, &SynthConfig { scenes: 2, views: 6, width: 80, height: 64, ..SynthConfig::default() }, &root).unwrap();
+    let model = RamDepthConfig::tiny().init(&Device::flex());
+    let rule = "sources_rule = \"keyframes\"";
+    let cfg = config("posed", &root, &dir.path().join("a"), rule);
+    assert_eq!(cfg.metrics(), MetricsSet::Mvd, "the benchmark metrics by default for posed photos");
+    let SourceRule::Keyframes { distance } = cfg.source_rule() else { panic!("{:?}", cfg.source_rule()) };
+
+    // The sources are previous frames that pass the rule, as the dataset
+    // opened by hand with the same rule chooses them.
+    let ds = cfg.open().unwrap();
+    let by_hand = PosedDataset::open_with(&root, 2, cfg.source_rule()).unwrap();
+    assert_eq!(ds.len(), by_hand.len());
+    assert!(!ds.is_empty() && ds.drop_report().total() > 0, "the first frames of each video have too few keyframes: {}", ds.drop_report());
+    for i in 0..by_hand.len() {
+        let (scene, r, sources) = by_hand.views_of(i);
+        let extrinsics: Vec<Mat4> = scene.views().iter().map(|v| v.extrinsic).collect();
+        assert_eq!(sources, keyframe_sources(&extrinsics, r, 2, distance));
+        let mut newer = r;
+        for &s in sources {
+            assert!(s < newer, "sources are previous frames, newest first");
+            assert!(ramdepth_data::datasets::pose_distance(&extrinsics[newer], &extrinsics[s]).0 >= distance);
+            newer = s;
+        }
+        assert_eq!(ds.sample_id(i), by_hand.sample_id(i));
+    }
+
+    let report = run_eval(&cfg, &model, Path::new("untrained"), true).unwrap();
+    assert!(report.sources_rule.starts_with("keyframes"), "{}", report.sources_rule);
+    let relative = report.relative.as_ref().expect("the benchmark metrics");
+    let overall = relative.overall.as_ref().expect("valid pixels");
+    assert_eq!(overall.images, report.images.len());
+    let oracle = relative.oracle_constant.as_ref().expect("the oracle-constant row");
+    assert_eq!(oracle.images, overall.images);
+    assert!(oracle.raw.abs_rel > 0.0 && oracle.raw.abs_rel < 1.0, "{oracle:?}");
+    for m in [overall, oracle] {
+        for e in [&m.raw, &m.median_scaled] {
+            assert!(e.abs_rel.is_finite() && e.sq_rel.is_finite() && e.rmse.is_finite() && e.abs_rel >= 0.0, "{m:?}");
+            assert!((0.0..=1.0).contains(&e.delta_1_25) && (0.0..=e.delta_1_25).contains(&e.inlier_1_03), "{m:?}");
+        }
+        assert!(m.scale.is_finite() && m.scale > 0.0);
+    }
+    assert_eq!(relative.scenes.len(), report.scenes.len());
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(cfg.run_dir().join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(json["metrics"], "mvd");
+    assert!(json["sources_rule"].as_str().unwrap().starts_with("keyframes"));
+    assert!(json["relative"]["overall"]["median_scaled"]["inlier_1_03"].is_number());
+    let csv = std::fs::read_to_string(cfg.run_dir().join("metrics.csv")).unwrap();
+    assert!(csv.lines().next().unwrap().contains("med_abs_rel"));
+    let log = std::fs::read_to_string(cfg.run_dir().join(IMAGES_LOG)).unwrap();
+    assert_eq!(log.lines().count(), report.images.len());
+    assert!(log.lines().all(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["relative"]["median_scaled"]["abs_rel"].is_number()));
+    assert!(report_table(&report).contains("Robust MVD"));
+
+    // A prediction that is the truth times a constant is perfect once median-scaled.
+    let gt = ds.sample(0).unwrap().depth.values;
+    let pred: Vec<f32> = gt.iter().map(|g| g * 3.7).collect();
+    let m = ramdepth_train::metrics::relative_metrics(&pred, &gt).unwrap();
+    assert!(m.median_scaled.abs_rel < 1e-6 && m.median_scaled.inlier_1_03 == 1.0 && m.raw.delta_1_25 == 0.0, "{m:?}");
+    assert!((m.scale - 1.0 / 3.7).abs() < 1e-6);
+
+    // The foreign-sources control, the same rows.
+    let mut foreign = config("posed", &root, &dir.path().join("b"), rule);
+    foreign.data.foreign_sources = true;
+    let control = run_eval(&foreign, &model, Path::new("untrained"), true).unwrap();
+    assert!(control.foreign_sources && control.relative.as_ref().unwrap().overall.is_some());
+    assert!(report_table(&control).contains("overall (foreign sources)"));
+}
+
+#[test]
+fn a_bad_protocol_value_is_refused_naming_the_key() {
+    let text = |extra: &str| format!("name = \"v\"\n[data]\nkind = \"posed\"\nroot = \"x\"\n{extra}\n");
+    for (extra, key) in [("sources_rule = \"closest\"", "sources_rule"), ("metrics = \"nyu\"", "metrics"), ("keyframe_distance = 0.1", "keyframe_distance")] {
+        let e = EvalConfig::from_toml(&text(extra), Path::new("video.toml")).unwrap_err();
+        let e = ramdepth_train::error::one_line(&e);
+        assert!(e.contains(key) && e.contains("video.toml"), "{extra}: {e}");
     }
 }
