@@ -135,6 +135,7 @@ fn posed_video_by_the_keyframe_rule_with_the_benchmark_metrics() {
 
     let report = run_eval(&cfg, &model, Path::new("untrained"), true).unwrap();
     assert!(report.sources_rule.starts_with("keyframes"), "{}", report.sources_rule);
+    assert!(report.left_out.contains("previous keyframes"), "{}", report.left_out);
     let relative = report.relative.as_ref().expect("the benchmark metrics");
     let overall = relative.overall.as_ref().expect("valid pixels");
     assert_eq!(overall.images, report.images.len());

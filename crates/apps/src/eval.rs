@@ -305,6 +305,9 @@ pub struct EvalReport {
     pub scenes: BTreeMap<String, Option<DepthMetrics>>,
     /// Images left out for having no valid pixel.
     pub images_without_valid_pixels: usize,
+    /// What the dataset left out of the split, and why (references with too
+    /// few sources by the rule among them), in words.
+    pub left_out: String,
     /// The multi-view depth benchmarks' metrics (`metrics = "mvd"`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub relative: Option<RelativeReport>,
@@ -477,6 +480,7 @@ pub fn run_eval(config: &EvalConfig, model: &RamDepth, checkpoint: &Path, quiet:
         oracle_constant: MetricsMean::over(images.iter().filter_map(|r| r.oracle_constant.as_ref())),
         scenes,
         images_without_valid_pixels: images.iter().filter(|r| r.metrics.is_none()).count(),
+        left_out: dataset.drop_report().to_string(),
         relative: settings.relative.then(|| summarise_relative(&images)),
         images,
         seconds,
@@ -660,6 +664,7 @@ protocol = "stereo"
             oracle_constant: MetricsMean::over(images.iter().filter_map(|r| r.oracle_constant.as_ref())),
             scenes,
             images_without_valid_pixels: 0,
+            left_out: "nothing dropped".into(),
             relative: Some(relative),
             images,
             seconds: 0.0,
@@ -723,6 +728,7 @@ protocol = "stereo"
             oracle_constant: None,
             scenes,
             images_without_valid_pixels: 1,
+            left_out: "nothing dropped".into(),
             relative: None,
             images,
             seconds: 0.0,

@@ -62,6 +62,7 @@ pub fn run(args: Args) -> Result<()> {
     );
     let report = run_eval(&config, &model, &args.checkpoint, args.quiet).with_context(|| format!("evaluating {}", args.checkpoint.display()))?;
     println!("\n{}", report_table(&report));
+    println!("left out of the split: {}", report.left_out);
     if report.images_without_valid_pixels > 0 {
         println!("{} image(s) without a valid ground-truth pixel were left out", report.images_without_valid_pixels);
     }
