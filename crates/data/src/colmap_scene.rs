@@ -310,9 +310,20 @@ impl ColmapScene {
             return Err(DataError::Invalid(format!("{}: no frame (PNG or JPEG image) in the posed video", frames_dir.display())));
         }
         if frames.len() != poses.len() {
+            // Named where the pairing breaks: the first frame without a pose,
+            // or the first pose line without a frame.
+            let first = match frames.get(poses.len()) {
+                Some(frame) => format!("{frame} (frame {}) is the first without one", poses.len() + 1),
+                None => format!("line {} on has no frame", frames.len() + 1),
+            };
             return Err(DataError::format(
                 &poses_path,
-                format!("{} pose(s) for {} frame(s) in {}: frame i (in name order) takes the pose of line i", poses.len(), frames.len(), frames_dir.display()),
+                format!(
+                    "{} pose(s) for {} frame(s) in {}: frame i (in name order) takes the pose of line i, and {first}",
+                    poses.len(),
+                    frames.len(),
+                    frames_dir.display()
+                ),
             ));
         }
         let (w, h) = image_dimensions(&frames_dir.join(&frames[0]))?;
@@ -998,6 +1009,10 @@ mod tests {
         std::fs::write(root.join(POSES_TXT), lines[..3].join("\n")).unwrap();
         let msg = ColmapScene::detect(&root, None).unwrap_err().to_string();
         assert!(msg.contains("poses.txt") && msg.contains("3 pose(s) for 5 frame(s)"), "{msg}");
+        assert!(msg.contains("000003.png (frame 4) is the first without one"), "names the first frame without a pose: {msg}");
+        std::fs::write(root.join(POSES_TXT), format!("{}\n{}\n", poses.trim_end(), lines[0])).unwrap();
+        let msg = ColmapScene::detect(&root, None).unwrap_err().to_string();
+        assert!(msg.contains("6 pose(s) for 5 frame(s)") && msg.contains("line 6 on has no frame"), "{msg}");
         std::fs::write(root.join(POSES_TXT), poses).unwrap();
         crate::formats::raster::write_png_u16(&root.join("depth/000002.png"), 4, 3, &[1; 12]).unwrap();
         let scene = ColmapScene::detect(&root, None).unwrap();
