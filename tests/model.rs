@@ -212,3 +212,31 @@ fn initial_step_sets_the_depth_head_bias_of_a_fresh_model() {
     let fresh = RamDepthConfig::tiny().init(&d);
     assert!(host(&fresh.update.head1.bias.as_ref().unwrap().val())[0].abs() < 1.0);
 }
+
+/// A whole forward with correlations read on demand equals one through the
+/// all-pairs volume: every iteration's depth within 1e-4 relative (the same
+/// sums in another order, carried through six iterations), and the
+/// keyframe scores, on burn's path and the fastest one, with the window in
+/// image axes and along the epipolar line.
+#[test]
+fn a_forward_on_demand_equals_one_through_the_volume() {
+    use ramdepth_model::ops::CorrelationChoice;
+    use ramdepth_model::window::Window;
+    let device = Device::flex();
+    let views = Views::random(2, 48, 64, &device);
+    for window in [Window::Image, Window::Epipolar] {
+        let model = RamDepthConfig { window: Some(window), ..RamDepthConfig::tiny() }.init(&device);
+        for ops in [Ops::new(&device, DType::F32, ramdepth_model::Path::Burn).unwrap(), Ops::for_device(&device)] {
+            let run = |choice| model.forward_with(&views, 6, ramdepth_model::Upsampling::EveryIteration, &ops.clone().with_correlation(choice));
+            let (volume, on_demand) = (run(CorrelationChoice::AllPairs), run(CorrelationChoice::OnDemand));
+            for (i, (a, b)) in volume.depths.iter().zip(&on_demand.depths).enumerate() {
+                let (a, b) = (host(a), host(b));
+                let scale = a.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1e-6);
+                let err = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max) / scale;
+                assert!(err < 1e-4, "{window:?}, {:?}, iteration {i}: depths differ by {err} relative", ops.path());
+            }
+            let (sa, sb) = (host(&volume.scores), host(&on_demand.scores));
+            assert!(sa.iter().zip(&sb).all(|(x, y)| (x - y).abs() <= 1e-4 * x.abs().max(1.0)), "{window:?}: scores {sa:?} vs {sb:?}");
+        }
+    }
+}

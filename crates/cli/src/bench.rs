@@ -9,6 +9,7 @@ use burn::module::Module;
 use burn::optim::AdamWConfig;
 use burn::tensor::{Device, Distribution, Tensor};
 use ramdepth_model::flops::forward_flops;
+use ramdepth_model::ops::CorrelationChoice;
 use ramdepth_model::{RamDepth, RamDepthConfig, Views};
 use ramdepth_train::replicas::{step_gradients, StepGradients};
 use ramdepth_train::trainer::Batch;
@@ -31,6 +32,10 @@ pub struct Args {
     /// Timed repeats per measurement (the median is reported).
     #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 3)]
     repeats: usize,
+    /// Correlations in inference: auto (the all-pairs volume unless it
+    /// would be over 256 MiB a source), all-pairs or on-demand.
+    #[arg(long, default_value = "auto", value_parser = parse_correlation)]
+    correlation: CorrelationChoice,
     /// Inference sizes as HxW ("none" to skip).
     #[arg(long, value_delimiter = ',', default_value = "384x512,576x768")]
     inference: Vec<String>,
@@ -55,6 +60,15 @@ fn print(r: &BenchResult) {
     println!("| {} | {:.2} s | {:.1} GFLOP/s | {:.2} GiB |", r.name, r.seconds, r.gflops_per_s, r.peak_gib);
 }
 
+fn parse_correlation(s: &str) -> std::result::Result<CorrelationChoice, String> {
+    match s {
+        "auto" => Ok(CorrelationChoice::Auto),
+        "all-pairs" => Ok(CorrelationChoice::AllPairs),
+        "on-demand" => Ok(CorrelationChoice::OnDemand),
+        other => Err(format!("`{other}`: expected auto, all-pairs or on-demand")),
+    }
+}
+
 pub fn run(args: Args) -> Result<()> {
     let device = ramdepth_model::device::device_with_precision(&args.device, &args.precision)
         .with_context(|| format!("--device {} --precision {}", args.device, args.precision))?;
@@ -73,7 +87,7 @@ pub fn run(args: Args) -> Result<()> {
     println!("| measurement | time | achieved | peak RSS |");
     println!("|---|---|---|---|");
     for s in args.inference.iter().filter(|s| *s != "none") {
-        print(&bench_inference(&config, &device, args.sources, args.iterations, size(s)?, args.repeats));
+        print(&bench_inference(&config, &device, args.sources, args.iterations, size(s)?, args.repeats, args.correlation));
     }
     if args.train != "none" {
         let name = ramdepth_model::device::DeviceName::parse(&args.device)?;
@@ -131,21 +145,25 @@ fn bench_inference(
     iterations: usize,
     (height, width): (usize, usize),
     repeats: usize,
+    correlation: CorrelationChoice,
 ) -> BenchResult {
     let model = config.init(device);
     let views = Views::random(sources, height, width, device);
+    let ops = ramdepth_model::Ops::for_device(device).with_correlation(correlation);
+    let infer = |iterations| model.forward_with(&views, iterations, ramdepth_model::Upsampling::LastOnly, &ops).depth().into_data();
     // Warm-up: first-use allocations and kernel selection.
-    let _ = model.infer(&views, 1).depth().into_data();
+    let _ = infer(1);
     reset_peak();
     let times: Vec<f64> = (0..repeats.max(1))
         .map(|_| {
             let start = Instant::now();
-            let _ = model.infer(&views, iterations).depth().into_data();
+            let _ = infer(iterations);
             start.elapsed().as_secs_f64()
         })
         .collect();
     let flops = forward_flops(config, height, width, sources, iterations, 1) as f64;
-    result(format!("inference {height}×{width}, {sources} sources, {iterations} iterations"), times, flops)
+    let read = if ops.on_demand_correlation(1, height / 8, width / 8) { "correlations on demand" } else { "all-pairs volume" };
+    result(format!("inference {height}×{width}, {sources} sources, {iterations} iterations, {read}"), times, flops)
 }
 
 /// One training step, on one device or data-parallel on several (one

@@ -28,6 +28,36 @@ pub fn lookup(volume: Tensor<2>, coords: Tensor<4>, offsets: Option<Tensor<4>>, 
     Tensor::from_data(TensorData::new(out, [b, z, h, w]), &device)
 }
 
+/// The lookup computed from the features instead of a volume, for f32
+/// inference on flex: `reference` (already divided by √F) and `source`
+/// `[B, h·w, F]` channels-last, `coords`, `offsets` as [`lookup`] →
+/// `[B, Z, h, w]`. Each sample is Σ over its corners of wₖ·⟨F₀(p), Fᵢ(qₖ)⟩,
+/// the value the volume's lookup reads at the same corners.
+pub fn lookup_features(reference: Tensor<3>, source: Tensor<3>, coords: Tensor<4>, offsets: Option<Tensor<4>>, grid: [usize; 3], radius: usize) -> Tensor<4> {
+    let device = coords.device();
+    let [b, h, w] = grid;
+    let f = reference.dims()[2];
+    let z = (2 * radius + 1) * (2 * radius + 1);
+    let (coords, reference, source) = (read_flex(coords), read_flex(reference), read_flex(source));
+    let offsets = offsets.map(read_flex);
+    let by_pixel = Window::new(grid, radius, f32s(&coords), offsets.as_ref().map(f32s)).read_features(f32s(&reference), f32s(&source), f);
+    Tensor::from_data(TensorData::new(transpose_samples(&by_pixel, b, h * w, z), [b, z, h, w]), &device)
+}
+
+/// ⟨a, b⟩ in eight running sums, so that the compiler can keep them in one
+/// SIMD register (a single running sum is a chain of dependent additions).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            lanes[l] += x[l] * y[l];
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
+}
+
 /// The lookup's sample positions on one batch's `[B, h, w]` grid: what the
 /// inference loop and the training op's forward and backward share.
 pub struct Window<'a> {
@@ -65,6 +95,24 @@ impl<'a> Window<'a> {
             y += o[(n * 2 * z + 2 * zi + 1) * hw + p];
         }
         Bilinear::new(x, y, self.w, self.h)
+    }
+
+    /// `[B, h·w, Z]` samples computed from `[B, h·w, F]` features (see
+    /// [`lookup_features`]): one task per pixel.
+    pub fn read_features(&self, reference: &[f32], source: &[f32], f: usize) -> Vec<f32> {
+        let (z, hw) = (self.samples(), self.h * self.w);
+        assert!(reference.len() == self.b * hw * f && source.len() == reference.len(), "features of another grid");
+        let mut out = vec![0f32; self.b * hw * z];
+        out.par_chunks_exact_mut(z).enumerate().for_each(|(k, samples)| {
+            let (n, p) = (k / hw, k % hw);
+            let r = &reference[k * f..][..f];
+            for (zi, value) in samples.iter_mut().enumerate() {
+                let s = self.sample(n, zi, p);
+                let wt = s.weights();
+                *value = s.sum(|c, i| dot(r, &source[(n * hw + i) * f..][..f]) * wt[c]);
+            }
+        });
+        out
     }
 
     /// `[B, Z, h, w]` samples of `volume` (`[B·h·w, h·w]`): one task per

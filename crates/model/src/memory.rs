@@ -35,7 +35,11 @@ pub fn estimate_bytes(cfg: &RamDepthConfig, height: usize, width: usize, sources
     let stem = cfg.stem_channels as u128;
     let per_view = (stem + c0) * full / 4 + c1 * full / 16 + (c2 + c3 + cfg.feature_dim as u128) * full / 64;
     let views = s + 2; // the sources, the reference through both encoders
-    let volume = b * s * p * p;
+                       // Inference above the threshold reads correlations on demand: one
+                       // chunk of sampled features instead of the volumes.
+    let on_demand =
+        work == Work::Inference && crate::correlation::volume_bytes(batch, height / SCALE, width / SCALE) > crate::correlation::ON_DEMAND_ABOVE_BYTES;
+    let volume = if on_demand { 4 * crate::correlation::ON_DEMAND_CHUNK_ELEMENTS as u128 } else { b * s * p * p };
     let z = cfg.samples() as u128;
     let gru_in = (cfg.hidden_dim + cfg.context_dim + cfg.motion_dim) as u128;
     let [k0, k1] = cfg.corr_dims.map(|c| c as u128);
@@ -107,13 +111,17 @@ mod tests {
     fn the_volume_dominates_large_inputs_and_training_costs_more() {
         let cfg = RamDepthConfig::paper();
         let small = estimate_bytes(&cfg, 384, 512, 4, 40, 1, Work::Inference);
-        let large = estimate_bytes(&cfg, 768, 1024, 4, 40, 1, Work::Inference);
-        // Four times the pixels, more than four times the memory: the
-        // volume grows with their square.
-        assert!(large > 4 * small, "{small} → {large}");
+        let large = estimate_bytes(&cfg, 576, 768, 4, 40, 1, Work::Inference);
+        // 2.25 times the pixels, more than 2.25 times the memory: below the
+        // on-demand threshold the volume grows with their square.
+        assert!(4 * large > 9 * small, "{small} → {large}");
         let train = estimate_bytes(&cfg, 384, 512, 4, 40, 1, Work::Training);
         assert!(train > 2 * small);
-        // 100000² pixels: (1.56·10⁸)² volume entries, 98 PB.
-        assert!(estimate_bytes(&cfg, 100_000, 100_000, 1, 1, 1, Work::Inference) > 1u128 << 56);
+        // 100000² pixels in training: (1.56·10⁸)² volume entries, 98 PB.
+        assert!(estimate_bytes(&cfg, 100_000, 100_000, 1, 1, 1, Work::Training) > 1u128 << 56);
+        // In inference above the threshold, on demand: linear in the pixels.
+        let photo = estimate_bytes(&cfg, 1200, 1600, 4, 40, 1, Work::Inference);
+        let double = estimate_bytes(&cfg, 2400, 1600, 4, 40, 1, Work::Inference);
+        assert!(double < 2 * photo + (1 << 20) && double > photo, "{photo} → {double}");
     }
 }

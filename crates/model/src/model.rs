@@ -7,7 +7,7 @@ use burn::tensor::activation::{relu, tanh};
 use burn::tensor::{Device, Tensor};
 
 use crate::config::RamDepthConfig;
-use crate::correlation::CorrelationVolume;
+use crate::correlation::Correlation;
 use crate::encoder::Encoder;
 use crate::geometry::{project, source_geometries, SCALE};
 use crate::offsets::OffsetHead;
@@ -214,13 +214,16 @@ impl RamDepth {
         let [b, _, h, w] = encoded.reference_features.dims();
         let device = encoded.reference_features.device();
         let geometry = source_geometries(&views.intrinsics, &views.poses, h, w);
-        let volumes: Vec<CorrelationVolume> =
-            encoded.source_features.iter().map(|fi| CorrelationVolume::new(encoded.reference_features.clone(), fi.clone())).collect();
+        // All pairs, as the paper, unless its volume would be large (photos
+        // at their own size): then only what each lookup reads.
+        let on_demand = ops.on_demand_correlation(b, h, w);
+        let volumes: Vec<Correlation> =
+            encoded.source_features.iter().map(|fi| Correlation::new(encoded.reference_features.clone(), fi.clone(), on_demand)).collect();
         // The upsampler's response to the reference output, once.
         let upsample_reference = self.upsample.as_ref().map(|u| u.reference_response(encoded.reference_output.clone(), ops));
         // Layers compute in the run's precision; the depth state is f32 at
         // any precision (16-bit floats step by 1/8 at depth 16): `precision`.
-        let mut step = ops.refinement(self, encoded.reference_output);
+        let mut step = ops.refinement(self, encoded.reference_output, on_demand);
 
         let mut depth = Part::Depth.cast(Tensor::<4>::zeros([b, 1, h, w], &device));
         let mut scores: Vec<Option<Tensor<1>>> = vec![None; n];
@@ -253,7 +256,7 @@ pub trait Refine {
     /// detached) from the projection `coords` `[B, h, w, 2]` of the current
     /// `depth` into the source of `volume`, the window read in `frame`
     /// (`None`: image axes).
-    fn step(&mut self, volume: &CorrelationVolume, coords: Tensor<4>, depth: Tensor<4>, frame: Option<&Frame>) -> (Tensor<4>, Tensor<1>);
+    fn step(&mut self, volume: &Correlation, coords: Tensor<4>, depth: Tensor<4>, frame: Option<&Frame>) -> (Tensor<4>, Tensor<1>);
     /// The hidden state `[B, hidden, h, w]`, for the upsampler.
     fn hidden(&self) -> Tensor<4>;
 }
@@ -283,7 +286,7 @@ impl<'a> PaperStep<'a> {
 }
 
 impl Refine for PaperStep<'_> {
-    fn step(&mut self, volume: &CorrelationVolume, coords: Tensor<4>, depth: Tensor<4>, frame: Option<&Frame>) -> (Tensor<4>, Tensor<1>) {
+    fn step(&mut self, volume: &Correlation, coords: Tensor<4>, depth: Tensor<4>, frame: Option<&Frame>) -> (Tensor<4>, Tensor<1>) {
         let (m, ops) = (self.model, &self.ops);
         let offsets = m.offsets.as_ref().zip(self.offsets.as_ref()).map(|(o, share)| o.forward(share, self.hidden.clone(), depth.clone(), ops));
         let offsets = match frame {

@@ -30,7 +30,7 @@ pub use ramdepth_kernels::Activation;
 
 use crate::batch_norm::BatchNorm2d;
 use crate::batch_sync::{BatchStatistics, SyncMember};
-use crate::correlation::CorrelationVolume;
+use crate::correlation::{Correlation, CorrelationVolume, FeatureCorrelation};
 use crate::encoder::Encoder;
 use crate::error::ModelError;
 use crate::model::{PaperStep, RamDepth, Refine};
@@ -70,6 +70,20 @@ pub struct Ops {
     path: Path,
     training: bool,
     sync: Option<SyncMember>,
+    correlation: CorrelationChoice,
+}
+
+/// How the refinement loop reads correlations ([`Ops::on_demand_correlation`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum CorrelationChoice {
+    /// The all-pairs volume, unless an inference's volume would be over
+    /// [`crate::correlation::ON_DEMAND_ABOVE_BYTES`].
+    #[default]
+    Auto,
+    /// Always the paper's all-pairs volume.
+    AllPairs,
+    /// Always on demand ([`crate::correlation::FeatureCorrelation`]).
+    OnDemand,
 }
 
 /// Whether the model uses oneDNN: installed, and not turned off with
@@ -125,7 +139,7 @@ impl Ops {
             (true, false) => Path::Flex,
             (true, true) => Path::FlexOnednn,
         };
-        Self { path, training: device.is_autodiff(), sync: None }
+        Self { path, training: device.is_autodiff(), sync: None, correlation: CorrelationChoice::Auto }
     }
 
     /// The fastest path for the features of a forward on `device`, in the
@@ -136,7 +150,7 @@ impl Ops {
 
     /// `path` on `device`, refused where it cannot run there.
     pub fn new(device: &Device, dtype: DType, path: Path) -> Result<Self, ModelError> {
-        let ops = Self { path, training: device.is_autodiff(), sync: None };
+        let ops = Self { path, training: device.is_autodiff(), sync: None, correlation: CorrelationChoice::Auto };
         if Self::available(device, dtype).contains(&ops) {
             return Ok(ops);
         }
@@ -153,7 +167,7 @@ impl Ops {
                 paths.push(Path::FlexOnednn);
             }
         }
-        paths.into_iter().map(|path| Self { path, training, sync: None }).collect()
+        paths.into_iter().map(|path| Self { path, training, sync: None, correlation: CorrelationChoice::Auto }).collect()
     }
 
     pub fn path(&self) -> Path {
@@ -162,6 +176,23 @@ impl Ops {
 
     pub fn training(&self) -> bool {
         self.training
+    }
+
+    /// These operations with correlations read as `choice` says.
+    pub fn with_correlation(self, choice: CorrelationChoice) -> Self {
+        Self { correlation: choice, ..self }
+    }
+
+    /// Whether a forward over `batch` items of `height`×`width` features
+    /// computes correlations on demand rather than as the all-pairs volume.
+    /// Automatically only in inference: a training step's crops are small,
+    /// and it stays on the paper's volume and its fast backward.
+    pub fn on_demand_correlation(&self, batch: usize, height: usize, width: usize) -> bool {
+        match self.correlation {
+            CorrelationChoice::AllPairs => false,
+            CorrelationChoice::OnDemand => true,
+            CorrelationChoice::Auto => !self.training && crate::correlation::volume_bytes(batch, height, width) > crate::correlation::ON_DEMAND_ABOVE_BYTES,
+        }
     }
 
     /// These operations as replica `member` of data-parallel training:
@@ -366,6 +397,19 @@ impl Ops {
         }
     }
 
+    /// The lookup of correlations computed from the features
+    /// ([`crate::correlation::FeatureCorrelation`]): one loop over the
+    /// samples for f32 inference on flex, else burn's operations.
+    pub fn lookup_features(&self, features: &FeatureCorrelation, coords: Tensor<4>, offsets: Option<Tensor<4>>, radius: usize) -> Tensor<4> {
+        match (self.flex(), self.training) {
+            (true, false) => {
+                let grid = [features.batch, features.height, features.width];
+                lookup::lookup_features(features.reference.clone(), features.source.clone(), coords, offsets, grid, radius)
+            }
+            _ => features.lookup(coords, offsets, radius),
+        }
+    }
+
     /// The convex combination of the 3×3 neighbours of `depth` with the
     /// softmax of `scale · mask`.
     pub fn convex_combination(&self, mask: Tensor<4>, depth: Tensor<4>, scale: f32) -> Tensor<4> {
@@ -391,9 +435,11 @@ impl Ops {
 
     /// The refinement step the model's loop drives; with oneDNN in
     /// inference, channels-last in buffers kept across iterations.
-    pub fn refinement<'a>(&self, model: &'a RamDepth, reference_output: Tensor<4>) -> Box<dyn Refine + 'a> {
-        // The channels-last step reads its window in image axes only.
-        if self.onednn() && !self.training && model.window == crate::window::Window::Image {
+    /// The refinement step: channels-last where it can run (oneDNN, inference,
+    /// image-axes window, an all-pairs volume), else the paper's modules.
+    pub fn refinement<'a>(&self, model: &'a RamDepth, reference_output: Tensor<4>, on_demand: bool) -> Box<dyn Refine + 'a> {
+        // The channels-last step reads its window in image axes only, from a volume.
+        if self.onednn() && !self.training && model.window == crate::window::Window::Image && !on_demand {
             if let Some(step) = ChannelsLast::new(model, &reference_output) {
                 return Box::new(step);
             }
@@ -578,8 +624,9 @@ impl ChannelsLast {
 }
 
 impl Refine for ChannelsLast {
-    fn step(&mut self, volume: &CorrelationVolume, coords: Tensor<4>, depth: Tensor<4>, frame: Option<&crate::window::Frame>) -> (Tensor<4>, Tensor<1>) {
+    fn step(&mut self, volume: &Correlation, coords: Tensor<4>, depth: Tensor<4>, frame: Option<&crate::window::Frame>) -> (Tensor<4>, Tensor<1>) {
         assert!(frame.is_none(), "the channels-last step reads its window in image axes only (Ops::refinement)");
+        let volume = volume.volume().expect("the channels-last step reads an all-pairs volume (Ops::refinement)");
         let [b, h, w] = self.grid;
         let (coords, depth, volume) = (read_flex(coords), read_flex(depth), read_flex(volume.volume.clone()));
         let (delta, scores) = self.step.step(f32s(&coords), f32s(&depth), f32s(&volume));
@@ -619,8 +666,11 @@ mod tests {
     fn the_choice_follows_device_precision_and_autodiff() {
         #[allow(deprecated)]
         let ndarray = Device::ndarray();
-        assert_eq!(Ops::choose(&ndarray, DType::F32), Ops { path: Path::Burn, training: false, sync: None });
-        assert_eq!(Ops::choose(&ndarray.clone().autodiff(), DType::F32), Ops { path: Path::Burn, training: true, sync: None });
+        assert_eq!(Ops::choose(&ndarray, DType::F32), Ops { path: Path::Burn, training: false, sync: None, correlation: CorrelationChoice::Auto });
+        assert_eq!(
+            Ops::choose(&ndarray.clone().autodiff(), DType::F32),
+            Ops { path: Path::Burn, training: true, sync: None, correlation: CorrelationChoice::Auto }
+        );
         assert_eq!(Ops::choose(&Device::flex(), DType::BF16).path(), Path::Burn, "the kernels are f32");
         let flex = Ops::choose(&Device::flex().autodiff(), DType::F32);
         assert!(flex.training() && flex.path() != Path::Burn);
