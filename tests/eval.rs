@@ -101,6 +101,16 @@ fn a_posed_dataset_takes_scene_names_or_all_and_refuses_list_names() {
         let text = ramdepth_train::error::one_line(&e);
         assert!(text.contains(&format!("no `{list}` list")) && text.contains("video"), "{text}");
     }
+    // Training takes scenes by name too: one trained on, the other
+    // validated on. Posed photos have no evaluation protocol whose scenes
+    // a validation split could leak into, so none is refused.
+    let other = std::fs::read_dir(&root).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).max().unwrap();
+    let mut run = ramdepth_tests::training_config(dir.path(), &root, "posed", 1, 1);
+    (run.data.kind, run.data.generate, run.data.train_split, run.data.val_split) =
+        (ramdepth_train::config::DatasetKind::Posed, None, scene.clone(), other.clone());
+    let (train, val) = ramdepth_train::data::open_splits(&run.data).unwrap();
+    let scenes = |d: &dyn MultiViewDataset| ramdepth_train::data::scene_names(d);
+    assert_eq!((scenes(&*train), scenes(&*val)), (vec![scene], vec![other]));
 }
 
 #[test]

@@ -308,12 +308,14 @@ pub type Dataset = Arc<dyn MultiViewDataset>;
 /// The `val_split` that validates on scenes held out of the training split.
 pub const HOLDOUT: &str = "holdout";
 
-/// The split a dataset's evaluation protocol reports (configs/eval/).
-pub fn protocol_split(kind: DatasetKind) -> &'static str {
+/// The split a dataset's evaluation protocol reports (configs/eval/);
+/// posed photos have none: which of a user's own scenes are held out for
+/// evaluation is theirs to say (scene names in the splits).
+pub fn protocol_split(kind: DatasetKind) -> Option<&'static str> {
     match kind {
-        DatasetKind::Blendedmvs => "val",
-        DatasetKind::Dtu | DatasetKind::Tartanair | DatasetKind::Unreal => "test",
-        DatasetKind::Posed => "all",
+        DatasetKind::Blendedmvs => Some("val"),
+        DatasetKind::Dtu | DatasetKind::Tartanair | DatasetKind::Unreal => Some("test"),
+        DatasetKind::Posed => None,
     }
 }
 
@@ -345,8 +347,7 @@ pub fn open_splits(data: &DataSection) -> Result<(Dataset, Dataset), TrainError>
     } else {
         (open_dataset(data, &data.train_split)?, open_dataset(data, &data.val_split)?)
     };
-    if data.generate.is_none() && !data.validate_on_eval_scenes {
-        let protocol = protocol_split(data.kind);
+    if let (None, false, Some(protocol)) = (&data.generate, data.validate_on_eval_scenes, protocol_split(data.kind)) {
         // A dataset without the protocol's split has nothing to leak into.
         if let Ok(eval) = open_dataset(data, protocol) {
             let eval = scene_names(&*eval);
