@@ -30,7 +30,12 @@ fn ramdepth() -> Command {
 /// A 30-step run `name` with its runs in `dir` and its config at
 /// `dir/<config_name>`, on the shared generated data.
 fn write_config_as(dir: &Path, name: &str, config_name: &str) -> PathBuf {
-    let mut config = ramdepth_tests::training_config(&dir.join("runs"), &whole().data, name, 30, 2);
+    write_run_config(dir, &whole().data, name, config_name)
+}
+
+/// The 30-step run `name` on the data at `data`, written to `dir/<config_name>`.
+fn write_run_config(dir: &Path, data: &Path, name: &str, config_name: &str) -> PathBuf {
+    let mut config = ramdepth_tests::training_config(&dir.join("runs"), data, name, 30, 2);
     config.train.val_every = 5;
     let path = dir.join(config_name);
     std::fs::create_dir_all(path.parent().unwrap()).unwrap();
@@ -56,10 +61,7 @@ fn whole() -> &'static Whole {
     WHOLE.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
         let data = dir.path().join("data");
-        let mut config = ramdepth_tests::training_config(&dir.path().join("runs"), &data, "whole", 30, 2);
-        config.train.val_every = 5;
-        let path = dir.path().join("whole.toml");
-        std::fs::write(&path, config.to_toml()).unwrap();
+        let path = write_run_config(dir.path(), &data, "whole", "whole.toml");
         run_to_end(&path, false);
         Whole { dir, data, config: path }
     })
