@@ -56,8 +56,8 @@ fn resident_mib() -> f64 {
 #[test]
 fn the_memory_estimate_covers_the_measured_peak() {
     use burn::module::Module;
-    use ramdepth_model::memory::{estimate_bytes, Work};
     use ramdepth_model::Upsampling;
+    use ramdepth_runtime::memory::{estimate_bytes, Work};
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let cases = [
         ("tiny, training, 192×256, 2 sources, 8 iterations", RamDepthConfig::tiny(), 192, 256, 2, 8, Work::Training),

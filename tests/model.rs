@@ -138,8 +138,8 @@ fn flop_count_matches_the_published_work() {
     // docs/model.md ("Cost") gives 0.95 TFLOP (384×512) and 2.2 TFLOP
     // (576×768) for 4 sources and 40 iterations.
     let paper = RamDepthConfig::paper();
-    let small = ramdepth_model::flops::forward_flops(&paper, 384, 512, 4, 40, 1) as f64 / 1e12;
-    let large = ramdepth_model::flops::forward_flops(&paper, 576, 768, 4, 40, 1) as f64 / 1e12;
+    let small = ramdepth_runtime::flops::forward_flops(&paper, 384, 512, 4, 40, 1) as f64 / 1e12;
+    let large = ramdepth_runtime::flops::forward_flops(&paper, 576, 768, 4, 40, 1) as f64 / 1e12;
     assert!((small - 0.95).abs() < 0.01, "{small}");
     assert!((large - 2.2).abs() < 0.01, "{large}");
 }

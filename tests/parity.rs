@@ -7,6 +7,7 @@
 //! within 1e-5 relative; each gradient within 1e-3 relative L2 error.
 
 use burn::tensor::{DType, Device, Tensor};
+use ramdepth_kernels::onednn;
 use ramdepth_model::geometry::{project, source_geometries};
 use ramdepth_model::{Ops, RamDepth, Upsampling, Views};
 use ramdepth_tests::{fixture_model, fixture_views, for_each_device, host, max_abs_error, relative_l2, Fixture};
@@ -103,9 +104,10 @@ fn training_step_matches_fixture() {
 /// flex tests above ran on it: it must have loaded.
 #[test]
 fn onednn_loads_where_required() {
-    if ramdepth_model::ops::onednn_required() {
-        assert!(ramdepth_model::ops::onednn_enabled(), "{}", ramdepth_model::ops::onednn_status());
-        println!("convolutions: {}", ramdepth_model::ops::onednn_status());
+    ramdepth_tests::configure_onednn();
+    if ramdepth_tests::onednn_required() {
+        assert!(onednn::available(), "{}", onednn::status());
+        println!("convolutions: {}", onednn::status());
         let paths = Ops::available(&Device::flex(), DType::F32);
         assert!(paths.iter().any(|o| o.path() == ramdepth_model::Path::FlexOnednn), "the oneDNN path is among those tested");
     }

@@ -2,7 +2,8 @@
 //! global pool, which must not be started before it runs).
 
 use burn::tensor::{Device, Distribution, Tensor};
-use ramdepth_model::{join_cpu_pool, RamDepthConfig};
+use ramdepth_model::RamDepthConfig;
+use ramdepth_runtime::join_cpu_pool;
 use ramdepth_tests::random_views;
 
 #[test]

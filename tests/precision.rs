@@ -37,7 +37,7 @@ fn bf16_training_runs_in_bf16_and_learns() {
     // the 256 up to which bf16 holds integers, yet the prediction agrees
     // with the same weights run in f32 (on ndarray) to bf16's precision.
     let ckpt = report.run_dir.join("checkpoints").join(ramdepth_train::checkpoint::step_name(40));
-    let f32_device = ramdepth_model::device_by_name("ndarray").unwrap();
+    let f32_device = ramdepth_runtime::device_by_name("ndarray").unwrap();
     let (half, _) = ramdepth_apps::interchange::load_model(&ckpt, None, &device).unwrap();
     // ndarray has no bf16: hand it the weights converted to f32.
     let mut full = ramdepth_model::RamDepthConfig::tiny().init(&f32_device);
@@ -55,9 +55,9 @@ fn bf16_training_runs_in_bf16_and_learns() {
     assert!(err < 0.03, "bf16 inference differs from f32 by {err:.4} (relative L2)");
 
     // Once used, the device keeps its precision: asking for another is refused.
-    let e = ramdepth_model::device::device_with_precision("flex", "f32").unwrap_err().to_string();
+    let e = ramdepth_runtime::device::device_with_precision("flex", "f32").unwrap_err().to_string();
     assert!(e.contains("before anything runs"), "{e}");
-    assert!(ramdepth_model::device::device_with_precision("flex", "f64").unwrap_err().to_string().contains("unknown precision"));
+    assert!(ramdepth_runtime::device::device_with_precision("flex", "f64").unwrap_err().to_string().contains("unknown precision"));
 }
 
 /// The precision policy (`ramdepth_model::precision`) on a bf16 device:
@@ -68,7 +68,7 @@ fn bf16_training_runs_in_bf16_and_learns() {
 fn the_policy_keeps_geometry_depth_scores_and_loss_in_f32() {
     let _serial = one_thread();
     use ramdepth_model::geometry::{project, source_geometries};
-    let device = ramdepth_model::device::device_with_precision("flex", "bf16").unwrap().autodiff();
+    let device = ramdepth_runtime::device::device_with_precision("flex", "bf16").unwrap().autodiff();
     let model = ramdepth_model::RamDepthConfig::tiny().init(&device);
     let views = ramdepth_tests::random_views(2, 64, 80, &device);
     let ops = ramdepth_model::Ops::choose(&device, DType::BF16);
@@ -119,7 +119,7 @@ fn bf16_depth_on_the_fixture_is_within_its_stated_accuracy() {
             param.map(|t| t.cast(FloatDType::BF16))
         }
     }
-    let device = ramdepth_model::device::device_with_precision("flex", "bf16").unwrap();
+    let device = ramdepth_runtime::device::device_with_precision("flex", "bf16").unwrap();
     // The fixture's f32 weights and inputs, rounded to bf16.
     let model = ramdepth_tests::fixture_model(&fx, &device).map(&mut ToBf16);
     let v = ramdepth_tests::fixture_views(&fx, &device);
@@ -145,7 +145,7 @@ fn bf16_depth_on_the_fixture_is_within_its_stated_accuracy() {
 fn updates_below_bf16_resolution_reach_the_master_weights() {
     let _serial = one_thread();
     use burn::optim::{AdamWConfig, GradientsParams};
-    let device = ramdepth_model::device::device_with_precision("flex", "bf16").unwrap().autodiff();
+    let device = ramdepth_runtime::device::device_with_precision("flex", "bf16").unwrap().autodiff();
     let model = ramdepth_model::RamDepthConfig::tiny().init(&device);
     let weight = |m: &ramdepth_model::RamDepth| m.feature_encoder.stem.conv.weight.val();
     assert_eq!(weight(&model).dtype(), DType::F32);
@@ -211,7 +211,7 @@ fn bf16_convolutions_and_their_gradients_agree_with_f32() {
     use burn::tensor::ops::ConvOptions;
     use burn::tensor::{Distribution, Tensor};
     use ramdepth_tests::{host, relative_l2};
-    let device = ramdepth_model::device::device_with_precision("flex", "bf16").unwrap().autodiff();
+    let device = ramdepth_runtime::device::device_with_precision("flex", "bf16").unwrap().autodiff();
     device.seed(7);
     let conv = Conv2dConfig::new([8, 16], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)).init(&device);
     let conv = ramdepth_model::precision::master_weights(conv);

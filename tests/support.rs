@@ -110,7 +110,7 @@ pub fn devices() -> Vec<(&'static str, Device)> {
     if cfg!(feature = "cuda") {
         names.push("cuda");
     }
-    names.into_iter().map(|n| (n, ramdepth_model::device_by_name(n).unwrap())).collect()
+    names.into_iter().map(|n| (n, ramdepth_runtime::device_by_name(n).unwrap())).collect()
 }
 
 /// Runs `check` on every device of [`devices`] with every path the model's
@@ -120,6 +120,7 @@ pub fn devices() -> Vec<(&'static str, Device)> {
 /// the device and the path; under autodiff it makes its `Ops` with
 /// `Ops::new(&device.autodiff(), ..)`.
 pub fn for_each_device(mut check: impl FnMut(&str, Device, ramdepth_model::Path)) {
+    configure_onednn();
     for (name, device) in devices() {
         for ops in ramdepth_model::Ops::available(&device, burn::tensor::DType::F32) {
             check(&format!("{name} ({})", ops.path().name()), device.clone(), ops.path());
@@ -333,6 +334,25 @@ pub fn state_dict(model: &ramdepth_model::RamDepth) -> Vec<(String, Vec<f32>, Ve
         .collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));
     out
+}
+
+/// oneDNN configured as the test run's environment asks: the library file
+/// `RAMDEPTH_ONEDNN_LIBRARY` names, if any (the re-run of
+/// [`rerun_with_onednn3`] sets it). Call it before anything runs on flex in
+/// a test that the re-run repeats.
+pub fn configure_onednn() {
+    use ramdepth_kernels::onednn;
+    let settings = onednn::Settings { library: std::env::var_os("RAMDEPTH_ONEDNN_LIBRARY").map(Into::into), ..Default::default() };
+    if let Err(current) = onednn::configure(settings.clone()) {
+        panic!("oneDNN was configured as {current:?} before this test could ask for {settings:?}");
+    }
+}
+
+/// Whether the run requires oneDNN (`RAMDEPTH_REQUIRE_ONEDNN=1`, which
+/// `.ci/run` sets after installing it): its tests then fail instead of
+/// being skipped where the library does not load.
+pub fn onednn_required() -> bool {
+    std::env::var("RAMDEPTH_REQUIRE_ONEDNN").is_ok_and(|v| v == "1")
 }
 
 /// Re-runs this test binary's tests matching `filter` against oneDNN 3.x,

@@ -54,8 +54,8 @@ fn stage_profile() {
     let [_, _, c, hh, ww] = views.sources.dims();
     let all = Tensor::cat(vec![views.reference.clone(), views.sources.clone().reshape([b * n, c, hh, ww])], 0);
     let ops = Ops::choose(&device, DType::F32);
-    let features = timed(&mut t[0], || ops.encode(&model.feature_encoder, all));
-    let reference_output = timed(&mut t[1], || ops.encode(&model.reference_encoder, views.reference.clone()));
+    let features = timed(&mut t[0], || model.feature_encoder.encode(all, &ops));
+    let reference_output = timed(&mut t[1], || model.reference_encoder.encode(views.reference.clone(), &ops));
     let [_, f, h, w] = features.dims();
     let f0 = features.clone().slice_dim(0, 0..b);
     let geometry = source_geometries(&views.intrinsics, &views.poses, h, w);
@@ -372,7 +372,8 @@ fn upsample_train_profile() {
     let alone = |composed: bool| {
         let start = Instant::now();
         let path = if composed { Path::Burn } else { Path::Flex };
-        let y = Ops::new(&device, DType::F32, path).unwrap().convex_combination(mask.clone(), depth.clone(), 0.25);
+        let composition = |mask: Tensor<4>, depth| ramdepth_model::upsample::convex_combination_composed(mask.mul_scalar(0.25), depth);
+        let y = Ops::new(&device, DType::F32, path).unwrap().convex_combination(mask.clone(), depth.clone(), 0.25, composition);
         let grads = (y.clone() * y).sum().backward();
         let _ = mask.grad(&grads).unwrap().into_data();
         start.elapsed().as_secs_f64()

@@ -23,6 +23,8 @@ pub enum AppError {
     Data(#[from] DataError),
     #[error(transparent)]
     Model(#[from] ramdepth_model::ModelError),
+    #[error(transparent)]
+    Runtime(#[from] ramdepth_runtime::RuntimeError),
     /// A weights file whose keys or shapes are not the model's.
     #[error(transparent)]
     Weights(#[from] WeightsError),

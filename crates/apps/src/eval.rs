@@ -171,8 +171,8 @@ impl EvalConfig {
                 return Err(err(format!("data.keyframe_distance must be a finite distance ≥ 0, not {k}")));
             }
         }
-        if !ramdepth_model::device::DEVICE_NAMES.contains(&config.device.as_str()) {
-            return Err(err(format!("device: unknown device `{}` (expected one of {:?})", config.device, ramdepth_model::device::DEVICE_NAMES)));
+        if !ramdepth_runtime::device::DEVICE_NAMES.contains(&config.device.as_str()) {
+            return Err(err(format!("device: unknown device `{}` (expected one of {:?})", config.device, ramdepth_runtime::device::DEVICE_NAMES)));
         }
         Ok(config)
     }

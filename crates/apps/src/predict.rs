@@ -172,11 +172,18 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
     let (w, h) = inference_size(width, height).unwrap_or((width, height));
     let sources = options.sources.max(options.candidates);
     let config = options.model_config.clone().unwrap_or_else(ramdepth_model::RamDepthConfig::paper);
-    let need =
-        ramdepth_model::memory::estimate_bytes(&config, h / 8 * 8, w / 8 * 8, sources, options.cycles * sources, 1, ramdepth_model::memory::Work::Inference);
+    let need = ramdepth_runtime::memory::estimate_bytes(
+        &config,
+        h / 8 * 8,
+        w / 8 * 8,
+        sources,
+        options.cycles * sources,
+        1,
+        ramdepth_runtime::memory::Work::Inference,
+    );
     // The host's free memory bounds a CPU prediction only.
-    if options.max_memory.is_some() || ramdepth_model::device::is_cpu(device) {
-        ramdepth_model::memory::check(format!("predicting at {w}×{h} with {sources} sources"), need, options.max_memory)?;
+    if options.max_memory.is_some() || ramdepth_runtime::device::is_cpu(device) {
+        ramdepth_runtime::memory::check(format!("predicting at {w}×{h} with {sources} sources"), need, options.max_memory)?;
     }
     let depth_dir = out.join("depth");
     std::fs::create_dir_all(&depth_dir).map_err(AppError::io("creating", &depth_dir))?;

@@ -8,9 +8,9 @@ use anyhow::{Context, Result};
 use burn::module::Module;
 use burn::optim::AdamWConfig;
 use burn::tensor::{Device, Distribution, Tensor};
-use ramdepth_model::flops::forward_flops;
 use ramdepth_model::ops::CorrelationChoice;
 use ramdepth_model::{RamDepth, RamDepthConfig, Views};
+use ramdepth_runtime::flops::forward_flops;
 use ramdepth_train::replicas::{step_gradients, StepGradients};
 use ramdepth_train::trainer::Batch;
 
@@ -70,7 +70,7 @@ fn parse_correlation(s: &str) -> std::result::Result<CorrelationChoice, String> 
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let device = ramdepth_model::device::device_with_precision(&args.device, &args.precision)
+    let device = ramdepth_runtime::device::device_with_precision(&args.device, &args.precision)
         .with_context(|| format!("--device {} --precision {}", args.device, args.precision))?;
     let config = RamDepthConfig::preset(&args.model).with_context(|| format!("unknown model preset `{}`", args.model))?;
     println!(
@@ -81,7 +81,7 @@ pub fn run(args: Args) -> Result<()> {
         args.repeats,
         ramdepth_model::ops::path_note(&device)
     );
-    if let Some(note) = ramdepth_model::device::precision_note(&args.device, &args.precision) {
+    if let Some(note) = ramdepth_runtime::device::precision_note(&args.device, &args.precision) {
         println!("note: {note}");
     }
     println!("| measurement | time | achieved | peak RSS |");
@@ -90,12 +90,13 @@ pub fn run(args: Args) -> Result<()> {
         print(&bench_inference(&config, &device, args.sources, args.iterations, size(s)?, args.repeats, args.correlation));
     }
     if args.train != "none" {
-        let name = ramdepth_model::device::DeviceName::parse(&args.device)?;
+        let name = ramdepth_runtime::device::DeviceName::parse(&args.device)?;
         let mut devices = vec![device.clone()];
         for i in 1..args.devices {
             let other = name.offset(i);
-            devices
-                .push(ramdepth_model::device::device_with_precision(&other, &args.precision).with_context(|| format!("--devices {}: {other}", args.devices))?);
+            devices.push(
+                ramdepth_runtime::device::device_with_precision(&other, &args.precision).with_context(|| format!("--devices {}: {other}", args.devices))?,
+            );
         }
         print(&bench_train_step(&config, &devices, args.sources, args.iterations, size(&args.train)?, args.repeats)?);
     }
@@ -162,7 +163,7 @@ fn bench_inference(
         })
         .collect();
     let flops = forward_flops(config, height, width, sources, iterations, 1) as f64;
-    let read = if ops.on_demand_correlation(1, height / 8, width / 8) { "correlations on demand" } else { "all-pairs volume" };
+    let read = if ramdepth_model::correlation::reads_on_demand(&ops, 1, height / 8, width / 8) { "correlations on demand" } else { "all-pairs volume" };
     result(format!("inference {height}×{width}, {sources} sources, {iterations} iterations, {read}"), times, flops)
 }
 

@@ -1,6 +1,7 @@
 use anyhow::{Context, Result};
 use burn::tensor::{Tensor, TensorData};
-use ramdepth_model::{device_by_name, RamDepthConfig, Views};
+use ramdepth_model::{RamDepthConfig, Views};
+use ramdepth_runtime::device_by_name;
 
 #[derive(clap::Args)]
 pub struct Args {

@@ -25,7 +25,7 @@ pub fn run(args: Args) -> Result<()> {
         .as_deref()
         .map(|m| ramdepth_model::RamDepthConfig::preset(m).with_context(|| format!("--model: unknown preset `{m}` (expected tiny or paper)")))
         .transpose()?;
-    let device = ramdepth_model::device_by_name("flex")?;
+    let device = ramdepth_runtime::device_by_name("flex")?;
     let (model, config) = load_model(&args.checkpoint, expected.as_ref(), &device).context("loading the weights")?;
     for path in export(&model, &config, &args.out).context("exporting")? {
         println!("written {}", path.display());

@@ -60,10 +60,10 @@ fn main() {
     if std::env::var_os("BURN_DEVICE").is_none() {
         std::env::set_var("BURN_DEVICE", "flex");
     }
-    let _ = ramdepth_model::ops::onednn_enabled();
+    configure_onednn();
     // Before anything runs: the main thread then works in the CPU pool
     // instead of waiting on it.
-    ramdepth_model::device::join_cpu_pool();
+    ramdepth_runtime::device::join_cpu_pool();
     let result = match cli.command {
         Command::Demo(args) => demo::run(args),
         Command::Bench(args) => bench::run(args),
@@ -83,4 +83,18 @@ fn main() {
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }
+}
+
+/// oneDNN as the environment asks, before its first use: `RAMDEPTH_ONEDNN=0`
+/// (or `off`) runs the model's own convolutions, `RAMDEPTH_ONEDNN_LIBRARY`
+/// names the one library file to load. The libraries read no environment;
+/// this is where the binary hands it to them. Loads oneDNN now, while this
+/// is the only thread.
+fn configure_onednn() {
+    use ramdepth_kernels::onednn;
+    let disabled = std::env::var("RAMDEPTH_ONEDNN").is_ok_and(|v| v == "0" || v.eq_ignore_ascii_case("off"));
+    let library = std::env::var_os("RAMDEPTH_ONEDNN_LIBRARY").map(Into::into);
+    // The first call: nothing can have fixed the settings yet.
+    let _ = onednn::configure(onednn::Settings { disabled, library });
+    let _ = onednn::available();
 }

@@ -98,7 +98,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     let max_memory = args
         .max_memory
-        .map(|g| ramdepth_model::memory::gib_to_bytes(g).with_context(|| format!("--max-memory {g}: expected a positive number of GiB")))
+        .map(|g| ramdepth_runtime::memory::gib_to_bytes(g).with_context(|| format!("--max-memory {g}: expected a positive number of GiB")))
         .transpose()?;
     let outputs = outputs(&args.formats)?;
     let size = args.size.as_deref().map(size).transpose().context("--size")?;

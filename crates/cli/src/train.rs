@@ -91,7 +91,7 @@ pub fn run(args: Args) -> Result<()> {
         config.run_dir().display()
     );
     info!("operations: {}", ramdepth_model::ops::path_note(&inner));
-    if let Some(note) = ramdepth_model::device::precision_note(&config.device, config.precision.as_str()) {
+    if let Some(note) = ramdepth_runtime::device::precision_note(&config.device, config.precision.as_str()) {
         tracing::warn!("{note}");
     }
     // With --init the starting point is those weights, not an untrained model.

@@ -39,8 +39,8 @@ impl Weights {
 /// The device `name` computing in `precision`, with a warning where that
 /// precision is slow there (bf16 on a CPU).
 pub fn precision_device(name: &str, precision: &str) -> Result<burn::tensor::Device> {
-    let device = ramdepth_model::device::device_with_precision(name, precision).with_context(|| format!("--device {name} --precision {precision}"))?;
-    if let Some(note) = ramdepth_model::device::precision_note(name, precision) {
+    let device = ramdepth_runtime::device::device_with_precision(name, precision).with_context(|| format!("--device {name} --precision {precision}"))?;
+    if let Some(note) = ramdepth_runtime::device::precision_note(name, precision) {
         tracing::warn!("{note}");
     }
     Ok(device)

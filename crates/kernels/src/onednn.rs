@@ -1,7 +1,10 @@
 //! oneDNN's convolutions, loaded at run time where oneDNN 3.x
 //! (`libdnnl.so.3`: PyPI's `onednn-cpu-gomp`, most distributions) or 2.x
 //! (`libdnnl.so.2`: Debian/Ubuntu's `apt-get install libdnnl2`) is
-//! installed; `RAMDEPTH_ONEDNN_LIBRARY` names another file to load.
+//! installed, or the file that [`Settings::library`] names. What to load,
+//! and whether to use it at all, is configuration ([`configure`]): this
+//! crate reads no environment variables (the `ramdepth` binary maps
+//! `RAMDEPTH_ONEDNN` and `RAMDEPTH_ONEDNN_LIBRARY` onto it).
 //!
 //! Why: oneDNN is what PyTorch's CPU convolutions run on, and its JIT
 //! kernels are faster than the GEMM-based convolutions of `shifted_conv`
@@ -418,8 +421,45 @@ unsafe impl Send for Runtime {}
 
 static RUNTIME: OnceLock<Option<Mutex<Runtime>>> = OnceLock::new();
 
+/// Whether oneDNN is used and which file is loaded.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Settings {
+    /// Never load oneDNN: the model runs on the crate's own convolutions.
+    pub disabled: bool,
+    /// The one library file to try; by default oneDNN 3.x and 2.x by their
+    /// sonames (a wrong path shows as oneDNN not found).
+    pub library: Option<std::path::PathBuf>,
+}
+
+static SETTINGS: OnceLock<Settings> = OnceLock::new();
+
+/// Sets how oneDNN is found, once, before its first use. Refused, with the
+/// settings in force, once they are fixed: by an earlier call or by oneDNN
+/// having been looked up with the defaults.
+pub fn configure(settings: Settings) -> Result<(), Settings> {
+    let mut taken = false;
+    let current = SETTINGS.get_or_init(|| {
+        taken = true;
+        settings.clone()
+    });
+    if taken || *current == settings {
+        Ok(())
+    } else {
+        Err(current.clone())
+    }
+}
+
+/// The settings in force (the defaults unless [`configure`]d).
+pub fn settings() -> &'static Settings {
+    SETTINGS.get_or_init(Settings::default)
+}
+
 /// Why oneDNN is not in use, if it is not (for `ramdepth bench` and the docs).
 pub fn status() -> String {
+    let settings = settings();
+    if settings.disabled {
+        return "oneDNN turned off; the model's own convolutions".into();
+    }
     match runtime() {
         Some(rt) => {
             let rt = rt.lock().unwrap_or_else(|e| e.into_inner());
@@ -427,17 +467,17 @@ pub fn status() -> String {
             let v = unsafe { &*(rt.api.dnnl_version)() };
             format!("oneDNN {}.{}.{}", v.major, v.minor, v.patch)
         }
-        None => match std::env::var_os("RAMDEPTH_ONEDNN_LIBRARY") {
-            Some(path) => format!("oneDNN not loaded from RAMDEPTH_ONEDNN_LIBRARY={}; the model's own convolutions", path.to_string_lossy()),
+        None => match &settings.library {
+            Some(path) => format!("oneDNN not loaded from {}; the model's own convolutions", path.display()),
             None => "oneDNN not found (libdnnl.so.3 or libdnnl.so.2); the model's own convolutions".into(),
         },
     }
 }
 
-/// Whether oneDNN is installed and loaded (loading it on the first call).
-/// Whether the model uses it is the model's choice, not this crate's.
+/// Whether oneDNN is in use: not turned off, installed and loaded (loading
+/// it on the first call). Whether the model uses it is the model's choice.
 pub fn available() -> bool {
-    runtime().is_some()
+    !settings().disabled && runtime().is_some()
 }
 
 fn runtime() -> Option<&'static Mutex<Runtime>> {
@@ -455,12 +495,11 @@ fn runtime() -> Option<&'static Mutex<Runtime>> {
 /// `ramdepth` binary does, first thing in `main`.
 pub const RECOMMENDED_GOMP_SPINCOUNT: &str = "10000";
 
-/// The library files tried, in order: the one `RAMDEPTH_ONEDNN_LIBRARY`
-/// names if it is set (and no other: a wrong path shows as oneDNN not
-/// found), else oneDNN 3.x and 2.x by their sonames.
+/// The library files tried, in order: the configured one if there is one
+/// (and no other), else oneDNN 3.x and 2.x by their sonames.
 fn candidates() -> Vec<std::ffi::OsString> {
-    match std::env::var_os("RAMDEPTH_ONEDNN_LIBRARY") {
-        Some(path) => vec![path],
+    match &settings().library {
+        Some(path) => vec![path.clone().into_os_string()],
         None => ["libdnnl.so.3", "libdnnl.so.2"].map(Into::into).to_vec(),
     }
 }

@@ -6,10 +6,11 @@
 //! ways and running statistics evolve as in the reference implementation.
 
 use burn::module::{Module, Param, RunningState};
+use burn::nn::conv::Conv2d;
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
-use crate::ops::Ops;
+use crate::ops::{conv_weights, Activation, ConvWeights, InferenceStatistics, Ops};
 use crate::precision::like;
 
 #[derive(Module, Debug)]
@@ -38,7 +39,14 @@ impl BatchNorm2d {
     /// (and the running statistics updated), the running ones otherwise.
     pub fn forward(&self, x: Tensor<4>, then_relu: bool, ops: &Ops) -> Tensor<4> {
         if !ops.training() {
-            return ops.batch_norm_inference(self, x, then_relu);
+            let stats = InferenceStatistics {
+                gamma: self.weight.val(),
+                beta: self.bias.val(),
+                mean: self.running_mean.value_sync(),
+                var: self.running_var.value_sync(),
+                epsilon: self.epsilon,
+            };
+            return ops.batch_norm_inference(x, stats, || self.inference_affine(), then_relu);
         }
         let y = self.forward_train(x, ops);
         if then_relu {
@@ -46,6 +54,20 @@ impl BatchNorm2d {
         } else {
             y
         }
+    }
+
+    /// BN(conv(x)), then a ReLU if `then_relu`. In inference the seam may
+    /// run the three as one kernel, this BatchNorm folded into the
+    /// convolution ([`Ops::conv_affine`]).
+    pub fn after_conv(&self, conv: &Conv2d, x: Tensor<4>, then_relu: bool, ops: &Ops) -> Tensor<4> {
+        let activation = if then_relu { Activation::Relu } else { Activation::Identity };
+        ops.conv_affine(x, || self.folded_into(conv), activation, |x| self.forward(ops.conv(conv, x, Activation::Identity), then_relu, ops))
+    }
+
+    /// `conv`'s weights with this BatchNorm's inference map folded in, in
+    /// the kernels' terms.
+    pub fn folded_into(&self, conv: &Conv2d) -> ConvWeights {
+        conv_weights(conv, Some(self.inference_affine()))
     }
 
     /// Inference as an affine map per channel, y = a·x + d, with

@@ -4,7 +4,7 @@
 use crate::precision::Part;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use crate::ops::Ops;
+use crate::ops::{CorrelationChoice, Ops};
 
 /// C[p, q] = ⟨F₀(p), Fᵢ(q)⟩ / √F for all pixel pairs of the 1/8 grid.
 #[derive(Clone, Debug)]
@@ -43,7 +43,8 @@ impl CorrelationVolume {
     /// The in-grid tests are made once per corner column and row, and the
     /// bilinear weights once per axis, rather than once per corner.
     pub fn lookup(&self, coords: Tensor<4>, offsets: Option<Tensor<4>>, radius: usize, ops: &Ops) -> Tensor<4> {
-        ops.lookup(self, coords, offsets, radius)
+        let grid = [self.batch, self.height, self.width];
+        ops.lookup(&self.volume, grid, coords, offsets, radius, |coords, offsets| self.lookup_gather(coords, offsets, radius))
     }
 
     pub fn lookup_gather(&self, coords: Tensor<4>, offsets: Option<Tensor<4>>, radius: usize) -> Tensor<4> {
@@ -141,6 +142,19 @@ pub const ON_DEMAND_CHUNK_ELEMENTS: usize = 16 << 20;
 /// 8,200 pixels (photos from about 820×820 up; 768×576 stays on the volume).
 pub const ON_DEMAND_ABOVE_BYTES: u128 = 256 << 20;
 
+/// Whether a forward over `batch` items of `height`×`width` features
+/// reads correlations on demand rather than from the all-pairs volume, as
+/// `ops` asks: by default only in inference, where the volume would be
+/// over [`ON_DEMAND_ABOVE_BYTES`] (a training step's crops are small, and
+/// it stays on the paper's volume and its fast backward).
+pub fn reads_on_demand(ops: &Ops, batch: usize, height: usize, width: usize) -> bool {
+    match ops.correlation_choice() {
+        CorrelationChoice::AllPairs => false,
+        CorrelationChoice::OnDemand => true,
+        CorrelationChoice::Auto => !ops.training() && volume_bytes(batch, height, width) > ON_DEMAND_ABOVE_BYTES,
+    }
+}
+
 /// Bytes of one source's all-pairs volume over `batch` items of
 /// `height`×`width` features, in f32.
 pub fn volume_bytes(batch: usize, height: usize, width: usize) -> u128 {
@@ -199,7 +213,7 @@ impl FeatureCorrelation {
 
 /// What the refinement loop reads correlations from: the paper's
 /// all-pairs volume, or the features themselves ([`FeatureCorrelation`]),
-/// which [`crate::ops::Ops::on_demand_correlation`] chooses where the
+/// which [`reads_on_demand`] chooses where the
 /// volume would be large.
 // One a source a forward, made once and then borrowed: the variants' sizes
 // (a tensor handle is some hundred bytes) cost nothing worth a box.
@@ -225,7 +239,10 @@ impl Correlation {
     pub fn lookup(&self, coords: Tensor<4>, offsets: Option<Tensor<4>>, radius: usize, ops: &Ops) -> Tensor<4> {
         match self {
             Self::AllPairs(volume) => volume.lookup(coords, offsets, radius, ops),
-            Self::OnDemand(features) => ops.lookup_features(features, coords, offsets, radius),
+            Self::OnDemand(f) => {
+                let grid = [f.batch, f.height, f.width];
+                ops.lookup_features(&f.reference, &f.source, grid, coords, offsets, radius, |coords, offsets| f.lookup(coords, offsets, radius))
+            }
         }
     }
 
@@ -284,7 +301,7 @@ mod tests {
             }
             // The seam's loop on flex (and burn's operations elsewhere).
             for ops in Ops::available(&device, burn::tensor::DType::F32) {
-                let got = ops.lookup_features(&features, coords.clone(), off.clone(), radius);
+                let got = Correlation::OnDemand(features.clone()).lookup(coords.clone(), off.clone(), radius, &ops);
                 let err = (got - want.clone()).abs().max().into_scalar::<f32>();
                 assert!(err < 1e-5, "{:?}, offsets {}: differ by {err}", ops.path(), off.is_some());
             }
@@ -296,10 +313,10 @@ mod tests {
         use crate::ops::{CorrelationChoice, Ops};
         let (inference, training) = (Ops::for_device(&Device::flex()), Ops::for_device(&Device::flex().autodiff()));
         // 768×576 photos (96×72 at 1/8): 182 MiB, below; 1000×656 (125×82): 401 MiB, above.
-        assert!(!inference.on_demand_correlation(1, 72, 96));
-        assert!(inference.on_demand_correlation(1, 82, 125));
-        assert!(!training.on_demand_correlation(1, 82, 125), "training stays on the volume");
-        assert!(training.clone().with_correlation(CorrelationChoice::OnDemand).on_demand_correlation(1, 4, 4));
-        assert!(!inference.with_correlation(CorrelationChoice::AllPairs).on_demand_correlation(1, 82, 125));
+        assert!(!reads_on_demand(&inference, 1, 72, 96));
+        assert!(reads_on_demand(&inference, 1, 82, 125));
+        assert!(!reads_on_demand(&training, 1, 82, 125), "training stays on the volume");
+        assert!(reads_on_demand(&training.clone().with_correlation(CorrelationChoice::OnDemand), 1, 4, 4));
+        assert!(!reads_on_demand(&inference.with_correlation(CorrelationChoice::AllPairs), 1, 82, 125));
     }
 }

@@ -9,7 +9,7 @@ use burn::tensor::{Device, Tensor};
 use crate::batch_norm::BatchNorm2d;
 use crate::config::RamDepthConfig;
 use crate::layers::conv_k;
-use crate::ops::{Activation, Ops};
+use crate::ops::{conv_weights, Activation, ConvWeights, EncoderWeights, Ops, ResidualWeights};
 
 /// conv + BN, the unit of the stem and of each downsample branch.
 #[derive(Module, Debug)]
@@ -24,12 +24,17 @@ impl ConvBn {
     }
 
     pub fn forward(&self, x: Tensor<4>, ops: &Ops) -> Tensor<4> {
-        ops.conv_bn(&self.conv, &self.bn, false, x)
+        self.bn.after_conv(&self.conv, x, false, ops)
     }
 
     /// ReLU(BN(conv(x))).
     pub fn forward_relu(&self, x: Tensor<4>, ops: &Ops) -> Tensor<4> {
-        ops.conv_bn(&self.conv, &self.bn, true, x)
+        self.bn.after_conv(&self.conv, x, true, ops)
+    }
+
+    /// The convolution with the BatchNorm folded in, in the kernels' terms.
+    pub fn kernel_weights(&self) -> ConvWeights {
+        self.bn.folded_into(&self.conv)
     }
 }
 
@@ -56,13 +61,22 @@ impl ResidualBlock {
     }
 
     pub fn forward(&self, x: Tensor<4>, ops: &Ops) -> Tensor<4> {
-        let y = ops.conv_bn(&self.conv1, &self.bn1, true, x.clone());
-        let y = ops.conv_bn(&self.conv2, &self.bn2, true, y);
+        let y = self.bn1.after_conv(&self.conv1, x.clone(), true, ops);
+        let y = self.bn2.after_conv(&self.conv2, y, true, ops);
         let x = match &self.downsample {
             Some(d) => d.forward(x, ops),
             None => x,
         };
         ops.add_relu(x, y)
+    }
+
+    /// The block in the channels-last kernels' terms, BatchNorms folded in.
+    pub fn kernel_weights(&self) -> ResidualWeights {
+        ResidualWeights {
+            conv1: self.bn1.folded_into(&self.conv1),
+            conv2: self.bn2.folded_into(&self.conv2),
+            downsample: self.downsample.as_ref().map(ConvBn::kernel_weights),
+        }
     }
 }
 
@@ -92,8 +106,23 @@ impl Encoder {
         Self { stem: ConvBn::new(3, cfg.stem_channels, 7, 2, cfg, device), stages, out: conv_k(cin, out_dim, 1, 1, device) }
     }
 
-    /// `[B, 3, H, W]` normalised images → `[B, out_dim, H/8, W/8]`
-    /// (through [`Ops::encode`], which may run it channels-last).
+    /// `[B, 3, H, W]` normalised images → `[B, out_dim, H/8, W/8]`, on the
+    /// kernels the seam chooses ([`Ops::encode`] may run the whole encoder
+    /// channels-last).
+    pub fn encode(&self, images: Tensor<4>, ops: &Ops) -> Tensor<4> {
+        ops.encode(images, || self.kernel_weights(), |images| self.forward(images, ops))
+    }
+
+    /// The encoder's layers in the channels-last kernels' terms.
+    pub fn kernel_weights(&self) -> EncoderWeights {
+        EncoderWeights {
+            stem: self.stem.kernel_weights(),
+            blocks: self.stages.iter().flatten().map(ResidualBlock::kernel_weights).collect(),
+            out: conv_weights(&self.out, None),
+        }
+    }
+
+    /// [`Self::encode`] in the model's own layers.
     pub fn forward(&self, images: Tensor<4>, ops: &Ops) -> Tensor<4> {
         let mut x = self.stem.forward_relu(images, ops);
         for block in self.stages.iter().flatten() {

@@ -8,20 +8,18 @@
 //! to the CPU kernels of `ramdepth-kernels`, chosen once per forward.
 
 pub mod batch_norm;
-pub mod batch_sync;
 pub mod config;
 pub mod correlation;
-pub mod device;
 pub mod encoder;
 pub mod error;
-pub mod flops;
 pub mod geometry;
 pub mod layers;
-pub mod memory;
 pub mod model;
 pub mod normalization;
 pub mod offsets;
 pub mod ops;
+#[cfg(test)]
+mod path_tests;
 pub mod precision;
 #[cfg(test)]
 mod test_util;
@@ -31,7 +29,6 @@ pub mod weights;
 pub mod window;
 
 pub use config::RamDepthConfig;
-pub use device::{device_by_name, join_cpu_pool};
 pub use error::ModelError;
 pub use model::{rank_sources, Prediction, RamDepth, Upsampling, Views};
 pub use ops::{Ops, Path};

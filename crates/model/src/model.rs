@@ -7,11 +7,11 @@ use burn::tensor::activation::{relu, tanh};
 use burn::tensor::{Device, Tensor};
 
 use crate::config::RamDepthConfig;
-use crate::correlation::Correlation;
+use crate::correlation::{reads_on_demand, Correlation};
 use crate::encoder::Encoder;
 use crate::geometry::{project, source_geometries, SCALE};
 use crate::offsets::OffsetHead;
-use crate::ops::{Ops, Split};
+use crate::ops::{ChannelsLast, Ops, Split, StepWeights};
 use crate::update::{UpdateBlock, UpdateContext};
 use crate::upsample::{bilinear_upsample, ConvexUpsampler};
 use crate::window::{epipolar_frame, Frame, Window};
@@ -157,10 +157,11 @@ impl RamDepth {
     /// Learnable parameters (weights and biases), without the BatchNorm
     /// running statistics that burn's `num_params` also counts.
     pub fn parameter_count(&self) -> usize {
-        crate::weights::state_shapes(self)
+        use burn::store::ModuleSnapshot;
+        self.collect(None, None, false)
             .iter()
-            .filter(|(k, _)| !k.ends_with("running_mean") && !k.ends_with("running_var"))
-            .map(|(_, s)| s.iter().product::<usize>())
+            .filter(|t| !t.name.ends_with("running_mean") && !t.name.ends_with("running_var"))
+            .map(|t| t.shape.iter().product::<usize>())
             .sum()
     }
 
@@ -169,12 +170,12 @@ impl RamDepth {
     pub fn encode(&self, views: &Views, ops: &Ops) -> Encoded {
         let [b, n, c, h, w] = views.sources.dims();
         let all = Part::Features.cast(Tensor::cat(vec![views.reference.clone(), views.sources.clone().reshape([b * n, c, h, w])], 0));
-        let features = ops.encode(&self.feature_encoder, all);
+        let features = self.feature_encoder.encode(all, ops);
         let [_, f, fh, fw] = features.dims();
         let reference_features = features.clone().slice_dim(0, 0..b);
         let sources = features.slice_dim(0, b..b * (n + 1)).reshape([b, n, f, fh, fw]);
         let source_features = (0..n).map(|i| sources.clone().slice_dim(1, i..i + 1).reshape([b, f, fh, fw])).collect();
-        Encoded { reference_features, source_features, reference_output: ops.encode(&self.reference_encoder, Part::Features.cast(views.reference.clone())) }
+        Encoded { reference_features, source_features, reference_output: self.reference_encoder.encode(Part::Features.cast(views.reference.clone()), ops) }
     }
 
     /// Inference: `iterations` refinements, only the last one upsampled.
@@ -216,14 +217,14 @@ impl RamDepth {
         let geometry = source_geometries(&views.intrinsics, &views.poses, h, w);
         // All pairs, as the paper, unless its volume would be large (photos
         // at their own size): then only what each lookup reads.
-        let on_demand = ops.on_demand_correlation(b, h, w);
+        let on_demand = reads_on_demand(ops, b, h, w);
         let volumes: Vec<Correlation> =
             encoded.source_features.iter().map(|fi| Correlation::new(encoded.reference_features.clone(), fi.clone(), on_demand)).collect();
         // The upsampler's response to the reference output, once.
         let upsample_reference = self.upsample.as_ref().map(|u| u.reference_response(encoded.reference_output.clone(), ops));
         // Layers compute in the run's precision; the depth state is f32 at
         // any precision (16-bit floats step by 1/8 at depth 16): `precision`.
-        let mut step = ops.refinement(self, encoded.reference_output, on_demand);
+        let mut step = self.refinement(encoded.reference_output, on_demand, ops);
 
         let mut depth = Part::Depth.cast(Tensor::<4>::zeros([b, 1, h, w], &device));
         let mut scores: Vec<Option<Tensor<1>>> = vec![None; n];
@@ -246,11 +247,28 @@ impl RamDepth {
         }
         Prediction { depths, depth_low: depth, scores: collect_scores(scores, b, &device) }
     }
+
+    /// The refinement step: channels-last where the seam has it and it
+    /// applies (it reads its window in image axes, from an all-pairs
+    /// volume), else the paper's modules.
+    fn refinement(&self, reference_output: Tensor<4>, on_demand: bool, ops: &Ops) -> Box<dyn Refine + '_> {
+        if self.window == Window::Image && !on_demand {
+            if let Some(step) = ops.channels_last_step(|| self.step_weights(), &reference_output, self.hidden_dim) {
+                return Box::new(step);
+            }
+        }
+        Box::new(PaperStep::new(self, reference_output, ops.clone()))
+    }
+
+    /// The refinement step's layers in the channels-last kernels' terms.
+    pub fn step_weights(&self) -> StepWeights {
+        self.update.step_weights(self.offsets.as_ref().map(|o| o.kernel_weights()), self.radius)
+    }
 }
 
 /// One refinement step against a source, as the loop of
 /// [`RamDepth::forward_with`] drives it: the paper's ([`PaperStep`]) or a
-/// kernel's that computes the same ([`Ops::refinement`] chooses).
+/// kernel's that computes the same ([`Ops::channels_last_step`]).
 pub trait Refine {
     /// ΔD `[B, 1, h, w]` and the keyframe score `[B]` (the lookup's mean,
     /// detached) from the projection `coords` `[B, h, w, 2]` of the current
@@ -303,6 +321,18 @@ impl Refine for PaperStep<'_> {
 
     fn hidden(&self) -> Tensor<4> {
         self.hidden.clone()
+    }
+}
+
+impl Refine for ChannelsLast {
+    fn step(&mut self, volume: &Correlation, coords: Tensor<4>, depth: Tensor<4>, frame: Option<&Frame>) -> (Tensor<4>, Tensor<1>) {
+        assert!(frame.is_none(), "the channels-last step reads its window in image axes only (RamDepth::refinement)");
+        let volume = volume.volume().expect("the channels-last step reads an all-pairs volume (RamDepth::refinement)");
+        ChannelsLast::step(self, &volume.volume, coords, depth)
+    }
+
+    fn hidden(&self) -> Tensor<4> {
+        ChannelsLast::hidden(self)
     }
 }
 

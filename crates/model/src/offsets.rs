@@ -7,7 +7,7 @@ use burn::tensor::{Device, Tensor};
 use crate::config::RamDepthConfig;
 use crate::encoder::ConvBn;
 use crate::layers::conv_k;
-use crate::ops::{Activation, Ops, Split};
+use crate::ops::{conv_weights, Activation, ConvWeights, Ops, Split};
 
 #[derive(Module, Debug)]
 pub struct OffsetHead {
@@ -34,5 +34,10 @@ impl OffsetHead {
     pub fn forward(&self, context: &Split, hidden: Tensor<4>, depth: Tensor<4>, ops: &Ops) -> Tensor<4> {
         let y = ops.conv_split(context, Tensor::cat(vec![hidden, depth], 1), Activation::Identity);
         ops.conv(&self.out, self.conv.bn.forward(y, true, ops), Activation::Identity)
+    }
+
+    /// Both layers in the kernels' terms, the BatchNorm folded in.
+    pub fn kernel_weights(&self) -> [ConvWeights; 2] {
+        [self.conv.kernel_weights(), conv_weights(&self.out, None)]
     }
 }

@@ -11,11 +11,13 @@ pub(crate) fn relative_l2<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
 /// False (and a note) where oneDNN does not load and the run does not
 /// require it; a failure where it is required.
 pub(crate) fn onednn_loaded() -> bool {
-    if crate::ops::onednn_enabled() {
+    use ramdepth_kernels::onednn;
+    if onednn::available() {
         return true;
     }
-    assert!(!crate::ops::onednn_required(), "RAMDEPTH_REQUIRE_ONEDNN=1 but: {}", crate::ops::onednn_status());
-    eprintln!("skipped: {}", crate::ops::onednn_status());
+    let required = std::env::var("RAMDEPTH_REQUIRE_ONEDNN").is_ok_and(|v| v == "1");
+    assert!(!required, "RAMDEPTH_REQUIRE_ONEDNN=1 but: {}", onednn::status());
+    eprintln!("skipped: {}", onednn::status());
     false
 }
 

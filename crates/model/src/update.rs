@@ -7,7 +7,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::config::RamDepthConfig;
 use crate::layers::{constant_bias, conv, conv_k};
-use crate::ops::{Activation, Ops, Split};
+use crate::ops::{conv_weights, Activation, ConvWeights, Ops, Split, StepWeights};
 
 /// One ConvGRU with a 1-D kernel (1×5 or 5×1).
 #[derive(Module, Debug)]
@@ -37,6 +37,11 @@ impl ConvGru {
         let zr = ops.conv_split(&share.zr, Tensor::cat(vec![h.clone(), rest.clone()], 1), Activation::Sigmoid);
         let q = ops.conv_split(&share.q, ops.gru_reset_concat(zr.clone(), h.clone(), rest), Activation::Tanh);
         ops.gru_blend(zr, h, q)
+    }
+
+    /// z‖r stacked, then q, in the kernels' terms.
+    fn kernel_weights(&self) -> [ConvWeights; 2] {
+        [ConvWeights::stacked(vec![conv_weights(&self.convz, None), conv_weights(&self.convr, None)]), conv_weights(&self.convq, None)]
     }
 }
 
@@ -94,6 +99,21 @@ impl UpdateBlock {
     }
 
     /// The new hidden state and ΔD from the lookup `corr` and the depth.
+    /// The iteration step's layers in the channels-last kernels' terms, with
+    /// the offset head's (`offsets`) and the lookup's `radius`.
+    pub fn step_weights(&self, offsets: Option<[ConvWeights; 2]>, radius: usize) -> StepWeights {
+        let plain = |c: &Conv2d| conv_weights(c, None);
+        StepWeights {
+            offsets,
+            corr: [plain(&self.corr0), plain(&self.corr1)],
+            depth: [plain(&self.depth0), plain(&self.depth1)],
+            motion: plain(&self.motion),
+            gru: [self.gru_h.kernel_weights(), self.gru_v.kernel_weights()],
+            head: [plain(&self.head0), plain(&self.head1)],
+            radius,
+        }
+    }
+
     pub fn forward(&self, hidden: Tensor<4>, context: &UpdateContext, corr: Tensor<4>, depth: Tensor<4>, ops: &Ops) -> (Tensor<4>, Tensor<4>) {
         let rest = Tensor::cat(vec![self.motion(corr, depth.clone(), ops), depth], 1);
         let h = self.gru_h.forward(hidden, rest.clone(), &context.gru_h, ops);

@@ -40,7 +40,7 @@ impl ConvexUpsampler {
     /// `[B, 1, 8h, 8w]`.
     pub fn forward(&self, depth: Tensor<4>, hidden: Tensor<4>, reference: &Split, ops: &Ops) -> Tensor<4> {
         let mask = ops.conv(&self.conv1, ops.conv_split(reference, hidden, Activation::Relu), Activation::Identity);
-        ops.convex_combination(mask, depth, MASK_SCALE)
+        ops.convex_combination(mask, depth, MASK_SCALE, |mask, depth| convex_combination_composed(mask.mul_scalar(MASK_SCALE), depth))
     }
 }
 

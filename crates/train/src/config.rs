@@ -447,7 +447,7 @@ impl RunConfig {
         if let Some(g) = &d.generate {
             g.kind_and_rig().map_err(&invalid)?;
         }
-        ramdepth_model::device::DeviceName::parse(&config.device).map_err(|e| err(format!("device: {e}")))?;
+        ramdepth_runtime::device::DeviceName::parse(&config.device).map_err(|e| err(format!("device: {e}")))?;
         config.device_names().map_err(&invalid)?;
         Ok(config)
     }
@@ -455,7 +455,7 @@ impl RunConfig {
     /// The names of the devices the run trains on, the run's `device`
     /// first (`train.devices`).
     pub fn device_names(&self) -> Result<Vec<String>, InvalidValue> {
-        use ramdepth_model::device::DeviceName;
+        use ramdepth_runtime::device::DeviceName;
         let bad = |what: String| InvalidValue(format!("train.devices: {what}"));
         let main = DeviceName::parse(&self.device).map_err(|e| InvalidValue(format!("device: {e}")))?;
         let names = match &self.train.devices {
@@ -560,14 +560,14 @@ impl RunConfig {
 
     /// The (inner, non-autodiff) device at the configured precision.
     pub fn inner_device(&self) -> Result<burn::tensor::Device, TrainError> {
-        Ok(ramdepth_model::device::device_with_precision(&self.device, self.precision.as_str())?)
+        Ok(ramdepth_runtime::device::device_with_precision(&self.device, self.precision.as_str())?)
     }
 
     /// Every training device (inner, at the configured precision), the
     /// run's `device` first ([`Self::device_names`]).
     pub fn inner_devices(&self) -> Result<Vec<burn::tensor::Device>, TrainError> {
         let names = self.device_names().map_err(TrainError::Invalid)?;
-        names.iter().map(|n| Ok(ramdepth_model::device::device_with_precision(n, self.precision.as_str())?)).collect()
+        names.iter().map(|n| Ok(ramdepth_runtime::device::device_with_precision(n, self.precision.as_str())?)).collect()
     }
 
     pub fn to_toml(&self) -> String {

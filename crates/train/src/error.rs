@@ -58,6 +58,8 @@ pub enum TrainError {
     Data(#[from] DataError),
     #[error(transparent)]
     Model(#[from] ModelError),
+    #[error(transparent)]
+    Runtime(#[from] ramdepth_runtime::RuntimeError),
     #[error("data.val_split = \"holdout\": holding out every {every}th of the {scenes} scene(s) of split `{split}` leaves one side empty")]
     Holdout { split: String, scenes: usize, every: usize },
     #[error(

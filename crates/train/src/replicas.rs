@@ -6,7 +6,7 @@
 //! strategy does), in a thread of its own, the threads taking turns to
 //! queue their operations (`SyncMember::take_turn` says why). Their
 //! BatchNorms normalise by the statistics of the whole batch
-//! ([`ramdepth_model::batch_sync`]), and the loss is that of the whole
+//! ([`ramdepth_runtime::batch_sync`]), and the loss is that of the whole
 //! batch, Σ sums / Σ items over the shares: so the step computes the same
 //! update as one device with the whole batch.
 //! One backward through that loss gives each replica's parameters their
@@ -19,8 +19,8 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use burn::module::Module;
 use burn::optim::{GradientsAccumulator, GradientsParams};
 use burn::tensor::{Device, Tensor};
-use ramdepth_model::batch_sync::{help_rayon_while_waiting, BatchSync, BreakOnPanic, SyncMember};
 use ramdepth_model::{Ops, RamDepth, Upsampling, Views};
+use ramdepth_runtime::batch_sync::{help_rayon_while_waiting, BatchSync, BreakOnPanic, SyncMember};
 
 use crate::error::TrainError;
 use crate::loss::SequenceLoss;
@@ -48,7 +48,7 @@ pub fn step_gradients(model: &RamDepth, batch: Batch, devices: &[Device], iterat
     let run = |replica: &RamDepth, share: Batch, member: &SyncMember| {
         let _break = BreakOnPanic(member);
         let _turn = member.take_turn();
-        let ops = Ops::for_device(&share.views.reference.device()).with_sync(member.clone());
+        let ops = Ops::for_device(&share.views.reference.device()).with_sync(std::sync::Arc::new(member.clone()));
         let prediction = replica.forward_with(&share.views, iterations, Upsampling::EveryIteration, &ops);
         SequenceLoss::of(&prediction.depths, share.gt, gamma)
     };

@@ -146,7 +146,7 @@ impl RunFolder {
 /// than `train.max_memory_gib` or, without it and on a CPU device, than the
 /// machine has free.
 pub fn check_memory(config: &RunConfig) -> Result<(), TrainError> {
-    use ramdepth_model::memory::{check, estimate_bytes, gib_to_bytes, Work};
+    use ramdepth_runtime::memory::{check, estimate_bytes, gib_to_bytes, Work};
     let model_config = config.model.resolve().map_err(TrainError::Invalid)?;
     let d = &config.data;
     let need = estimate_bytes(&model_config, d.height, d.width, d.sources, d.iterations, config.train.batch_size, Work::Training);
@@ -160,7 +160,7 @@ pub fn check_memory(config: &RunConfig) -> Result<(), TrainError> {
         Some(limit) => Ok(check(what, need, Some(limit))?),
         // The host's free memory bounds a CPU run only; a GPU run's own
         // memory is not what /proc/meminfo reports.
-        None if ramdepth_model::device::is_cpu_device_name(&config.device) => Ok(check(what, need, None)?),
+        None if ramdepth_runtime::device::is_cpu_device_name(&config.device) => Ok(check(what, need, None)?),
         None => Ok(()),
     }
 }

@@ -20,7 +20,7 @@ use ramdepth_train::trainer::{train, StartOptions};
 use plane_stereo::PlaneStereo;
 
 fn main() {
-    ramdepth_model::join_cpu_pool();
+    ramdepth_runtime::join_cpu_pool();
     let s = std::env::var("RAMDEPTH_MATCHING").unwrap_or_else(|_| "1500,96x128,8".into());
     let parts: Vec<&str> = s.split(',').collect();
     let steps: usize = parts[0].parse().expect("steps");

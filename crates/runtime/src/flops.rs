@@ -3,8 +3,8 @@
 //! Convolutions and the correlation matmul only: the element-wise work is a
 //! rounding error next to them.
 
-use crate::config::RamDepthConfig;
-use crate::geometry::SCALE;
+use ramdepth_model::config::RamDepthConfig;
+use ramdepth_model::geometry::SCALE;
 
 fn conv(cin: usize, cout: usize, kh: usize, kw: usize, ho: usize, wo: usize) -> u64 {
     2 * (cin * cout * kh * kw * ho * wo) as u64

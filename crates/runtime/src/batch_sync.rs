@@ -20,6 +20,7 @@
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
 use burn::tensor::{Device, Tensor};
+use ramdepth_model::ops::{BatchStatistics, StatisticsSync};
 
 /// The meeting point of `members` replicas, shared by their [`SyncMember`]s.
 #[derive(Debug)]
@@ -209,12 +210,16 @@ impl SyncMember {
     }
 }
 
-/// What [`SyncMember::batch_statistics`] gives, per channel (`[C]`).
-#[derive(Clone, Debug)]
-pub struct BatchStatistics {
-    pub mean: Tensor<1>,
-    pub var: Tensor<1>,
-    pub unbiased: Tensor<1>,
+/// The replicas' sync as the model's operations see it
+/// ([`ramdepth_model::ops::Ops::with_sync`]).
+impl StatisticsSync for SyncMember {
+    fn batch_statistics(&self, x: &Tensor<4>) -> BatchStatistics {
+        SyncMember::batch_statistics(self, x)
+    }
+
+    fn rank(&self) -> usize {
+        self.rank
+    }
 }
 
 /// One turn of waiting on a thread of rayon's global pool: runs a job of

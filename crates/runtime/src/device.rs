@@ -2,7 +2,7 @@
 
 use burn::tensor::Device;
 
-use crate::error::ModelError;
+use crate::error::RuntimeError;
 
 /// The backends a user can name: `flex` (default CPU), `ndarray`, `wgpu`
 /// (with the `wgpu` cargo feature) and `cuda` (with `cuda`). The GPU
@@ -20,8 +20,8 @@ pub struct DeviceName<'a> {
 impl<'a> DeviceName<'a> {
     /// Parses `flex`, `ndarray`, `wgpu`, `wgpu:N`, `cuda` or `cuda:N`
     /// (whether or not this build has the backend).
-    pub fn parse(name: &'a str) -> Result<Self, ModelError> {
-        let unknown = || ModelError::UnknownDevice { name: name.into(), expected: DEVICE_NAMES.join(", ") };
+    pub fn parse(name: &'a str) -> Result<Self, RuntimeError> {
+        let unknown = || RuntimeError::UnknownDevice { name: name.into(), expected: DEVICE_NAMES.join(", ") };
         let (backend, index) = match name.split_once(':') {
             Some((backend, index)) => (backend, Some(index.parse::<usize>().map_err(|_| unknown())?)),
             None => (name, None),
@@ -57,9 +57,9 @@ pub fn is_cpu(device: &Device) -> bool {
 }
 
 /// The device for a name; never guesses a GPU on its own.
-pub fn device_by_name(name: &str) -> Result<Device, ModelError> {
+pub fn device_by_name(name: &str) -> Result<Device, RuntimeError> {
     let parsed = DeviceName::parse(name)?;
-    let not_built = |backend: &str| ModelError::BackendNotBuilt { backend: backend.into() };
+    let not_built = |backend: &str| RuntimeError::BackendNotBuilt { backend: backend.into() };
     match (parsed.backend, parsed.index) {
         ("flex", _) => Ok(Device::flex()),
         #[allow(deprecated)]
@@ -82,14 +82,14 @@ pub const PRECISIONS: &[&str] = &["f32", "bf16", "f16"];
 /// applies to every float tensor, weights and optimizer state included.
 /// Refused where the device cannot compute in that type, or once the
 /// device has already been used at another precision.
-pub fn device_with_precision(name: &str, precision: &str) -> Result<Device, ModelError> {
+pub fn device_with_precision(name: &str, precision: &str) -> Result<Device, RuntimeError> {
     use burn::tensor::FloatDType;
     let mut device = device_by_name(name)?;
     let dtype = match precision {
         "f32" => FloatDType::F32,
         "bf16" => FloatDType::BF16,
         "f16" => FloatDType::F16,
-        other => return Err(ModelError::UnknownPrecision { name: other.into(), expected: PRECISIONS.join(", ") }),
+        other => return Err(RuntimeError::UnknownPrecision { name: other.into(), expected: PRECISIONS.join(", ") }),
     };
     // One thread at a time between the check and the setting: two threads
     // asking for the same precision at once would otherwise both see the
@@ -100,9 +100,9 @@ pub fn device_with_precision(name: &str, precision: &str) -> Result<Device, Mode
         return Ok(device);
     }
     if !device.supports_dtype(dtype) {
-        return Err(ModelError::UnsupportedPrecision { device: name.into(), precision: precision.into() });
+        return Err(RuntimeError::UnsupportedPrecision { device: name.into(), precision: precision.into() });
     }
-    device.configure(dtype).map_err(|e| ModelError::PrecisionLocked { device: name.into(), precision: precision.into(), reason: e.to_string() })?;
+    device.configure(dtype).map_err(|e| RuntimeError::PrecisionLocked { device: name.into(), precision: precision.into(), reason: e.to_string() })?;
     Ok(device)
 }
 

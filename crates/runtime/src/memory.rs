@@ -10,8 +10,8 @@
 //! about 7× once the allocator's pools are warm (BENCHMARKS.md, "Peak
 //! memory").
 
-use crate::config::RamDepthConfig;
-use crate::geometry::SCALE;
+use ramdepth_model::config::RamDepthConfig;
+use ramdepth_model::geometry::SCALE;
 
 /// What a forward is for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -37,9 +37,9 @@ pub fn estimate_bytes(cfg: &RamDepthConfig, height: usize, width: usize, sources
     let views = s + 2; // the sources, the reference through both encoders
                        // Inference above the threshold reads correlations on demand: one
                        // chunk of sampled features instead of the volumes.
-    let on_demand =
-        work == Work::Inference && crate::correlation::volume_bytes(batch, height / SCALE, width / SCALE) > crate::correlation::ON_DEMAND_ABOVE_BYTES;
-    let volume = if on_demand { 4 * crate::correlation::ON_DEMAND_CHUNK_ELEMENTS as u128 } else { b * s * p * p };
+    let on_demand = work == Work::Inference
+        && ramdepth_model::correlation::volume_bytes(batch, height / SCALE, width / SCALE) > ramdepth_model::correlation::ON_DEMAND_ABOVE_BYTES;
+    let volume = if on_demand { 4 * ramdepth_model::correlation::ON_DEMAND_CHUNK_ELEMENTS as u128 } else { b * s * p * p };
     let z = cfg.samples() as u128;
     let gru_in = (cfg.hidden_dim + cfg.context_dim + cfg.motion_dim) as u128;
     let [k0, k1] = cfg.corr_dims.map(|c| c as u128);
@@ -79,7 +79,7 @@ pub fn available_bytes() -> Option<u128> {
 
 /// Refuses `need` bytes for `what` beyond `max` (a `--max-memory` or config
 /// limit) or, without one, beyond the memory this machine has free.
-pub fn check(what: impl Into<String>, need: u128, max: Option<u128>) -> Result<(), crate::ModelError> {
+pub fn check(what: impl Into<String>, need: u128, max: Option<u128>) -> Result<(), crate::RuntimeError> {
     let (limit, limit_from) = match max {
         Some(m) => (m, "allowed (the memory limit set)"),
         None => match available_bytes() {
@@ -88,7 +88,7 @@ pub fn check(what: impl Into<String>, need: u128, max: Option<u128>) -> Result<(
         },
     };
     if need > limit {
-        return Err(crate::ModelError::TooLarge { what: what.into(), need, limit, limit_from });
+        return Err(crate::RuntimeError::TooLarge { what: what.into(), need, limit, limit_from });
     }
     Ok(())
 }
