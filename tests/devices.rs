@@ -28,19 +28,12 @@ use std::collections::{BTreeMap, BTreeSet};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Distribution, Tensor};
 use ramdepth_model::{RamDepth, RamDepthConfig, Views};
-use ramdepth_tests::{logged_losses, train_quietly, training_config};
+use ramdepth_tests::{logged_losses, one_rayon_thread, train_quietly, training_config};
 use ramdepth_train::checkpoint::{load_checkpoint_model, step_checkpoints};
 use ramdepth_train::config::{Devices, RunConfig};
 use ramdepth_train::grads::named_step_gradients;
 use ramdepth_train::replicas::step_gradients;
 use ramdepth_train::trainer::{Batch, StartOptions};
-
-fn one_thread() -> std::sync::MutexGuard<'static, ()> {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    ONCE.call_once(|| rayon::ThreadPoolBuilder::new().num_threads(1).build_global().expect("the first use of rayon in this binary"));
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 const STEPS: usize = 20;
 
@@ -132,7 +125,7 @@ fn zero_gradient_parameters() -> BTreeSet<String> {
 
 #[test]
 fn one_steps_gradients_agree() {
-    let _serial = one_thread();
+    let _serial = one_rayon_thread();
     let (one, two) = one_step(3);
     let d = relative_l2(&two, &one, &BTreeSet::new());
     assert!(d <= 1e-5, "gradients of two replicas {d:.2e} relative L2 from one device's");
@@ -147,7 +140,7 @@ fn initial_weights(config: &RunConfig) -> RamDepth {
 
 #[test]
 fn two_replicas_of_batch_one_train_as_one_device_of_batch_two() {
-    let _serial = one_thread();
+    let _serial = one_rayon_thread();
     let tmp = tempfile::tempdir().unwrap();
     let one = config(tmp.path(), "one-device", 2, 1);
     train_quietly(&one, StartOptions::default());

@@ -1,5 +1,5 @@
 //! `predict` and `rank` end to end with a briefly trained tiny model
-//! (trained once, shared by the tests of this binary): a generated scene
+//! (trained once, shared by the tests of this module): a generated scene
 //! written as a COLMAP text model (and as a transforms.json, a posed video
 //! and a COLMAP model of images a few pixels apart in size) is predicted
 //! close to its true depth, the fused PLY has the reported vertex count, a corrupted source drops in the
@@ -35,7 +35,7 @@ struct Shared {
     data: PathBuf,
 }
 
-/// Trains the tiny model once for all tests of this binary.
+/// Trains the tiny model once for all tests of this module.
 fn shared() -> &'static Shared {
     static SHARED: OnceLock<Shared> = OnceLock::new();
     SHARED.get_or_init(|| {
@@ -327,7 +327,7 @@ fn a_blurred_source_moves_its_own_score() {
 /// the kernels that round the training (BENCHMARKS.md, "Learning
 /// experiments", "Keyframe scores of a briefly trained model"), so it
 /// cannot gate CI: another host's kernels round differently. Run it with
-/// `cargo test --test predict -- --ignored`.
+/// `cargo test --workspace --test integration predict:: -- --ignored`.
 #[test]
 #[ignore = "depends on the training run; see the comment"]
 fn blurred_source_drops_in_the_ranking() {

@@ -7,28 +7,18 @@
 //!
 //! Bitwise reproducibility needs a fixed reduction order: flex's
 //! rayon-parallel reductions split work by stealing, so two runs on a busy
-//! pool may round differently. This binary (of its own, so no other test
-//! shares the pool) pins rayon to one thread; resuming itself adds no
-//! difference at all.
+//! pool may round differently. The `one_thread` test binary, which these
+//! tests share only with others that need the same, pins rayon to one
+//! thread; resuming itself adds no difference at all.
 
 use burn::tensor::Device;
 use ramdepth_model::RamDepth;
-use ramdepth_tests::{flat_parameters, logged_losses, train_quietly, training_config};
+use ramdepth_tests::{flat_parameters, logged_losses, one_rayon_thread, train_quietly, training_config};
 use ramdepth_train::checkpoint::{load_checkpoint_average, load_checkpoint_model, step_checkpoints};
 use ramdepth_train::config::RunConfig;
 use ramdepth_train::error::TrainError;
 use ramdepth_train::stop::StopRequest;
 use ramdepth_train::trainer::{train, StartOptions, TrainReport};
-
-/// One rayon thread for the whole binary, whichever test comes first, and
-/// one test at a time: a model's initial weights come from the device's
-/// random generator, which every thread of the process shares.
-fn one_thread() -> std::sync::MutexGuard<'static, ()> {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    ONCE.call_once(|| rayon::ThreadPoolBuilder::new().num_threads(1).build_global().expect("the first use of rayon in this binary"));
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 /// The final step checkpoint's weights (running statistics included).
 fn final_weights(config: &RunConfig) -> RamDepth {
@@ -72,7 +62,7 @@ fn config(tmp: &std::path::Path, name: &str, val_every: usize, checkpoint_every:
 
 #[test]
 fn resumed_right_after_a_validation_or_between_two_validates_the_same() {
-    let _serial = one_thread();
+    let _serial = one_rayon_thread();
     let tmp = tempfile::tempdir().unwrap();
     for (val_every, checkpoint_every, kill_at) in [(4, 4, 8), (4, 3, 6)] {
         let whole = config(tmp.path(), &format!("whole-{val_every}-{checkpoint_every}"), val_every, checkpoint_every);
@@ -87,7 +77,7 @@ fn resumed_right_after_a_validation_or_between_two_validates_the_same() {
 
 #[test]
 fn a_damaged_newest_checkpoint_falls_back_to_the_newest_intact_one() {
-    let _serial = one_thread();
+    let _serial = one_rayon_thread();
     let tmp = tempfile::tempdir().unwrap();
     let whole = config(tmp.path(), "whole", 4, 4);
     let whole_report = train_quietly(&whole, StartOptions::default());
@@ -118,7 +108,7 @@ fn a_damaged_newest_checkpoint_falls_back_to_the_newest_intact_one() {
 
 #[test]
 fn a_stop_requested_from_another_thread_checkpoints_its_step_and_resumes_the_same() {
-    let _serial = one_thread();
+    let _serial = one_rayon_thread();
     let tmp = tempfile::tempdir().unwrap();
     let whole = config(tmp.path(), "whole", 4, 4);
     let whole_report = train_quietly(&whole, StartOptions::default());
@@ -161,7 +151,7 @@ fn a_stop_requested_from_another_thread_checkpoints_its_step_and_resumes_the_sam
 
 #[test]
 fn a_best_folder_lost_between_two_renames_is_restored() {
-    let _serial = one_thread();
+    let _serial = one_rayon_thread();
     let tmp = tempfile::tempdir().unwrap();
     let split = config(tmp.path(), "split", 4, 4);
     train_quietly(&split, StartOptions { stop_after: Some(8), ..Default::default() });
@@ -181,7 +171,7 @@ fn parameters(model: &RamDepth) -> Vec<(String, Vec<f32>)> {
 
 #[test]
 fn killed_and_resumed_run_matches_an_uninterrupted_one() {
-    let _serial = one_thread();
+    let _serial = one_rayon_thread();
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     // With a moving average of the weights, which must survive the kill too.

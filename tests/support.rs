@@ -376,3 +376,14 @@ pub fn rerun_with_onednn3(filter: &str) -> Option<String> {
     assert!(out.status.success(), "the tests failed on {}:\n{text}", library.to_string_lossy());
     Some(text)
 }
+
+/// Pins rayon's global pool to one thread (the first time; it must be the
+/// process's first use of rayon) and holds the process to one test at a
+/// time while the guard lives: a model's initial weights come from the
+/// device's random generator, which every thread of the process shares.
+pub fn one_rayon_thread() -> std::sync::MutexGuard<'static, ()> {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    ONCE.call_once(|| rayon::ThreadPoolBuilder::new().num_threads(1).build_global().expect("the first use of rayon in this binary"));
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
