@@ -5,6 +5,7 @@ mod eval;
 mod geometry_join;
 mod interchange;
 mod model;
+mod plane_stereo;
 mod predict;
 mod run_folder;
 mod training;

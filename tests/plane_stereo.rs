@@ -1,8 +1,8 @@
-//! The matching bench's plane-stereo generator, tested here because
+//! The matching bench's plane-stereo generator (`crates/train/benches/matching`), tested here because
 //! `cargo test` does not run tests inside a bench target.
 
 #[allow(dead_code)]
-#[path = "../benches/matching/plane_stereo.rs"]
+#[path = "../crates/train/benches/matching/plane_stereo.rs"]
 mod plane_stereo;
 
 use burn::tensor::{Device, Tensor};
