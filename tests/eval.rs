@@ -8,8 +8,9 @@ use burn::tensor::Device;
 use ramdepth_apps::eval::{report_table, run_eval, EvalConfig, MetricsSet, IMAGES_LOG};
 use ramdepth_data::datasets::keyframe_sources;
 use ramdepth_data::geometry::Mat4;
-use ramdepth_data::{write_dataset, Format, MultiViewDataset, PosedDataset, SourceRule, SynthConfig};
+use ramdepth_data::{MultiViewDataset, PosedDataset, SourceRule};
 use ramdepth_model::RamDepthConfig;
+use ramdepth_synth::{write_dataset, Format, SynthConfig};
 
 fn config(kind: &str, root: &Path, out: &Path, extra: &str) -> EvalConfig {
     let text = format!(

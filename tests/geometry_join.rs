@@ -11,11 +11,9 @@
 
 use burn::tensor::{Device, Tensor, TensorData};
 use ramdepth_data::formats::pfm::read_pfm;
-use ramdepth_data::{
-    flip_horizontal, write_dataset, ColmapScene, DepthMap, Fit, Format, MultiViewDataset, MultiViewSample, Pipeline, PosedDataset, SynthConfig,
-    ViewSelectionOptions,
-};
+use ramdepth_data::{flip_horizontal, ColmapScene, DepthMap, Fit, MultiViewDataset, MultiViewSample, Pipeline, PosedDataset, ViewSelectionOptions};
 use ramdepth_model::geometry::{project, source_geometries, SCALE};
+use ramdepth_synth::{write_dataset, Format, SynthConfig};
 use ramdepth_train::config::DatasetKind;
 use ramdepth_train::data::{open_spec, prepare_sample, DatasetSpec};
 

@@ -83,8 +83,8 @@ fn validation_is_held_out_of_training_and_off_the_evaluation_scenes() {
     use ramdepth_train::data::{open_splits, scene_names};
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("bmvs");
-    let synth = ramdepth_data::SynthConfig { scenes: 10, views: 3, width: 32, height: 24, seed: 4, ..ramdepth_data::SynthConfig::default() };
-    ramdepth_data::write_dataset(ramdepth_data::Format::BlendedMvs, &synth, &root).unwrap();
+    let synth = ramdepth_synth::SynthConfig { scenes: 10, views: 3, width: 32, height: 24, seed: 4, ..ramdepth_synth::SynthConfig::default() };
+    ramdepth_synth::write_dataset(ramdepth_synth::Format::BlendedMvs, &synth, &root).unwrap();
     let config = |extra: &str| {
         let text = format!(
             "name = \"v\"\n[model]\npreset = \"tiny\"\n[data]\nkind = \"blendedmvs\"\nroot = \"{}\"\nheight = 24\nwidth = 32\nsources = 2\niterations = 2\n{extra}\n[train]\nsteps = 1\nval_every = 1\ncheckpoint_every = 1\n",

@@ -14,18 +14,19 @@ use burn::module::Module;
 use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use ramdepth_data::formats::{exr, npy, pfm};
-use ramdepth_data::fusion::fuse_view;
-use ramdepth_data::synth::Camera;
 use ramdepth_data::transforms::{resize_depth, resize_depth_nearest, window_depth, window_image};
-use ramdepth_data::{write_depth_png, write_ply, ColmapScene, DepthMap, Fit, FusionOptions, Image, Pipeline, PointCloud, ViewSelectionOptions};
+use ramdepth_data::Camera;
+use ramdepth_data::{write_depth_png, write_ply, ColmapScene, DepthMap, Fit, Image, Pipeline};
 use ramdepth_model::RamDepth;
+use ramdepth_reconstruction::fusion::fuse_view;
+use ramdepth_reconstruction::{FusionOptions, PointCloud};
 use serde::Serialize;
 
 use ramdepth_train::data::prepare_sample;
 use ramdepth_train::metrics::{image_metrics, DepthMetrics, MetricsMean};
 
 use crate::error::AppError;
-use crate::rank::{infer_ranked, rank_sample, RankedSource};
+use crate::rank::{infer_ranked, rank_scene_sources, RankedSource};
 
 /// Which depth files to write per view.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -195,9 +196,7 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
         let size = inference_size(view.width, view.height);
         let pipeline = Pipeline { resize: size, ..base.clone() };
         bar.set_message(name.clone());
-        let selection = ViewSelectionOptions::default();
-        let candidates: Vec<_> =
-            scene.select_sources(r, &selection).into_iter().filter(|c| c.score > 0.0).take(options.candidates.max(options.sources)).collect();
+        let candidates = scene.best_sources(r, options.candidates.max(options.sources));
         if candidates.is_empty() {
             let error = AppError::NoUsableSource { name: name.clone() };
             if !options.references.is_empty() {
@@ -211,8 +210,7 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
         let indices: Vec<usize> = candidates.iter().map(|c| c.index).collect();
         // Refine by keyframe score: rank every candidate, keep the best N.
         let chosen: Vec<usize> = if indices.len() > options.sources {
-            let sample = scene.sample(r, &indices)?;
-            let (_, _, ranked) = rank_sample(&model, sample, &pipeline, options.cycles * indices.len(), device)?;
+            let ranked = rank_scene_sources(&model, scene, r, &indices, &pipeline, options.cycles, device)?;
             ranked.iter().take(options.sources).map(|s| indices[s.source]).collect()
         } else {
             indices.clone()

@@ -6,7 +6,7 @@
 use burn::module::Module;
 use burn::tensor::Device;
 use ramdepth_data::rng::SeededRng;
-use ramdepth_data::{MultiViewDataset, MultiViewSample, Pipeline};
+use ramdepth_data::{ColmapScene, MultiViewDataset, MultiViewSample, Pipeline};
 use ramdepth_model::RamDepth;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -49,6 +49,25 @@ pub fn rank_sample(model: &RamDepth, sample: MultiViewSample, pipeline: &Pipelin
     let p = prepare_sample(sample, pipeline, 0, device)?;
     let (depth, ranked) = infer_ranked(model, &p, iterations);
     Ok((depth, p.gt, ranked))
+}
+
+/// Ranks the sources `candidates` (view indices) of view `reference` of a
+/// user's `scene` by keyframe score, `cycles` × candidates iterations: the
+/// ranking of `ramdepth rank --scene` and `predict`'s first pass. Each
+/// source's `source` is its position in `candidates`, its `view` the
+/// view's name.
+pub fn rank_scene_sources(
+    model: &RamDepth,
+    scene: &ColmapScene,
+    reference: usize,
+    candidates: &[usize],
+    pipeline: &Pipeline,
+    cycles: usize,
+    device: &Device,
+) -> Result<Vec<RankedSource>, AppError> {
+    let sample = scene.sample(reference, candidates)?;
+    let (_, _, ranked) = rank_sample(model, sample, pipeline, cycles * candidates.len(), device)?;
+    Ok(ranked.into_iter().map(|s| RankedSource { view: scene.views()[candidates[s.source]].name.clone(), ..s }).collect())
 }
 
 /// Inference on a prepared sample: depth in the dataset's unit and the

@@ -4,7 +4,8 @@ use anyhow::{bail, Context, Result};
 use ramdepth_apps::eval::EvalConfig;
 use ramdepth_apps::predict::{predict_scene, write_depth, Outputs, PredictOptions};
 use ramdepth_apps::rank::infer_ranked;
-use ramdepth_data::{ColmapScene, DepthMap, FusionOptions};
+use ramdepth_data::{ColmapScene, DepthMap};
+use ramdepth_reconstruction::FusionOptions;
 use ramdepth_train::data::prepare_sample;
 use ramdepth_train::metrics::{image_metrics, table};
 

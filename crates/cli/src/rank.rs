@@ -2,8 +2,9 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use ramdepth_apps::eval::EvalConfig;
-use ramdepth_apps::rank::{pruning_experiment, rank_sample, write_pruning, RankedSource};
-use ramdepth_data::{ColmapScene, ViewSelectionOptions};
+use ramdepth_apps::rank::{pruning_experiment, rank_sample, rank_scene_sources, write_pruning, RankedSource};
+use ramdepth_apps::AppError;
+use ramdepth_data::ColmapScene;
 
 use crate::weights::Weights;
 
@@ -94,20 +95,12 @@ pub fn run(args: Args) -> Result<()> {
         let name = args.reference.as_ref().context("--scene needs --reference NAME")?;
         let scene = ColmapScene::detect(path, args.images.as_deref()).context("reading the posed photos")?;
         let r = scene.index_of(name).with_context(|| format!("{}: no view named `{name}`", path.display()))?;
-        let candidates: Vec<usize> = scene
-            .select_sources(r, &ViewSelectionOptions::default())
-            .into_iter()
-            .filter(|c| c.score > 0.0)
-            .take(args.sources.unwrap_or(8))
-            .map(|c| c.index)
-            .collect();
+        let candidates: Vec<usize> = scene.best_sources(r, args.sources.unwrap_or(8)).into_iter().map(|c| c.index).collect();
         if candidates.is_empty() {
-            bail!("{name}: no usable source (no other view overlaps it)");
+            return Err(AppError::NoUsableSource { name: name.clone() }.into());
         }
-        let sample = scene.sample(r, &candidates).with_context(|| format!("reading {name} and its sources"))?;
         let pipeline = ramdepth_data::Pipeline { fit_multiple: Some((8, ramdepth_data::Fit::Crop)), normalise_poses: true, ..Default::default() };
-        let (_, _, ranked) = rank_sample(&model, sample, &pipeline, args.cycles * candidates.len(), &device).with_context(|| format!("ranking {name}"))?;
-        let ranked = ranked.into_iter().map(|s| RankedSource { view: scene.views()[candidates[s.source]].name.clone(), ..s }).collect();
+        let ranked = rank_scene_sources(&model, &scene, r, &candidates, &pipeline, args.cycles, &device).with_context(|| format!("ranking {name}"))?;
         (name.clone(), ranked)
     };
     print_ranking(&reference, &ranked);

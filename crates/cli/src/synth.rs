@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use ramdepth_data::{Format, Rig, SceneKind, SynthConfig};
+use ramdepth_synth::{Format, Rig, SceneKind, SynthConfig};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -62,7 +62,7 @@ pub fn run(args: Args) -> Result<()> {
         stereo_baseline: args.stereo_baseline,
         ..SynthConfig::default()
     };
-    let s = ramdepth_data::write_dataset(args.format, &config, &args.out).with_context(|| format!("writing a synthetic dataset to {}", args.out.display()))?;
+    let s = ramdepth_synth::write_dataset(args.format, &config, &args.out).with_context(|| format!("writing a synthetic dataset to {}", args.out.display()))?;
     println!(
         "wrote {} views ({} files) of {} scenes to {} in {:.1} s: train {:?}, val {:?}, test {:?}",
         s.views,

@@ -7,9 +7,8 @@
 use std::time::Instant;
 
 use burn::tensor::Device;
-use ramdepth_data::{
-    BlendedMvs, BlendedMvsOptions, Format, LoaderConfig, MultiViewBatcher, MultiViewDataset, Pipeline, SampleLoader, SceneKind, Split, SynthConfig,
-};
+use ramdepth_data::{BlendedMvs, BlendedMvsOptions, LoaderConfig, MultiViewBatcher, MultiViewDataset, Pipeline, SampleLoader, Split};
+use ramdepth_synth::{Format, SceneKind, SynthConfig};
 
 fn main() {
     let dir = tempfile::tempdir().expect("temp dir");
@@ -26,7 +25,7 @@ fn main() {
         ..SynthConfig::default()
     };
     let start = Instant::now();
-    let summary = ramdepth_data::write_dataset(Format::BlendedMvs, &config, dir.path()).expect("synthetic BlendedMVS");
+    let summary = ramdepth_synth::write_dataset(Format::BlendedMvs, &config, dir.path()).expect("synthetic BlendedMVS");
     println!("generated {} views at 768×576 in {:.1} s ({} files)", summary.views, start.elapsed().as_secs_f64(), summary.files);
     let open = || BlendedMvs::open(BlendedMvsOptions::new(dir.path(), Split::All)).expect("open");
     let samples = open().len();
@@ -81,7 +80,7 @@ fn main() {
     println!("|------------|--------:|------:|");
     for format in [Format::BlendedMvs, Format::Dtu, Format::TartanAir, Format::UnrealStereo4k] {
         let out = tempfile::tempdir().expect("temp dir");
-        let s = ramdepth_data::write_dataset(format, &default, out.path()).expect("synthetic dataset");
+        let s = ramdepth_synth::write_dataset(format, &default, out.path()).expect("synthetic dataset");
         println!("| {:<10} | {:>7.2} | {:>5} |", format.name(), s.seconds, s.views);
     }
 }

@@ -89,6 +89,17 @@ pub fn transform_point(m: &Mat4, p: [f64; 3]) -> [f64; 3] {
     std::array::from_fn(|r| m[r][0] * p[0] + m[r][1] * p[1] + m[r][2] * p[2] + m[r][3])
 }
 
+/// `v` scaled to unit length.
+pub fn normalise(v: [f64; 3]) -> [f64; 3] {
+    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    v.map(|x| x / n)
+}
+
+/// The cross product a × b.
+pub fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
 /// The camera-frame point of pixel (u, v) at depth z: z · K⁻¹ [u, v, 1]ᵀ
 /// (K has zero skew in every dataset here, but the general inverse is used).
 pub fn backproject(k_inv: &Mat3, u: f64, v: f64, z: f64) -> [f64; 3] {

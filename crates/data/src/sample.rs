@@ -221,6 +221,28 @@ impl MultiViewSample {
     }
 }
 
+/// Depth of a map at a sub-pixel position: bilinear when the four
+/// neighbours are valid, else the nearest pixel if valid.
+pub fn sample_depth(depth: &DepthMap, u: f64, v: f64) -> Option<f64> {
+    let (w, h) = (depth.width, depth.height);
+    if !(u >= -0.5 && v >= -0.5 && u < w as f64 - 0.5 && v < h as f64 - 0.5) {
+        return None;
+    }
+    let (x0, y0) = (u.floor(), v.floor());
+    if x0 >= 0.0 && y0 >= 0.0 && (x0 as usize) + 1 < w && (y0 as usize) + 1 < h {
+        let (x0, y0) = (x0 as usize, y0 as usize);
+        let idx = [y0 * w + x0, y0 * w + x0 + 1, (y0 + 1) * w + x0, (y0 + 1) * w + x0 + 1];
+        if idx.iter().all(|&i| depth.valid[i]) {
+            let (ax, ay) = (u - x0 as f64, v - y0 as f64);
+            let d = |i: usize| f64::from(depth.values[idx[i]]);
+            return Some((d(0) * (1.0 - ax) + d(1) * ax) * (1.0 - ay) + (d(2) * (1.0 - ax) + d(3) * ax) * ay);
+        }
+    }
+    let (x, y) = ((u.round() as usize).min(w - 1), (v.round() as usize).min(h - 1));
+    let i = y * w + x;
+    depth.valid[i].then(|| f64::from(depth.values[i]))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -259,5 +281,16 @@ mod tests {
             light: Some(3),
         };
         assert_eq!(id.to_string(), "dtu/scan3/12/l3 [11 12c1]");
+    }
+
+    #[test]
+    fn fusion_depth_sampling_is_bilinear_or_nearest() {
+        let d = DepthMap::from_raw(3, 2, vec![1.0, 2.0, 3.0, 4.0, 5.0, 0.0]);
+        assert!((sample_depth(&d, 0.5, 0.5).unwrap() - 3.0).abs() < 1e-12);
+        // A neighbour is invalid: nearest.
+        assert_eq!(sample_depth(&d, 1.6, 0.4), Some(3.0));
+        assert_eq!(sample_depth(&d, 1.9, 0.9), None);
+        assert_eq!(sample_depth(&d, -0.6, 0.0), None);
+        assert_eq!(sample_depth(&d, 2.4, 0.0), Some(3.0));
     }
 }

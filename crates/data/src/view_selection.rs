@@ -10,8 +10,8 @@
 //! baseline gives no depth signal) and a wide one above (large angles change
 //! appearance too much to match). Pure f64 geometry on the host.
 
+use crate::camera::Camera;
 use crate::geometry::{backproject, invert3, invert_rigid, project, transform_point};
-use crate::synth::camera::Camera;
 
 type V3 = [f64; 3];
 
@@ -181,8 +181,8 @@ pub fn select_sources(cameras: &[Camera], reference: usize, depth: f64, options:
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::camera::{look_at, pinhole};
     use crate::geometry::IDENTITY4;
-    use crate::synth::camera::{look_at, pinhole};
 
     fn cam_at(centre: V3, target: V3) -> Camera {
         Camera { k: pinhole(64, 48, 60.0, (0.0, 0.0)), e: look_at(centre, target, 0.0), width: 64, height: 48 }

@@ -9,6 +9,8 @@ mod layouts {
     pub mod dtu;
     pub mod errors;
     pub mod loading;
+    pub mod posed;
+    pub mod scene;
     pub mod tartanair;
     pub mod unreal;
 }

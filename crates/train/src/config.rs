@@ -261,10 +261,10 @@ pub struct GenerateSection {
 
 impl GenerateSection {
     /// The scene kind and rig, or an error naming the key.
-    pub fn kind_and_rig(&self) -> Result<(ramdepth_data::SceneKind, ramdepth_data::Rig), InvalidValue> {
+    pub fn kind_and_rig(&self) -> Result<(ramdepth_synth::SceneKind, ramdepth_synth::Rig), InvalidValue> {
         let kind = self.scene.parse().map_err(|e: String| InvalidValue(format!("data.generate.scene: {e}")))?;
-        let rig: ramdepth_data::Rig = self.rig.parse().map_err(|e: String| InvalidValue(format!("data.generate.rig: {e}")))?;
-        if rig.needs_ground() && kind != ramdepth_data::SceneKind::GroundBoxes {
+        let rig: ramdepth_synth::Rig = self.rig.parse().map_err(|e: String| InvalidValue(format!("data.generate.rig: {e}")))?;
+        if rig.needs_ground() && kind != ramdepth_synth::SceneKind::GroundBoxes {
             return Err(InvalidValue(format!("data.generate.rig = \"{}\" needs scene = \"ground-boxes\"", self.rig)));
         }
         Ok((kind, rig))
@@ -664,7 +664,7 @@ checkpoint_every = 5
     fn generate_scene_and_rig_typos_name_the_key() {
         let with = |extra: &str| format!("{GOOD}\n[data.generate]\nscenes = 2\nviews = 3\nheight = 64\nwidth = 96\n{extra}");
         let ok = RunConfig::from_toml(&with("scene = \"ground-boxes\"\nrig = \"ground-ring\""), Path::new("g.toml")).unwrap();
-        assert_eq!(ok.data.generate.unwrap().kind_and_rig().unwrap(), (ramdepth_data::SceneKind::GroundBoxes, ramdepth_data::Rig::GroundRing));
+        assert_eq!(ok.data.generate.unwrap().kind_and_rig().unwrap(), (ramdepth_synth::SceneKind::GroundBoxes, ramdepth_synth::Rig::GroundRing));
         let e = RunConfig::from_toml(&with("rig = \"ground-rign\""), Path::new("g.toml")).unwrap_err().to_string();
         assert!(e.contains("g.toml") && e.contains("data.generate.rig") && e.contains("ground-rign"), "{e}");
         let e = RunConfig::from_toml(&with("scene = \"grund-boxes\""), Path::new("g.toml")).unwrap_err().to_string();

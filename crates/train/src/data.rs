@@ -10,10 +10,11 @@ use burn::tensor::Device;
 use ramdepth_data::loader::sample_rng;
 use ramdepth_data::{error::DataError, ColmapScene, PosedDataset, SourceRule};
 use ramdepth_data::{
-    BlendedMvs, BlendedMvsOptions, ColorJitter, Dtu, DtuDepthSource, DtuOptions, EpochIter, Fit, Format, HostBatch, LoaderConfig, MultiViewBatcher,
-    MultiViewDataset, MultiViewSample, Pipeline, SampleLoader, Split, SynthConfig, TartanAir, TartanAirOptions, UnrealOptions, UnrealProtocol, UnrealStereo4k,
+    BlendedMvs, BlendedMvsOptions, ColorJitter, Dtu, DtuDepthSource, DtuOptions, EpochIter, Fit, HostBatch, LoaderConfig, MultiViewBatcher, MultiViewDataset,
+    MultiViewSample, Pipeline, SampleLoader, Split, TartanAir, TartanAirOptions, UnrealOptions, UnrealProtocol, UnrealStereo4k,
 };
 use ramdepth_model::Views;
+use ramdepth_synth::{Format, SynthConfig};
 
 use crate::config::{DataSection, DatasetKind, GenerateSection};
 use crate::error::{ConfigError, TrainError};
@@ -72,7 +73,7 @@ pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&Gen
     if partial.exists() {
         std::fs::remove_dir_all(&partial).map_err(TrainError::io("removing", &partial))?;
     }
-    ramdepth_data::write_dataset(format, &config, &partial)?;
+    ramdepth_synth::write_dataset(format, &config, &partial)?;
     std::fs::rename(&partial, root).map_err(TrainError::io("renaming into place", root))?;
     Ok(true)
 }

@@ -10,11 +10,10 @@
 use std::path::Path;
 
 use super::{check_not_empty, check_num_sources, list_dirs, DropReason, DropReport, MultiViewDataset, Split};
-use crate::colmap_scene::ColmapScene;
 use crate::error::{DataError, Result};
 use crate::geometry::{invert_rigid, mul4, Mat4};
 use crate::sample::{DepthMap, MultiViewSample, SampleId};
-use crate::view_selection::ViewSelectionOptions;
+use crate::scene::ColmapScene;
 
 /// DeepVideoMVS's test-time keyframe distance (`test_keyframe_pose_distance`
 /// in `dvmvs/config.py`), in the combined measure of [`pose_distance`] with
@@ -154,13 +153,7 @@ impl PosedDataset {
                     }
                     continue;
                 }
-                let sources: Vec<usize> = scene
-                    .select_sources(r, &ViewSelectionOptions::default())
-                    .into_iter()
-                    .filter(|c| c.score > 0.0)
-                    .take(num_sources)
-                    .map(|c| c.index)
-                    .collect();
+                let sources: Vec<usize> = scene.best_sources(r, num_sources).into_iter().map(|c| c.index).collect();
                 if sources.len() < num_sources {
                     dropped.add(DropReason::FewOverlappingViews { wanted: num_sources }, 1);
                     continue;
@@ -231,27 +224,6 @@ super::impl_burn_dataset!(PosedDataset);
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::{write_dataset, Format, SynthConfig};
-
-    #[test]
-    fn a_folder_of_scenes_is_one_dataset_and_view_depth_is_the_sources() {
-        let dir = tempfile::tempdir().unwrap();
-        let config = SynthConfig { scenes: 2, views: 4, width: 32, height: 24, supersample: 1, ..SynthConfig::default() };
-        write_dataset(Format::PosedVideo, &config, dir.path()).unwrap();
-        std::fs::create_dir(dir.path().join("notes")).unwrap();
-        let ds = PosedDataset::open(dir.path(), 2).unwrap();
-        assert_eq!((ds.scenes().len(), ds.len()), (2, 8), "{}", ds.dropped());
-        assert_eq!(ds.sample_id(5).scene, "scene001");
-        let sample = ds.sample(5).unwrap();
-        assert!(sample.depth.valid_count() > 0);
-        let (s, _, sources) = &ds.entries[5];
-        assert_eq!(ds.view_depth(5, 1).unwrap(), ds.scenes[*s].load_depth(sources[0]).unwrap().unwrap());
-        // One scene alone, and a root holding none.
-        assert_eq!(PosedDataset::open(&dir.path().join("scene000"), 2).unwrap().len(), 4);
-        let msg = PosedDataset::open(&dir.path().join("notes"), 2).unwrap_err().to_string();
-        assert!(msg.contains("no posed photos found"), "{msg}");
-        assert!(PosedDataset::open(&dir.path().join("scene000"), 4).unwrap_err().to_string().contains("fewer than 4 overlapping views"));
-    }
 
     /// A camera at `x` on the x axis, turned `yaw` radians about y.
     fn camera_at(x: f64, yaw: f64) -> Mat4 {
@@ -296,23 +268,5 @@ mod tests {
         let mut lost = poses.clone();
         lost[4][0][3] = f64::NAN;
         assert_eq!(keyframe_sources(&lost, 5, 2, 0.1), vec![3, 2]);
-    }
-
-    #[test]
-    fn a_video_by_the_keyframe_rule_drops_frames_without_enough_keyframes() {
-        let dir = tempfile::tempdir().unwrap();
-        let config = SynthConfig { scenes: 1, views: 5, width: 32, height: 24, supersample: 1, ..SynthConfig::default() };
-        write_dataset(Format::PosedVideo, &config, dir.path()).unwrap();
-        let ds = PosedDataset::open_with(dir.path(), 2, SourceRule::Keyframes { distance: 1e-6 }).unwrap();
-        assert_eq!(ds.len(), 3, "frames 0 and 1 have fewer than 2 previous frames: {}", ds.dropped());
-        assert_eq!(ds.dropped().count(DropReason::FewKeyframes { wanted: 2 }), 2);
-        let (scene, r, sources) = ds.views_of(0);
-        assert_eq!((r, sources), (2, &[1usize, 0][..]));
-        let extrinsics: Vec<Mat4> = scene.views().iter().map(|v| v.extrinsic).collect();
-        for i in 0..ds.len() {
-            let (_, r, sources) = ds.views_of(i);
-            assert_eq!(sources, keyframe_sources(&extrinsics, r, 2, 1e-6));
-            assert!(sources.iter().all(|&s| s < r));
-        }
     }
 }

@@ -429,33 +429,6 @@ impl ColmapModel {
     }
 }
 
-/// The folder holding the text model of `dir`: the first of `dir`,
-/// `dir/sparse` and `dir/sparse/0` that holds a cameras.txt or images.txt.
-pub fn find_model_dir(dir: &Path) -> Result<PathBuf> {
-    let candidates = [dir.to_path_buf(), dir.join("sparse"), dir.join("sparse").join("0")];
-    for c in &candidates {
-        if c.join(CAMERAS_TXT).is_file() || c.join(IMAGES_TXT).is_file() {
-            return Ok(c.clone());
-        }
-    }
-    let binary = candidates.iter().find(|c| c.join("cameras.bin").is_file());
-    let hint = match binary {
-        Some(b) => format!(
-            "; {} holds a binary model: convert it with `colmap model_converter --input_path {} --output_path {} --output_type TXT`",
-            b.display(),
-            b.display(),
-            b.display()
-        ),
-        None => String::new(),
-    };
-    Err(DataError::Invalid(format!(
-        "no COLMAP text model ({CAMERAS_TXT}, {IMAGES_TXT}) in {}, {} or {}{hint}",
-        candidates[0].display(),
-        candidates[1].display(),
-        candidates[2].display()
-    )))
-}
-
 /// The two encodings of a COLMAP model.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ModelFormat {
@@ -473,30 +446,91 @@ impl ModelFormat {
             ModelFormat::Binary => super::colmap_binary::CAMERAS_BIN,
         }
     }
-}
 
-/// The folder and format of the model of `dir`: the first of `dir`,
-/// `dir/sparse` and `dir/sparse/0` that holds a text (cameras.txt or
-/// images.txt) or binary (cameras.bin or images.bin) model; where one folder
-/// holds both, the text one, as `colmap model_converter` leaves the binary
-/// original next to the text it wrote (and a text model may have been edited).
-pub fn find_model(dir: &Path) -> Result<(PathBuf, ModelFormat)> {
-    use super::colmap_binary::{CAMERAS_BIN, IMAGES_BIN};
-    let candidates = [dir.to_path_buf(), dir.join("sparse"), dir.join("sparse").join("0")];
-    for c in &candidates {
-        if c.join(CAMERAS_TXT).is_file() || c.join(IMAGES_TXT).is_file() {
-            return Ok((c.clone(), ModelFormat::Text));
-        }
-        if c.join(CAMERAS_BIN).is_file() || c.join(IMAGES_BIN).is_file() {
-            return Ok((c.clone(), ModelFormat::Binary));
+    /// The image file's name in this format.
+    pub fn images_file(self) -> &'static str {
+        match self {
+            ModelFormat::Text => IMAGES_TXT,
+            ModelFormat::Binary => super::colmap_binary::IMAGES_BIN,
         }
     }
-    Err(DataError::Invalid(format!(
-        "no COLMAP model ({CAMERAS_TXT} and {IMAGES_TXT}, or {CAMERAS_BIN} and {IMAGES_BIN}) in {}, {} or {}",
-        candidates[0].display(),
-        candidates[1].display(),
-        candidates[2].display()
-    )))
+
+    /// Whether the folder `dir` itself holds a model in this format (its
+    /// camera or its image file).
+    pub fn is_in(self, dir: &Path) -> bool {
+        dir.join(self.cameras_file()).is_file() || dir.join(self.images_file()).is_file()
+    }
+
+    /// Reads the model in this format from `dir` or its `sparse/` or
+    /// `sparse/0/` subfolder: [`read_colmap_text`] or
+    /// [`super::colmap_binary::read_colmap_binary`].
+    pub fn read(self, dir: &Path) -> Result<ColmapModel> {
+        match self {
+            ModelFormat::Text => read_colmap_text(dir),
+            ModelFormat::Binary => super::colmap_binary::read_colmap_binary(dir),
+        }
+    }
+}
+
+/// The folders the model of `dir` is looked for in, in this order: `dir`,
+/// `dir/sparse` and `dir/sparse/0` (COLMAP's own layouts).
+pub fn model_folders(dir: &Path) -> [PathBuf; 3] {
+    [dir.to_path_buf(), dir.join("sparse"), dir.join("sparse").join("0")]
+}
+
+/// No model in any of `folders`: `what` names the files looked for.
+fn no_model(what: &str, folders: &[PathBuf; 3], hint: &str) -> DataError {
+    DataError::Invalid(format!("no COLMAP {what} in {}, {} or {}{hint}", folders[0].display(), folders[1].display(), folders[2].display()))
+}
+
+/// The folder holding the model of `dir` in `format`: the first of
+/// [`model_folders`] that holds its camera or image file. Where no folder
+/// holds a text model but one holds a binary one, the error says how to
+/// convert it.
+pub fn find_model_in(dir: &Path, format: ModelFormat) -> Result<PathBuf> {
+    let folders = model_folders(dir);
+    if let Some(found) = folders.iter().find(|c| format.is_in(c)) {
+        return Ok(found.clone());
+    }
+    let binary = folders.iter().find(|c| format == ModelFormat::Text && ModelFormat::Binary.is_in(c));
+    let hint = match binary {
+        Some(b) => format!(
+            "; {} holds a binary model: convert it with `colmap model_converter --input_path {} --output_path {} --output_type TXT`",
+            b.display(),
+            b.display(),
+            b.display()
+        ),
+        None => String::new(),
+    };
+    let name = match format {
+        ModelFormat::Text => "text",
+        ModelFormat::Binary => "binary",
+    };
+    Err(no_model(&format!("{name} model ({}, {})", format.cameras_file(), format.images_file()), &folders, &hint))
+}
+
+/// The folder holding the text model of `dir` ([`find_model_in`] for
+/// [`ModelFormat::Text`]).
+pub fn find_model_dir(dir: &Path) -> Result<PathBuf> {
+    find_model_in(dir, ModelFormat::Text)
+}
+
+/// The folder and format of the model of `dir`: the first of
+/// [`model_folders`] that holds a text (cameras.txt or images.txt) or
+/// binary (cameras.bin or images.bin) model; where one folder holds both,
+/// the text one, as `colmap model_converter` leaves the binary original next
+/// to the text it wrote (and a text model may have been edited).
+pub fn find_model(dir: &Path) -> Result<(PathBuf, ModelFormat)> {
+    use super::colmap_binary::{CAMERAS_BIN, IMAGES_BIN};
+    let folders = model_folders(dir);
+    for c in &folders {
+        for format in [ModelFormat::Text, ModelFormat::Binary] {
+            if format.is_in(c) {
+                return Ok((c.clone(), format));
+            }
+        }
+    }
+    Err(no_model(&format!("model ({CAMERAS_TXT} and {IMAGES_TXT}, or {CAMERAS_BIN} and {IMAGES_BIN})"), &folders, ""))
 }
 
 /// Reads a model, text or binary, from `dir` or its `sparse/` or
@@ -504,10 +538,7 @@ pub fn find_model(dir: &Path) -> Result<(PathBuf, ModelFormat)> {
 /// both); the 3D points are optional.
 pub fn read_colmap(dir: &Path) -> Result<ColmapModel> {
     let (dir, format) = find_model(dir)?;
-    match format {
-        ModelFormat::Text => read_colmap_text(&dir),
-        ModelFormat::Binary => super::colmap_binary::read_colmap_binary(&dir),
-    }
+    format.read(&dir)
 }
 
 /// Reads a text model from `dir` or its `sparse/` or `sparse/0/` subfolder

@@ -21,10 +21,11 @@
 //! against the bytes left before anything is sized by it.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use super::colmap::{
-    check_focal, empty_camera, unit_quaternion, unsupported_model, CameraModel, ColmapCamera, ColmapImage, ColmapModel, ColmapPoint, Point2D, COLMAP_MODEL_IDS,
+    check_focal, empty_camera, find_model_in, unit_quaternion, unsupported_model, CameraModel, ColmapCamera, ColmapImage, ColmapModel, ColmapPoint,
+    ModelFormat, Point2D, COLMAP_MODEL_IDS,
 };
 use crate::error::{read_bytes, write_bytes, DataError, Result};
 
@@ -265,24 +266,10 @@ pub fn read_points3d_bin(path: &Path) -> Result<Vec<ColmapPoint>> {
     decode_points3d_bin(&read_bytes(path)?, path)
 }
 
-/// The folder holding the binary model of `dir`: the first of `dir`,
-/// `dir/sparse` and `dir/sparse/0` that holds a cameras.bin or images.bin.
-pub fn find_binary_model_dir(dir: &Path) -> Result<PathBuf> {
-    let candidates = [dir.to_path_buf(), dir.join("sparse"), dir.join("sparse").join("0")];
-    candidates.iter().find(|c| c.join(CAMERAS_BIN).is_file() || c.join(IMAGES_BIN).is_file()).cloned().ok_or_else(|| {
-        DataError::Invalid(format!(
-            "no COLMAP binary model ({CAMERAS_BIN}, {IMAGES_BIN}) in {}, {} or {}",
-            candidates[0].display(),
-            candidates[1].display(),
-            candidates[2].display()
-        ))
-    })
-}
-
 /// Reads a binary model from `dir` or its `sparse/` or `sparse/0/`
-/// subfolder ([`find_binary_model_dir`]); points3D.bin is optional.
+/// subfolder ([`find_model_in`]); points3D.bin is optional.
 pub fn read_colmap_binary(dir: &Path) -> Result<ColmapModel> {
-    let dir = find_binary_model_dir(dir)?;
+    let dir = find_model_in(dir, ModelFormat::Binary)?;
     let cameras = read_cameras_bin(&dir.join(CAMERAS_BIN))?;
     let images = read_images_bin(&dir.join(IMAGES_BIN), &cameras)?;
     let points_path = dir.join(POINTS3D_BIN);

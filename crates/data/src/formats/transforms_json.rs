@@ -482,7 +482,7 @@ mod tests {
     #[test]
     fn written_files_read_back() {
         let cam = ColmapCamera { id: 1, model: CameraModel::OpenCv, width: 64, height: 48, params: vec![50.0, 52.0, 32.5, 24.5, 0.01, -0.02, 0.001, 0.0] };
-        let e = crate::synth::camera::look_at([1.0, 2.0, -3.0], [0.0, 0.0, 1.0], 0.2);
+        let e = crate::camera::look_at([1.0, 2.0, -3.0], [0.0, 0.0, 1.0], 0.2);
         let text = format_transforms(&[FrameToWrite { file_path: "images/0001.png", depth_file_path: Some("depth/0001.png"), camera: &cam, extrinsic: e }]);
         let t = parse_transforms(&text, p()).unwrap();
         let f = &t.frames[0];

@@ -6,8 +6,8 @@
 use std::path::Path;
 
 use ramdepth_data::geometry::{backproject, invert3, project, transform_point, Mat3, Mat4};
-use ramdepth_data::synth::{self, SynthDataset};
-use ramdepth_data::{DepthMap, Format, Image, MultiViewDataset, MultiViewSample, SynthConfig};
+use ramdepth_data::{DepthMap, Image, MultiViewDataset, MultiViewSample};
+use ramdepth_synth::{self as synth, Format, SynthConfig, SynthDataset};
 
 /// Generates `format` with `config` and writes it under `dir`.
 pub fn write(format: Format, config: &SynthConfig, dir: &Path) -> SynthDataset {

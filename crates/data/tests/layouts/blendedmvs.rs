@@ -3,7 +3,8 @@
 use crate::common::*;
 use ramdepth_data::datasets::blendedmvs::TEST_SCANS;
 use ramdepth_data::formats::pair::{read_pair, write_pair};
-use ramdepth_data::{BlendedMvs, BlendedMvsOptions, DataError, DropReason, Format, MultiViewDataset, Split};
+use ramdepth_data::{BlendedMvs, BlendedMvsOptions, DataError, DropReason, MultiViewDataset, Split};
+use ramdepth_synth::Format;
 
 #[test]
 fn round_trip_gives_back_the_scene() {
@@ -108,16 +109,16 @@ fn masked_images_option_reads_the_masked_files() {
     assert!(dark_masked * 10 > sky.len() * 8 && dark_plain * 10 < sky.len(), "{dark_masked} {dark_plain} of {}", sky.len());
 }
 
-use ramdepth_data::{SceneKind, SynthConfig};
+use ramdepth_synth::{SceneKind, SynthConfig};
 
 /// A small ground-boxes dataset on `rig` (scenes × views), opened with two
 /// sources: its number of samples and, per sample, each source's translation of
 /// `T_src_from_ref` divided by the scene's scale (‖t‖ is the distance
 /// between the centres). Also checks the rig on room scenes is refused.
 #[allow(clippy::type_complexity)]
-fn rig_samples(rig: ramdepth_data::Rig, scenes: usize, views: usize, name: &str) -> (usize, Vec<(String, [[f64; 3]; 2])>) {
+fn rig_samples(rig: ramdepth_synth::Rig, scenes: usize, views: usize, name: &str) -> (usize, Vec<(String, [[f64; 3]; 2])>) {
     let dir = tempfile::tempdir().unwrap();
-    let config = ramdepth_data::SynthConfig { kind: SceneKind::GroundBoxes, rig, ..small(scenes, views, 64, 48) };
+    let config = ramdepth_synth::SynthConfig { kind: SceneKind::GroundBoxes, rig, ..small(scenes, views, 64, 48) };
     let data = write(Format::BlendedMvs, &config, dir.path());
     let mut options = BlendedMvsOptions::new(dir.path(), Split::All);
     options.num_sources = 2;
@@ -134,8 +135,8 @@ fn rig_samples(rig: ramdepth_data::Rig, scenes: usize, views: usize, name: &str)
         })
         .collect();
     check_dataset(&ds, 1, 1, name);
-    let room = ramdepth_data::SynthConfig { rig, ..small(1, 3, 32, 24) };
-    let e = ramdepth_data::generate(Format::BlendedMvs, &room).unwrap_err().to_string();
+    let room = ramdepth_synth::SynthConfig { rig, ..small(1, 3, 32, 24) };
+    let e = ramdepth_synth::generate(Format::BlendedMvs, &room).unwrap_err().to_string();
     assert!(e.contains(name) && e.contains("ground-boxes"), "{e}");
     (ds.len(), translations)
 }
@@ -146,8 +147,8 @@ fn norm(t: [f64; 3]) -> f64 {
 
 #[test]
 fn ground_ring_sources_are_one_ring_side_away_in_every_sample() {
-    use ramdepth_data::synth::camera::RING_SIDE;
-    let (len, samples) = rig_samples(ramdepth_data::Rig::GroundRing, 3, 6, "ground-ring");
+    use ramdepth_synth::rig::RING_SIDE;
+    let (len, samples) = rig_samples(ramdepth_synth::Rig::GroundRing, 3, 6, "ground-ring");
     assert_eq!(len, 18);
     for (id, t) in samples {
         for (k, t) in t.into_iter().enumerate() {
@@ -158,8 +159,8 @@ fn ground_ring_sources_are_one_ring_side_away_in_every_sample() {
 
 #[test]
 fn ground_track_sources_lie_to_the_right_one_and_two_steps_away() {
-    use ramdepth_data::synth::camera::TRACK_STEP;
-    let (len, samples) = rig_samples(ramdepth_data::Rig::GroundTrack, 2, 5, "ground-track");
+    use ramdepth_synth::rig::TRACK_STEP;
+    let (len, samples) = rig_samples(ramdepth_synth::Rig::GroundTrack, 2, 5, "ground-track");
     // Of 5 views on a line, the last two have fewer than two on their right.
     assert_eq!(len, 2 * 3);
     for (id, t) in samples {

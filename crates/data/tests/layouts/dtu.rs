@@ -2,9 +2,10 @@
 //! depth) and test, round trip and geometry.
 
 use crate::common::*;
-use ramdepth_data::synth::dtu::dtu_light;
 use ramdepth_data::transforms::{resize_depth, resize_image};
-use ramdepth_data::{DataError, Dtu, DtuLayout, DtuLight, DtuOptions, Format, MultiViewDataset, QuarterDepth, Split};
+use ramdepth_data::{DataError, Dtu, DtuLayout, DtuLight, DtuOptions, MultiViewDataset, QuarterDepth, Split};
+use ramdepth_synth::dtu::dtu_light;
+use ramdepth_synth::Format;
 
 fn options(root: &std::path::Path) -> DtuOptions {
     DtuOptions { num_sources: 4, ..DtuOptions::new(root, Split::All) }

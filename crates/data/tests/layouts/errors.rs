@@ -3,9 +3,8 @@
 use crate::common::*;
 use burn::tensor::Device;
 use ramdepth_data::formats::pfm::write_pfm;
-use ramdepth_data::{
-    BlendedMvs, BlendedMvsOptions, DataError, Dtu, DtuOptions, Format, MultiViewBatcher, MultiViewDataset, Split, TartanAir, TartanAirOptions,
-};
+use ramdepth_data::{BlendedMvs, BlendedMvsOptions, DataError, Dtu, DtuOptions, MultiViewBatcher, MultiViewDataset, Split, TartanAir, TartanAirOptions};
+use ramdepth_synth::Format;
 
 fn blendedmvs(dir: &std::path::Path) -> (String, BlendedMvs) {
     let data = write(Format::BlendedMvs, &small(1, 5, 32, 24), dir);

@@ -6,9 +6,10 @@ use crate::common::*;
 use burn::data::dataloader::DataLoaderBuilder;
 use burn::tensor::Device;
 use ramdepth_data::{
-    samples_in_order, BlendedMvs, BlendedMvsOptions, Fit, Format, LoaderConfig, MultiViewBatcher, MultiViewDataset, Pipeline, SampleLoader, Split, TartanAir,
+    samples_in_order, BlendedMvs, BlendedMvsOptions, Fit, LoaderConfig, MultiViewBatcher, MultiViewDataset, Pipeline, SampleLoader, Split, TartanAir,
     TartanAirOptions,
 };
+use ramdepth_synth::Format;
 
 fn host<const D: usize>(t: &burn::tensor::Tensor<D>) -> Vec<f32> {
     t.to_data().convert::<f32>().try_to_vec::<f32>().unwrap()

@@ -3,8 +3,9 @@
 use crate::common::*;
 use ramdepth_data::datasets::tartanair::{tartanair_intrinsics, MAX_DEPTH};
 use ramdepth_data::geometry::{mul4, Mat4};
-use ramdepth_data::synth::tartanair::trajectory_name;
-use ramdepth_data::{DataError, DropReason, Format, MultiViewDataset, SceneKind, Split, SynthConfig, TartanAir, TartanAirOptions, ViewId};
+use ramdepth_data::{DataError, DropReason, MultiViewDataset, Split, TartanAir, TartanAirOptions, ViewId};
+use ramdepth_synth::tartanair::trajectory_name;
+use ramdepth_synth::{Format, SceneKind, SynthConfig};
 
 #[test]
 fn round_trip_gives_back_the_scene() {

@@ -3,11 +3,9 @@
 
 use crate::common::*;
 use ramdepth_data::formats::unreal::{depth_from_png_disparity, encode_png_disparity};
-use ramdepth_data::synth::unreal::BASELINE;
-use ramdepth_data::{
-    DataError, DropReason, Format, MultiViewDataset, Split, SynthConfig, UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k,
-    ViewId,
-};
+use ramdepth_data::{DataError, DropReason, MultiViewDataset, Split, UnrealDisparity, UnrealIntrinsics, UnrealOptions, UnrealProtocol, UnrealStereo4k, ViewId};
+use ramdepth_synth::unreal::BASELINE;
+use ramdepth_synth::{Format, SynthConfig};
 
 const VIDEO: UnrealProtocol = UnrealProtocol::Video { successor: false };
 

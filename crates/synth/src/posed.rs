@@ -1,5 +1,5 @@
 //! Synthetic scenes in the other inputs of `ramdepth predict`, rendered as
-//! the COLMAP ones ([`super::colmap`], a cluster of views in an arbitrary
+//! the COLMAP ones ([`crate::colmap`], a cluster of views in an arbitrary
 //! scale) and laid out as:
 //!
 //! ```text
@@ -19,14 +19,14 @@ use std::path::Path;
 
 use rand::Rng;
 
-use super::{Files, SynthConfig, SynthDataset, SynthScene, SynthView};
-use crate::error::{DataError, Result};
-use crate::formats::colmap::ColmapCamera;
-use crate::formats::posed_video::{format_k_txt, format_poses_txt, K_TXT, POSES_TXT};
-use crate::formats::raster::{write_png, write_png_u16};
-use crate::formats::transforms_json::{format_transforms, FrameToWrite, TRANSFORMS_JSON};
-use crate::geometry::{crop_intrinsics, invert_rigid};
-use crate::sample::Image;
+use crate::{Files, SynthConfig, SynthDataset, SynthScene, SynthView};
+use ramdepth_data::error::{DataError, Result};
+use ramdepth_data::formats::colmap::ColmapCamera;
+use ramdepth_data::formats::posed_video::{format_k_txt, format_poses_txt, K_TXT, POSES_TXT};
+use ramdepth_data::formats::raster::{write_png, write_png_u16};
+use ramdepth_data::formats::transforms_json::{format_transforms, FrameToWrite, TRANSFORMS_JSON};
+use ramdepth_data::geometry::{crop_intrinsics, invert_rigid};
+use ramdepth_data::sample::Image;
 
 /// Image (and depth) stem of view `v` in the nerfstudio layout.
 pub fn nerfstudio_stem(v: usize) -> String {
@@ -78,7 +78,7 @@ pub(super) fn write_transforms(dataset: &SynthDataset, out: &Path, files: &mut F
             .zip(&names)
             .map(|((view, camera), (image, depth))| FrameToWrite { file_path: image, depth_file_path: Some(depth), camera, extrinsic: view.camera.e })
             .collect();
-        files.add(crate::error::write_bytes(&dir.join(TRANSFORMS_JSON), format_transforms(&frames).as_bytes()))?;
+        files.add(ramdepth_data::error::write_bytes(&dir.join(TRANSFORMS_JSON), format_transforms(&frames).as_bytes()))?;
     }
     Ok(())
 }
@@ -94,9 +94,9 @@ pub(super) fn write_posed_video(dataset: &SynthDataset, out: &Path, files: &mut 
             files.add(write_png(&dir.join("images").join(format!("{}.png", video_stem(v))), &view.image, false))?;
             write_depth_png(&dir.join("depth").join(format!("{}.png", video_stem(v))), view, files)?;
         }
-        files.add(crate::error::write_bytes(&dir.join(K_TXT), format_k_txt(&first.k).as_bytes()))?;
+        files.add(ramdepth_data::error::write_bytes(&dir.join(K_TXT), format_k_txt(&first.k).as_bytes()))?;
         let poses: Vec<_> = scene.views.iter().map(|v| invert_rigid(&v.camera.e)).collect();
-        files.add(crate::error::write_bytes(&dir.join(POSES_TXT), format_poses_txt(&poses).as_bytes()))?;
+        files.add(ramdepth_data::error::write_bytes(&dir.join(POSES_TXT), format_poses_txt(&poses).as_bytes()))?;
     }
     Ok(())
 }
@@ -124,7 +124,7 @@ fn crop_view(view: &SynthView, (left, top, right, bottom): (usize, usize, usize,
 /// COLMAP scenes whose images are each cropped by 0–3 pixels on every side
 /// (images at least 16 pixels a side are cropped).
 pub(super) fn generate_undistorted(config: &SynthConfig, range: (f64, f64), rng: &mut impl Rng) -> Vec<SynthScene> {
-    let mut scenes = super::colmap::generate(config, range, rng);
+    let mut scenes = crate::colmap::generate(config, range, rng);
     for scene in &mut scenes {
         for view in &mut scene.views {
             if view.camera.width >= 16 && view.camera.height >= 16 {

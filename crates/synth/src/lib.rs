@@ -1,21 +1,28 @@
-//! Synthetic scenes written in the four real on-disk layouts, with their
-//! units and conventions, so every loader can be exercised (and a model
-//! trained) without the real downloads; and as the inputs of `ramdepth
-//! predict`: a COLMAP text model ([`colmap`]), one whose images differ in
-//! size as `colmap image_undistorter` writes them, a nerfstudio
-//! `transforms.json` and a posed video folder ([`posed`]).
+//! The synthetic world of ramdepth (`ramdepth synth`): scenes of textured
+//! boxes ray-cast on the CPU with exact depth and supersampled colour, seen
+//! by the rigs of each dataset ([`rig`]), and written in the four real
+//! on-disk layouts with their units and conventions, so every loader of
+//! `ramdepth-data` can be exercised (and a model trained) without the real
+//! downloads; and as the inputs of `ramdepth predict`: a COLMAP text model
+//! ([`colmap`]), one whose images differ in size as `colmap
+//! image_undistorter` writes them, a nerfstudio `transforms.json` and a
+//! posed video folder ([`posed`]).
 //!
-//! Scenes are textured boxes ray-cast on the CPU with exact depth and
-//! supersampled colour; [`generate`] renders them in memory (tests compare
-//! loaders against it), [`write`] lays them out on disk, [`write_dataset`]
-//! does both.
+//! [`generate`] renders a dataset in memory (tests compare loaders against
+//! it), [`write`] lays it out on disk, [`write_dataset`] does both.
+//!
+//! A crate of its own because nothing that reads data needs it: it writes
+//! through the formats of `ramdepth-data` (and uses its [`Camera`]), and
+//! `ramdepth-data` never depends on it.
+
+#![warn(missing_docs)]
 
 pub mod blendedmvs;
-pub mod camera;
 pub mod colmap;
 pub mod dtu;
 pub mod posed;
 pub mod render;
+pub mod rig;
 pub mod scene;
 pub mod tartanair;
 pub mod texture;
@@ -24,16 +31,17 @@ pub mod unreal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use crate::rng::SeededRng;
+use ramdepth_data::rng::SeededRng;
 use rand::{Rng, SeedableRng};
 
-pub use camera::{Camera, Rig};
+pub use rig::Rig;
 pub use scene::SceneKind;
 
-use crate::datasets::{Split, UnrealDisparity};
-use crate::error::{DataError, Result};
-use crate::formats::pair::PairEntry;
-use crate::sample::{Image, ViewId};
+use ramdepth_data::camera::Camera;
+use ramdepth_data::datasets::{Split, UnrealDisparity};
+use ramdepth_data::error::{DataError, Result};
+use ramdepth_data::formats::pair::PairEntry;
+use ramdepth_data::sample::{Image, ViewId};
 
 /// Which layout to write.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

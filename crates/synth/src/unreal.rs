@@ -9,16 +9,16 @@ use std::path::Path;
 
 use rand::Rng;
 
-use super::camera::{stereo_partner, trajectory};
-use super::scene::build_scene;
-use super::{draw_scale, render_view, split_of, Files, SynthConfig, SynthDataset, SynthScene};
-use crate::datasets::{Split, UnrealDisparity};
-use crate::error::{write_bytes, Result};
-use crate::formats::npy::write_npy_f32;
-use crate::formats::raster::{write_png, write_png_u16};
-use crate::formats::unreal::{encode_png_disparity, write_unreal_camera, UnrealCamera};
-use crate::geometry::scale_intrinsics;
-use crate::sample::ViewId;
+use crate::rig::{stereo_partner, trajectory};
+use crate::scene::build_scene;
+use crate::{draw_scale, render_view, split_of, Files, SynthConfig, SynthDataset, SynthScene};
+use ramdepth_data::datasets::{Split, UnrealDisparity};
+use ramdepth_data::error::{write_bytes, Result};
+use ramdepth_data::formats::npy::write_npy_f32;
+use ramdepth_data::formats::raster::{write_png, write_png_u16};
+use ramdepth_data::formats::unreal::{encode_png_disparity, write_unreal_camera, UnrealCamera};
+use ramdepth_data::geometry::scale_intrinsics;
+use ramdepth_data::sample::ViewId;
 
 /// Default stereo baseline in scene units (before the global scale).
 pub const BASELINE: f64 = 0.3;
@@ -47,7 +47,7 @@ pub(super) fn write(dataset: &SynthDataset, out: &Path, files: &mut Files) -> Re
     for scene in &dataset.scenes {
         let dir = out.join(&scene.name);
         // The scene's (scaled) baseline, from its first stereo pair.
-        let b = crate::formats::unreal::baseline(&scene.views[0].camera.e, &scene.views[1].camera.e);
+        let b = ramdepth_data::formats::unreal::baseline(&scene.views[0].camera.e, &scene.views[1].camera.e);
         for v in &scene.views {
             let (c, f) = (v.id.camera, v.id.index);
             let name = format!("{f:05}");

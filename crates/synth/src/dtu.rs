@@ -16,18 +16,18 @@ use std::path::Path;
 
 use rand::Rng;
 
-use super::camera::dtu_rig;
-use super::render::{entries_from_scores, pair_score, render};
-use super::scene::build_scene;
-use super::{draw_scale, render_view, split_of, Files, SynthConfig, SynthDataset, SynthDepth, SynthScene};
-use crate::datasets::dtu::{LIGHTS, TEST_SCANS, TRAIN_SCANS, VAL_SCANS};
-use crate::datasets::Split;
-use crate::error::{DataError, Result};
-use crate::formats::cam::{write_cam, DepthLine};
-use crate::formats::pair::write_pair;
-use crate::formats::pfm::write_pfm;
-use crate::formats::raster::{write_jpeg, write_png};
-use crate::sample::{Image, ViewId};
+use crate::render::{entries_from_scores, pair_score, render};
+use crate::rig::dtu_rig;
+use crate::scene::build_scene;
+use crate::{draw_scale, render_view, split_of, Files, SynthConfig, SynthDataset, SynthDepth, SynthScene};
+use ramdepth_data::datasets::dtu::{LIGHTS, TEST_SCANS, TRAIN_SCANS, VAL_SCANS};
+use ramdepth_data::datasets::Split;
+use ramdepth_data::error::{DataError, Result};
+use ramdepth_data::formats::cam::{write_cam, DepthLine};
+use ramdepth_data::formats::pair::write_pair;
+use ramdepth_data::formats::pfm::write_pfm;
+use ramdepth_data::formats::raster::{write_jpeg, write_png};
+use ramdepth_data::sample::{Image, ViewId};
 
 /// Brightness gain of each light (a stand-in for DTU's 7 light settings).
 pub const LIGHT_GAINS: [f32; LIGHTS] = [0.6, 0.72, 0.85, 1.0, 1.1, 1.22, 1.35];
@@ -115,7 +115,7 @@ pub(super) fn write(dataset: &SynthDataset, out: &Path, files: &mut Files) -> Re
                 files.add(write_png(&rect.join(format!("rect_{:03}_{l}_r5000.png", id + 1)), &dtu_light(&v.image, l), false))?;
             }
             files.add(write_pfm(&depths.join(format!("depth_map_{id:04}.pfm")), low.camera.width, low.camera.height, &low.depth))?;
-            files.add(write_jpeg(&test.join("images").join(format!("{id:08}.jpg")), &v.image, super::blendedmvs::JPEG_QUALITY))?;
+            files.add(write_jpeg(&test.join("images").join(format!("{id:08}.jpg")), &v.image, crate::blendedmvs::JPEG_QUALITY))?;
             files.add(write_cam(&test.join("cams").join(format!("{id:08}_cam.txt")), &v.camera.e, &v.camera.k, DepthLine::MinInterval(min, interval)))?;
         }
         files.add(write_pair(&test.join("pair.txt"), &scene.pairs))?;

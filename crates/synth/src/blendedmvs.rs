@@ -7,18 +7,18 @@ use std::path::Path;
 
 use rand::Rng;
 
-use super::camera::{cluster, Rig};
-use super::render::{pair_entries, pair_entries_by_distance, pair_entries_to_the_right};
-use super::scene::{build_scene, SceneKind};
-use super::{draw_scale, render_view, split_of, Files, SynthConfig, SynthDataset, SynthScene};
-use crate::datasets::blendedmvs::{TRAINING_LIST, VALIDATION_LIST};
-use crate::datasets::Split;
-use crate::error::{write_bytes, Result};
-use crate::formats::cam::{write_cam, DepthLine};
-use crate::formats::pair::write_pair;
-use crate::formats::pfm::write_pfm;
-use crate::formats::raster::write_jpeg;
-use crate::sample::{Image, ViewId};
+use crate::render::{pair_entries, pair_entries_by_distance, pair_entries_to_the_right};
+use crate::rig::{cluster, Rig};
+use crate::scene::{build_scene, SceneKind};
+use crate::{draw_scale, render_view, split_of, Files, SynthConfig, SynthDataset, SynthScene};
+use ramdepth_data::datasets::blendedmvs::{TRAINING_LIST, VALIDATION_LIST};
+use ramdepth_data::datasets::Split;
+use ramdepth_data::error::{write_bytes, Result};
+use ramdepth_data::formats::cam::{write_cam, DepthLine};
+use ramdepth_data::formats::pair::write_pair;
+use ramdepth_data::formats::pfm::write_pfm;
+use ramdepth_data::formats::raster::write_jpeg;
+use ramdepth_data::sample::{Image, ViewId};
 
 /// JPEG quality of the written images (the real ones are JPEG too).
 pub const JPEG_QUALITY: u8 = 95;

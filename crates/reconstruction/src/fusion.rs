@@ -10,11 +10,11 @@
 //! turn (so a surface seen by many views appears once per view, as in
 //! MVSNet's fusion).
 
-use crate::error::{DataError, Result};
-use crate::formats::raster::to_u8;
-use crate::geometry::{backproject, invert3, invert_rigid, mul4, project, transform_point, Mat3, Mat4};
-use crate::sample::{DepthMap, Image};
-use crate::synth::camera::Camera;
+use ramdepth_data::camera::Camera;
+use ramdepth_data::error::{DataError, Result};
+use ramdepth_data::formats::raster::to_u8;
+use ramdepth_data::geometry::{backproject, invert3, invert_rigid, mul4, project, transform_point, Mat3, Mat4};
+use ramdepth_data::sample::{sample_depth, DepthMap, Image};
 
 /// Thresholds of the filter.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -37,7 +37,7 @@ impl Default for FusionOptions {
     }
 }
 
-/// A coloured point cloud (what [`crate::formats::ply::write_ply`] writes).
+/// A coloured point cloud (what [`ramdepth_data::formats::ply::write_ply`] writes).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct PointCloud {
     /// World positions.
@@ -101,28 +101,6 @@ fn check_inputs(cameras: &[Camera], depths: &[DepthMap], images: Option<&[Image]
         }
     }
     Ok(())
-}
-
-/// Depth of a map at a sub-pixel position: bilinear when the four
-/// neighbours are valid, else the nearest pixel if valid.
-pub fn sample_depth(depth: &DepthMap, u: f64, v: f64) -> Option<f64> {
-    let (w, h) = (depth.width, depth.height);
-    if !(u >= -0.5 && v >= -0.5 && u < w as f64 - 0.5 && v < h as f64 - 0.5) {
-        return None;
-    }
-    let (x0, y0) = (u.floor(), v.floor());
-    if x0 >= 0.0 && y0 >= 0.0 && (x0 as usize) + 1 < w && (y0 as usize) + 1 < h {
-        let (x0, y0) = (x0 as usize, y0 as usize);
-        let idx = [y0 * w + x0, y0 * w + x0 + 1, (y0 + 1) * w + x0, (y0 + 1) * w + x0 + 1];
-        if idx.iter().all(|&i| depth.valid[i]) {
-            let (ax, ay) = (u - x0 as f64, v - y0 as f64);
-            let d = |i: usize| f64::from(depth.values[idx[i]]);
-            return Some((d(0) * (1.0 - ax) + d(1) * ax) * (1.0 - ay) + (d(2) * (1.0 - ax) + d(3) * ax) * ay);
-        }
-    }
-    let (x, y) = ((u.round() as usize).min(w - 1), (v.round() as usize).min(h - 1));
-    let i = y * w + x;
-    depth.valid[i].then(|| f64::from(depth.values[i]))
 }
 
 struct Other<'a> {
@@ -220,8 +198,8 @@ pub fn fuse(cameras: &[Camera], depths: &[DepthMap], images: &[Image], options: 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::IDENTITY4;
-    use crate::synth::camera::{look_at, pinhole};
+    use ramdepth_data::camera::{look_at, pinhole};
+    use ramdepth_data::geometry::IDENTITY4;
     use rand::{Rng, SeedableRng};
 
     /// Exact depth of the world plane z = 0 seen by a camera.
@@ -298,7 +276,7 @@ mod tests {
         let mut depths: Vec<DepthMap> = cams.iter().map(plane_depth).collect();
         let opts = FusionOptions::default();
         let clean = consistency(&cams, &depths, 0, &opts).unwrap().kept(2);
-        let mut rng = crate::rng::SeededRng::seed_from_u64(3);
+        let mut rng = ramdepth_data::rng::SeededRng::seed_from_u64(3);
         // 5–15 % too far: no bilinear read of it can average back to the truth.
         for d in depths[2].values.iter_mut() {
             *d *= 1.05 + 0.1 * rng.random::<f32>();
@@ -358,16 +336,5 @@ mod tests {
         let mut small = depths.clone();
         small[1] = DepthMap::empty(8, 8);
         assert!(consistency(&cams, &small, 0, &FusionOptions::default()).unwrap_err().to_string().contains("depth map 1 is 8×8"));
-    }
-
-    #[test]
-    fn fusion_depth_sampling_is_bilinear_or_nearest() {
-        let d = DepthMap::from_raw(3, 2, vec![1.0, 2.0, 3.0, 4.0, 5.0, 0.0]);
-        assert!((sample_depth(&d, 0.5, 0.5).unwrap() - 3.0).abs() < 1e-12);
-        // A neighbour is invalid: nearest.
-        assert_eq!(sample_depth(&d, 1.6, 0.4), Some(3.0));
-        assert_eq!(sample_depth(&d, 1.9, 0.9), None);
-        assert_eq!(sample_depth(&d, -0.6, 0.0), None);
-        assert_eq!(sample_depth(&d, 2.4, 0.0), Some(3.0));
     }
 }

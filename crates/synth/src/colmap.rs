@@ -17,15 +17,15 @@ use std::path::Path;
 
 use rand::Rng;
 
-use super::camera::cluster;
-use super::scene::{build_scene, SceneKind};
-use super::{draw_scale, render_view, split_of, Files, SynthConfig, SynthDataset, SynthScene};
-use crate::error::Result;
-use crate::formats::colmap::{write_colmap_text, ColmapCamera, ColmapImage, ColmapModel, ColmapPoint, Point2D};
-use crate::formats::pfm::write_pfm;
-use crate::formats::raster::{to_u8, write_png};
-use crate::geometry::{project, transform_point};
-use crate::sample::ViewId;
+use crate::rig::cluster;
+use crate::scene::{build_scene, SceneKind};
+use crate::{draw_scale, render_view, split_of, Files, SynthConfig, SynthDataset, SynthScene};
+use ramdepth_data::error::Result;
+use ramdepth_data::formats::colmap::{write_colmap_text, ColmapCamera, ColmapImage, ColmapModel, ColmapPoint, Point2D};
+use ramdepth_data::formats::pfm::write_pfm;
+use ramdepth_data::formats::raster::{to_u8, write_png};
+use ramdepth_data::geometry::{project, transform_point};
+use ramdepth_data::sample::ViewId;
 
 /// Sparse points sampled per image axis (before visibility).
 const POINT_GRID: usize = 16;

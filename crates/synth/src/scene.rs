@@ -6,7 +6,7 @@
 
 use rand::Rng;
 
-use super::texture::Texture;
+use crate::texture::Texture;
 
 /// Which kind of scene to build.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -297,7 +297,7 @@ mod tests {
 
     #[test]
     fn solid_box_hit_from_outside_room_from_inside() {
-        let tex = Texture::random(&mut crate::rng::SeededRng::seed_from_u64(0), 4.0);
+        let tex = Texture::random(&mut ramdepth_data::rng::SeededRng::seed_from_u64(0), 4.0);
         let solid = Scene { objects: vec![Object { shape: Shape::Solid(unit_box()), texture: tex.clone() }], light: [0.0, 0.0, 1.0] };
         let hit = solid.intersect([0.0, 0.0, 0.0], [0.0, 0.0, 1.0]).unwrap();
         assert!((hit.t - 4.0).abs() < 1e-12 && hit.normal == [0.0, 0.0, -1.0]);
@@ -309,7 +309,7 @@ mod tests {
 
     #[test]
     fn rotations_are_orthonormal() {
-        let mut rng = crate::rng::SeededRng::seed_from_u64(4);
+        let mut rng = ramdepth_data::rng::SeededRng::seed_from_u64(4);
         for _ in 0..20 {
             let r = random_rotation(&mut rng);
             for i in 0..3 {
@@ -323,7 +323,7 @@ mod tests {
 
     #[test]
     fn scenes_keep_cameras_clear_and_enclosed() {
-        let mut rng = crate::rng::SeededRng::seed_from_u64(8);
+        let mut rng = ramdepth_data::rng::SeededRng::seed_from_u64(8);
         let cams = [[0.0, -3.0, 0.5], [1.0, -3.0, 0.8], [-1.0, -2.5, 0.2]];
         for kind in [SceneKind::Room, SceneKind::GroundBoxes] {
             let s = build_scene(kind, &cams, &[[0.0, 0.0, 0.0]], None, &mut rng);

@@ -156,7 +156,7 @@ mod tests {
 
     #[test]
     fn textures_have_contrast_at_their_frequency() {
-        let mut rng = crate::rng::SeededRng::seed_from_u64(1);
+        let mut rng = ramdepth_data::rng::SeededRng::seed_from_u64(1);
         for _ in 0..12 {
             let t = Texture::random(&mut rng, 8.0);
             // Samples a few features apart differ: there is something to match.

@@ -1,11 +1,11 @@
 //! CPU ray casting of a scene into an anti-aliased image and an exact depth
 //! map, and pair.txt-style view scores.
 
-use super::camera::Camera;
-use super::scene::Scene;
-use crate::formats::pair::PairEntry;
-use crate::geometry::{backproject, project, relative_pose, transform_point};
-use crate::sample::Image;
+use crate::scene::Scene;
+use ramdepth_data::camera::Camera;
+use ramdepth_data::formats::pair::PairEntry;
+use ramdepth_data::geometry::{backproject, project, relative_pose, transform_point};
+use ramdepth_data::sample::Image;
 
 /// Renders `camera`'s view: colour averaged over `ss × ss` regular
 /// sub-pixel samples (aliasing would destroy the matching signal), depth
@@ -71,7 +71,7 @@ pub fn pair_score(cameras: &[Camera], depths: &[Vec<f32>], i: usize, j: usize) -
             if zj <= 0.0 || (zj - p_j[2]).abs() > 0.02 * p_j[2] {
                 continue;
             }
-            let world = transform_point(&crate::geometry::invert_rigid(&ci.e), p_i);
+            let world = transform_point(&ramdepth_data::geometry::invert_rigid(&ci.e), p_i);
             let (a, b) = (std::array::from_fn::<f64, 3, _>(|k| world[k] - oi[k]), std::array::from_fn::<f64, 3, _>(|k| world[k] - oj[k]));
             let cos = (a[0] * b[0] + a[1] * b[1] + a[2] * b[2]) / ((a.iter().map(|v| v * v).sum::<f64>() * b.iter().map(|v| v * v).sum::<f64>()).sqrt());
             let theta = cos.clamp(-1.0, 1.0).acos();
@@ -141,13 +141,13 @@ pub fn entries_from_scores(scores: &[Vec<f64>], max_sources: usize) -> Vec<PairE
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::camera::{look_at, pinhole};
-    use crate::synth::scene::{Object, OrientedBox, Scene, Shape};
-    use crate::synth::texture::Texture;
+    use crate::scene::{Object, OrientedBox, Scene, Shape};
+    use crate::texture::Texture;
+    use ramdepth_data::camera::{look_at, pinhole};
     use rand::SeedableRng;
 
     fn wall_scene() -> Scene {
-        let tex = Texture::random(&mut crate::rng::SeededRng::seed_from_u64(3), 6.0);
+        let tex = Texture::random(&mut ramdepth_data::rng::SeededRng::seed_from_u64(3), 6.0);
         let b = OrientedBox { centre: [0.0, 0.0, 0.0], rot: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], half: [10.0, 10.0, 10.0] };
         Scene { objects: vec![Object { shape: Shape::Room(b), texture: tex }], light: [0.0, 0.0, 1.0] }
     }

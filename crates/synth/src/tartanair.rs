@@ -7,14 +7,14 @@ use std::path::Path;
 
 use rand::Rng;
 
-use super::camera::trajectory;
-use super::scene::{build_scene, SceneKind};
-use super::{draw_scale, render_view, split_of, Files, SynthConfig, SynthDataset, SynthScene};
-use crate::error::Result;
-use crate::formats::npy::write_npy_f32;
-use crate::formats::raster::write_png;
-use crate::formats::tartanair_pose::write_tartanair_poses;
-use crate::sample::ViewId;
+use crate::rig::trajectory;
+use crate::scene::{build_scene, SceneKind};
+use crate::{draw_scale, render_view, split_of, Files, SynthConfig, SynthDataset, SynthScene};
+use ramdepth_data::error::Result;
+use ramdepth_data::formats::npy::write_npy_f32;
+use ramdepth_data::formats::raster::write_png;
+use ramdepth_data::formats::tartanair_pose::write_tartanair_poses;
+use ramdepth_data::sample::ViewId;
 
 /// Depth written where the ray hits nothing (TartanAir's sky is a large
 /// finite depth, removed by the 100 m limit).
