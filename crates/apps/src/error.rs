@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::store::{burn_pack, ApplyError, SafetensorsStoreError};
+use burn::store::{burn_pack, SafetensorsStoreError};
 use ramdepth_data::DataError;
 use ramdepth_model::WeightsError;
 use ramdepth_train::error::{ConfigError, TrainError};
@@ -64,13 +64,6 @@ pub enum AppError {
     NoRecordedConfig { path: PathBuf },
     #[error("{}: no RAMDepth state dict found (tried the top level and the keys state_dict, model_state_dict, model)", path.display())]
     NoStateDict { path: PathBuf },
-    /// A tensor of a weights file that does not fit the model.
-    #[error("{}: weights do not fit the model", path.display())]
-    Apply {
-        path: PathBuf,
-        #[source]
-        source: ApplyError,
-    },
     #[error("loading {}", path.display())]
     LoadBurnpack {
         path: PathBuf,

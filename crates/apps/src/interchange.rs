@@ -75,8 +75,8 @@ pub fn load_model(path: &Path, expected: Option<&RamDepthConfig>, device: &Devic
     let kind = weights_kind(path)?;
     let config = match (recorded_config(path)?, expected) {
         (Some(found), Some(want)) => {
-            if let Some(message) = checkpoint::config_mismatch(&found, want) {
-                return Err(TrainError::ConfigMismatch { path: path.to_path_buf(), message }.into());
+            if let Some(difference) = checkpoint::config_mismatch(&found, want) {
+                return Err(TrainError::ConfigMismatch { path: path.to_path_buf(), difference }.into());
             }
             found
         }
@@ -120,22 +120,10 @@ fn load_pytorch(path: &Path, model: RamDepth) -> Result<RamDepth, AppError> {
     Err(last.unwrap_or_else(|| AppError::NoStateDict { path: path.to_path_buf() }))
 }
 
-/// Turns a partial application into an error naming the first bad key.
+/// Turns a partial application into an error naming the first bad key
+/// ([`ramdepth_model::weights::check_applied`]).
 fn check_applied(path: &Path, model: &RamDepth, result: burn::store::ApplyResult) -> Result<(), AppError> {
-    let file = path.display().to_string();
-    if let Some(err) = result.errors.into_iter().next() {
-        return Err(match err {
-            burn::store::ApplyError::ShapeMismatch { path, expected, found } => {
-                ramdepth_model::WeightsError::Shape { file, key: path, expected: expected.to_vec(), found: found.to_vec() }.into()
-            }
-            other => AppError::Apply { path: path.to_path_buf(), source: other },
-        });
-    }
-    if let Some((key, _)) = result.missing.first() {
-        let expected = ramdepth_model::weights::state_shapes(model).get(key).cloned().unwrap_or_default();
-        return Err(ramdepth_model::WeightsError::Missing { file, key: key.clone(), expected }.into());
-    }
-    Ok(())
+    Ok(ramdepth_model::weights::check_applied(model, result, path.display().to_string())?)
 }
 
 /// Writes `out` (`.safetensors`, interchange naming) and the burnpack

@@ -5,22 +5,42 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::store::{ApplyError, ApplyResult, ModuleSnapshot, SafetensorsStore, SafetensorsStoreError};
 
 use crate::model::RamDepth;
 
+/// Errors of reading and writing weights, each naming the file (and the
+/// key at fault); an error of burn's stores is kept as the source.
 #[derive(Debug, thiserror::Error)]
 pub enum WeightsError {
-    #[error("{file}: cannot read weights: {message}")]
-    Read { file: String, message: String },
-    #[error("{file}: cannot write weights: {message}")]
-    Write { file: String, message: String },
+    #[error("{file}: cannot read weights: no such file")]
+    NoFile { file: String },
+    /// The file (or bytes) could not be read as safetensors.
+    #[error("{file}: cannot read weights")]
+    Read {
+        file: String,
+        #[source]
+        source: SafetensorsStoreError,
+    },
+    #[error("{file}: cannot write weights")]
+    Write {
+        file: String,
+        #[source]
+        source: SafetensorsStoreError,
+    },
     #[error("{file}: missing key `{key}` (the model expects shape {expected:?})")]
     Missing { file: String, key: String, expected: Vec<usize> },
     #[error("{file}: key `{key}` has shape {found:?}, the model expects {expected:?}")]
     Shape { file: String, key: String, expected: Vec<usize>, found: Vec<usize> },
-    #[error("{file}: key `{key}`: {message}")]
-    Other { file: String, key: String, message: String },
+    /// A tensor that does not fit the model otherwise than by its shape
+    /// (its data type, its data unreadable).
+    #[error("{file}: key `{key}` does not fit the model")]
+    Apply {
+        file: String,
+        key: String,
+        #[source]
+        source: ApplyError,
+    },
 }
 
 /// Shapes of every tensor the model stores, by interchange name.
@@ -34,7 +54,7 @@ pub fn state_shapes(model: &RamDepth) -> BTreeMap<String, Vec<usize>> {
 pub fn load_safetensors(model: &mut RamDepth, path: &Path, prefix: &str) -> Result<(), WeightsError> {
     let file = path.display().to_string();
     if !path.is_file() {
-        return Err(WeightsError::Read { file, message: "no such file".into() });
+        return Err(WeightsError::NoFile { file });
     }
     let mut store = SafetensorsStore::from_file(path).allow_partial(true).validate(false);
     if !prefix.is_empty() {
@@ -50,21 +70,33 @@ pub fn load_safetensors_bytes(model: &mut RamDepth, bytes: Vec<u8>, name: &str) 
 }
 
 fn apply(model: &mut RamDepth, store: &mut SafetensorsStore, file: String) -> Result<(), WeightsError> {
-    let expected = state_shapes(model);
-    let result = model.load_from(store).map_err(|e| WeightsError::Read { file: file.clone(), message: e.to_string() })?;
-    if let Some(err) = result.errors.first() {
+    let result = model.load_from(store).map_err(|source| WeightsError::Read { file: file.clone(), source })?;
+    check_applied(model, result, file)?;
+    // A file's weights keep their stored type; the model's are f32.
+    *model = crate::precision::master_weights(model.clone());
+    Ok(())
+}
+
+/// What a store applied to `model`, as an error naming the first key that
+/// did not fit (shape, then anything else) or is missing; any format's
+/// weights (safetensors, burnpack, PyTorch) are checked by it.
+pub fn check_applied(model: &RamDepth, result: ApplyResult, file: String) -> Result<(), WeightsError> {
+    if let Some(err) = result.errors.into_iter().next() {
+        let key = match &err {
+            ApplyError::ShapeMismatch { path, .. }
+            | ApplyError::DTypeMismatch { path, .. }
+            | ApplyError::AdapterError { path, .. }
+            | ApplyError::LoadError { path, .. } => path.clone(),
+        };
         return Err(match err {
-            burn::store::ApplyError::ShapeMismatch { path, expected, found } => {
-                WeightsError::Shape { file, key: path.clone(), expected: expected.to_vec(), found: found.to_vec() }
-            }
-            other => WeightsError::Other { file, key: String::new(), message: other.to_string() },
+            ApplyError::ShapeMismatch { expected, found, .. } => WeightsError::Shape { file, key, expected: expected.to_vec(), found: found.to_vec() },
+            other => WeightsError::Apply { file, key, source: other },
         });
     }
     if let Some((key, _)) = result.missing.first() {
-        return Err(WeightsError::Missing { file, expected: expected.get(key).cloned().unwrap_or_default(), key: key.clone() });
+        let expected = state_shapes(model).get(key).cloned().unwrap_or_default();
+        return Err(WeightsError::Missing { file, expected, key: key.clone() });
     }
-    // A file's weights keep their stored type; the model's are f32.
-    *model = crate::precision::master_weights(model.clone());
     Ok(())
 }
 
@@ -73,13 +105,13 @@ fn apply(model: &mut RamDepth, store: &mut SafetensorsStore, file: String) -> Re
 pub fn save_safetensors(model: &RamDepth, path: &Path) -> Result<(), WeightsError> {
     let file = path.display().to_string();
     let mut store = SafetensorsStore::from_file(path).overwrite(true);
-    model.save_into(&mut store).map_err(|e| WeightsError::Write { file, message: e.to_string() })
+    model.save_into(&mut store).map_err(|source| WeightsError::Write { file, source })
 }
 
 /// The model's state dict as safetensors bytes.
 pub fn to_safetensors_bytes(model: &RamDepth) -> Result<Vec<u8>, WeightsError> {
     let mut store = SafetensorsStore::from_bytes(None);
-    let err = |e: burn::store::SafetensorsStoreError| WeightsError::Write { file: "<memory>".into(), message: e.to_string() };
+    let err = |source| WeightsError::Write { file: "<memory>".into(), source };
     model.save_into(&mut store).map_err(err)?;
     store.get_bytes().map_err(err)
 }

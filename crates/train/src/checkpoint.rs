@@ -14,7 +14,7 @@ use burn::tensor::Device;
 use ramdepth_model::{RamDepth, RamDepthConfig};
 use serde::{Deserialize, Serialize};
 
-use crate::error::TrainError;
+use crate::error::{ConfigDifference, TrainError};
 
 /// Everything besides tensors that a resumed run needs.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -272,19 +272,18 @@ pub fn checkpoint_model_config(ckpt: &Path) -> Result<RamDepthConfig, TrainError
     serde_json::from_str(&text).map_err(|source| TrainError::Json { path, source })
 }
 
-/// The first field where two configs differ, as "field is X in the
-/// checkpoint but Y in the config".
-pub fn config_mismatch(found: &RamDepthConfig, expected: &RamDepthConfig) -> Option<String> {
+/// The first field where two configs differ (`found` the checkpoint's).
+pub fn config_mismatch(found: &RamDepthConfig, expected: &RamDepthConfig) -> Option<ConfigDifference> {
     if found == expected {
         return None;
     }
     let a = serde_json::to_value(expected).expect("config serialises");
     let b = serde_json::to_value(found).expect("config serialises");
-    let (key, want, got) = a
+    let (key, config, checkpoint) = a
         .as_object()
         .and_then(|a| a.iter().find(|(k, v)| b.get(k.as_str()) != Some(v)).map(|(k, v)| (k.clone(), v.clone(), b[k.as_str()].clone())))
         .unwrap_or_default();
-    Some(format!("model.{key} is {got} in the checkpoint but {want} in the config"))
+    Some(ConfigDifference { key, checkpoint, config })
 }
 
 /// Refuses a checkpoint of another model config, naming the first field
@@ -293,7 +292,7 @@ pub fn check_config(ckpt: &Path, expected: &RamDepthConfig) -> Result<(), TrainE
     let found = checkpoint_model_config(ckpt)?;
     match config_mismatch(&found, expected) {
         None => Ok(()),
-        Some(message) => Err(TrainError::ConfigMismatch { path: ckpt.to_path_buf(), message }),
+        Some(difference) => Err(TrainError::ConfigMismatch { path: ckpt.to_path_buf(), difference }),
     }
 }
 
@@ -330,12 +329,12 @@ fn record_bytes(path: &Path) -> Result<burn::tensor::Bytes, TrainError> {
 /// while loading it (`ModuleOptimizer::load_record` expects every tensor
 /// to carry its parameter's id): one whose manifest was lost, damaged.
 fn check_optimizer_record(bytes: &burn::tensor::Bytes, path: &Path) -> Result<(), TrainError> {
-    let damaged = |why: String| TrainError::DamagedCheckpoint { path: path.to_path_buf(), why };
-    let reader = burn::store::burn_pack::Reader::from_bytes(bytes.clone()).map_err(|e| damaged(e.to_string()))?;
-    for tensor in reader.into_tensors().map_err(|e| damaged(e.to_string()))? {
-        let (name, _, _, param_id, _) = tensor.into_parts().map_err(|e| damaged(e.to_string()))?;
+    let damaged = |source| TrainError::DamagedOptimizerRecord { path: path.to_path_buf(), source };
+    let reader = burn::store::burn_pack::Reader::from_bytes(bytes.clone()).map_err(damaged)?;
+    for tensor in reader.into_tensors().map_err(damaged)? {
+        let (name, _, _, param_id, _) = tensor.into_parts().map_err(damaged)?;
         if param_id.is_none() {
-            return Err(damaged(format!("optimizer state `{name}` names no parameter")));
+            return Err(TrainError::UnnamedOptimizerState { path: path.to_path_buf(), name });
         }
     }
     Ok(())

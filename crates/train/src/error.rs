@@ -32,10 +32,23 @@ pub enum TrainError {
     },
     #[error("{}: no such checkpoint", path.display())]
     NoCheckpoint { path: PathBuf },
+    /// A checkpoint whose files are not those its manifest lists
+    /// ([`crate::checkpoint::damage`] says why).
     #[error("{}: damaged checkpoint ({why})", path.display())]
     DamagedCheckpoint { path: PathBuf, why: String },
-    #[error("{}: checkpoint of another model: {message}", path.display())]
-    ConfigMismatch { path: PathBuf, message: String },
+    /// An optimizer record (burnpack) whose tensors do not read.
+    #[error("{}: damaged checkpoint (its optimizer state does not read)", path.display())]
+    DamagedOptimizerRecord {
+        path: PathBuf,
+        #[source]
+        source: burn_pack::Error,
+    },
+    /// An optimizer record with a tensor that names no parameter (its
+    /// manifest lost), which burn would panic on while loading it.
+    #[error("{}: damaged checkpoint (optimizer state `{name}` names no parameter)", path.display())]
+    UnnamedOptimizerState { path: PathBuf, name: String },
+    #[error("{}: checkpoint of another model: {difference}", path.display())]
+    ConfigMismatch { path: PathBuf, difference: ConfigDifference },
     /// A model record (burnpack) that could not be saved or loaded.
     #[error("{action} the model record {}", path.display())]
     ModelRecord {
@@ -118,6 +131,19 @@ impl TrainError {
     pub fn io<'a>(action: &'static str, path: &'a Path) -> impl FnOnce(std::io::Error) -> Self + 'a {
         move |source| Self::Io { action, path: path.to_path_buf(), source }
     }
+}
+
+/// The first field of the model config in which a checkpoint (or a
+/// weights file's recorded config) differs from the run's.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("model.{key} is {checkpoint} in the checkpoint but {config} in the config")]
+pub struct ConfigDifference {
+    /// The field of `RamDepthConfig`.
+    pub key: String,
+    /// Its value in the checkpoint.
+    pub checkpoint: serde_json::Value,
+    /// Its value in the config.
+    pub config: serde_json::Value,
 }
 
 /// Errors of a TOML config (a run or an evaluation description), naming the
