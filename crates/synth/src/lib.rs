@@ -9,7 +9,7 @@
 //! posed video folder ([`posed`]).
 //!
 //! [`generate`] renders a dataset in memory (tests compare loaders against
-//! it), [`write`] lays it out on disk, [`write_dataset`] does both.
+//! it), [`write()`] lays it out on disk, [`write_dataset`] does both.
 //!
 //! A crate of its own because nothing that reads data needs it: it writes
 //! through the formats of `ramdepth-data` (and uses its [`Camera`]), and
@@ -227,7 +227,7 @@ pub struct SynthDataset {
     pub scenes: Vec<SynthScene>,
 }
 
-/// What [`write`] produced.
+/// What [`write()`] produced.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SynthSummary {
     /// Layout.
