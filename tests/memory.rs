@@ -48,7 +48,7 @@ fn resident_mib() -> f64 {
 }
 
 /// The memory estimate that refuses oversized runs and predictions
-/// (`ramdepth_model::memory`) against the measured rise of the peak
+/// (`ramdepth_runtime::memory`) against the measured rise of the peak
 /// resident set, each case measured once in a fresh shape: it must not
 /// fall short of the measurement, nor exceed eight times it (plus 64 MiB of
 /// fixed costs). It is meant to refuse what cannot fit, leaning high; the

@@ -3,10 +3,10 @@
 
 #[allow(dead_code)]
 #[path = "../crates/train/benches/matching/plane_stereo.rs"]
-mod plane_stereo;
+mod generator;
 
 use burn::tensor::{Device, Tensor};
-use plane_stereo::PlaneStereo;
+use generator::PlaneStereo;
 use ramdepth_model::geometry::{project, source_geometries, SCALE};
 
 /// The model's own projection at the plane's depth lands every 1/8 cell
