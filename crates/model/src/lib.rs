@@ -4,8 +4,13 @@
 //!
 //! One file per concept of the paper: [`encoder`], [`geometry`],
 //! [`correlation`], [`offsets`], [`update`], [`upsample`], and the loop in
-//! [`model`]. The modules take their operations from [`ops`], the one seam
-//! to the CPU kernels of `ramdepth-kernels`, chosen once per forward.
+//! [`model`]; beside them the config, the weights' names ([`weights`]) and
+//! the precision policy ([`precision`]). The modules take their operations
+//! from [`ops`], the one seam to the CPU kernels of `ramdepth-kernels`,
+//! chosen once per forward: the seam knows no module, and each module
+//! hands the kernels its weights in their terms where they need them.
+//! Where the network runs (devices, replicas, memory budgets) is
+//! `ramdepth-runtime`'s concern, not this crate's.
 
 pub mod batch_norm;
 pub mod config;
