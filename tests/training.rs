@@ -48,3 +48,25 @@ fn the_report_names_the_best_checkpoint() {
     let again = validate(&saved, &val, cfg.data.val_iterations.expect("set in the test config")).unwrap();
     assert!((again.mae - log_mae).abs() <= 1e-6 * log_mae, "saved best validates to {} vs logged {log_mae}", again.mae);
 }
+
+/// The training loop reads from the device once a step: the loss and the
+/// squared gradient norm together (the non-finite guard needs both before
+/// the optimiser steps), where it read the norm tensor by tensor before
+/// (193 reads a step with the loss); each logged step says how many it
+/// made. (The model's forward still reads the intrinsics and poses back
+/// for its f64 geometry, `geometry::source_geometries`: two reads a
+/// forward, outside this count.)
+#[test]
+fn a_training_step_reads_the_device_once() {
+    const READS_PER_STEP: u64 = 1;
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = training_config(tmp.path(), &tmp.path().join("data"), "reads", 4, 4);
+    train_quietly(&cfg, StartOptions::default());
+    let reads: Vec<u64> = std::fs::read_to_string(cfg.run_dir().join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?.get("reads")?.as_u64())
+        .collect();
+    assert_eq!(reads.len(), 4, "each step logs its reads");
+    assert!(reads.iter().all(|&r| r == READS_PER_STEP), "reads per step: {reads:?}, expected {READS_PER_STEP}");
+}

@@ -6,18 +6,23 @@
 
 use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
-use burn::tensor::Tensor;
+use burn::tensor::{FloatDType, Tensor};
+
+use crate::reads;
 
 struct SquaredNorm<'a> {
     grads: &'a GradientsParams,
-    sum: f64,
+    sum: Option<Tensor<1>>,
 }
 
 impl ModuleVisitor for SquaredNorm<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         if let Some(g) = self.grads.get::<D>(param.id) {
-            let s: f32 = g.square().sum().into_scalar();
-            self.sum += s as f64;
+            let s = g.cast(FloatDType::F32).square().sum();
+            self.sum = Some(match self.sum.take() {
+                Some(sum) => sum + s,
+                None => s,
+            });
         }
     }
 }
@@ -40,23 +45,37 @@ impl ModuleVisitor for Scale<'_> {
     }
 }
 
-/// The global L2 norm of all gradients of `model`'s parameters.
-pub fn global_norm<M: Module>(model: &M, grads: &GradientsParams) -> f64 {
-    let mut v = SquaredNorm { grads, sum: 0.0 };
+/// The squared global L2 norm of all gradients of `model`'s parameters,
+/// `[1]`, summed where the gradients are: nothing is read back, so on a
+/// GPU the sum joins the queue instead of draining it once per tensor.
+/// `None` where no parameter has a gradient.
+pub fn squared_norm<M: Module>(model: &M, grads: &GradientsParams) -> Option<Tensor<1>> {
+    let mut v = SquaredNorm { grads, sum: None };
     model.visit(&mut v);
-    v.sum.sqrt()
+    v.sum
 }
 
-/// Scales all gradients so that their global norm is at most `max_norm`
-/// (factor max_norm / (norm + 1e-6), as PyTorch). Returns the norm before
-/// clipping; a non-finite norm leaves the gradients untouched.
-pub fn clip_global_norm<M: Module>(model: &M, grads: &mut GradientsParams, max_norm: f64) -> f64 {
-    let norm = global_norm(model, grads);
+/// The global L2 norm of all gradients of `model`'s parameters (one read).
+pub fn global_norm<M: Module>(model: &M, grads: &GradientsParams) -> f64 {
+    squared_norm(model, grads).map_or(0.0, |s| (reads::values(s)[0] as f64).sqrt())
+}
+
+/// Scales all gradients so that their global norm, `norm`, is at most
+/// `max_norm` (factor max_norm / (norm + 1e-6), as PyTorch); a non-finite
+/// norm leaves them untouched. Reads nothing.
+pub fn clip_to(model: &impl Module, grads: &mut GradientsParams, norm: f64, max_norm: f64) {
     if norm.is_finite() && norm > max_norm {
         let factor = (max_norm / (norm + 1e-6)) as f32;
         let mut v = Scale { grads, factor, ids: Vec::new() };
         model.visit(&mut v);
     }
+}
+
+/// Scales all gradients so that their global norm is at most `max_norm`
+/// ([`clip_to`]). Returns the norm before clipping (one read).
+pub fn clip_global_norm<M: Module>(model: &M, grads: &mut GradientsParams, max_norm: f64) -> f64 {
+    let norm = global_norm(model, grads);
+    clip_to(model, grads, norm, max_norm);
     norm
 }
 
@@ -93,5 +112,9 @@ mod tests {
         assert!((after - 1.0).abs() < 1e-5, "post-clip norm {after}");
         // Below the threshold nothing changes.
         assert!((clip_global_norm(&model, &mut grads, 10.0) - after).abs() < 1e-9);
+        // The norm is summed on the device and read once.
+        let before = crate::reads::count();
+        let _ = clip_global_norm(&model, &mut grads, 0.5);
+        assert_eq!(crate::reads::count() - before, 1, "one read for all the tensors' norms");
     }
 }

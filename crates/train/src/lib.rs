@@ -11,6 +11,7 @@ pub mod loss;
 pub mod metrics;
 pub mod plot;
 pub mod progress;
+pub mod reads;
 pub mod replicas;
 pub mod schedule;
 pub mod stop;

@@ -17,13 +17,14 @@ use serde::Serialize;
 use tracing::{info, warn};
 
 use crate::checkpoint::{self, TrainState};
-use crate::clip::clip_global_norm;
+use crate::clip::{self, clip_to};
 use crate::config::RunConfig;
 use crate::ema::WeightAverage;
 use crate::error::TrainError;
 use crate::metrics::{image_metrics, oracle_constant_metrics, DepthMetrics, MetricsMean};
 use crate::plot::plot_curves;
 use crate::progress;
+use crate::reads;
 use crate::replicas::{step_gradients, StepGradients};
 use crate::stop::StopRequest;
 
@@ -232,6 +233,21 @@ struct LogLine {
     grad_norm: f64,
     seconds: f64,
     skipped: bool,
+    /// Reads from the device back to the host during the step
+    /// ([`crate::reads`]).
+    reads: usize,
+}
+
+/// The loss and the global gradient norm of a step in one read.
+fn loss_and_norm(model: &RamDepth, grads: &burn::optim::GradientsParams, loss: Tensor<1>) -> (f64, f64) {
+    let device = loss.device();
+    let loss = loss.cast(burn::tensor::FloatDType::F32).reshape([1]);
+    let both = match clip::squared_norm(model, grads) {
+        Some(squared) => Tensor::cat(vec![loss, squared.to_device(&device)], 0),
+        None => Tensor::cat(vec![loss.clone(), loss.zeros_like()], 0),
+    };
+    let values = reads::values(both);
+    (values[0] as f64, (values[1] as f64).sqrt())
 }
 
 /// Validation MAE and friends: inference (BatchNorm on running statistics)
@@ -418,9 +434,11 @@ pub fn train_in(
         // BatchNorm folds each forward's batch statistics into its running
         // ones: a skipped step must take them back.
         let statistics: Vec<_> = model.batch_norms().iter().map(|bn| bn.statistics()).collect();
+        let reads_before = reads::count();
         let StepGradients { loss, mut grads } = step_gradients(&model, batch, &devices, config.data.iterations, gamma)?;
-        let loss_value = loss.into_scalar::<f32>() as f64;
-        let norm = clip_global_norm(&model, &mut grads, config.optim.clip_norm);
+        // The step's one read: the loss and the squared gradient norm.
+        let (loss_value, norm) = loss_and_norm(&model, &grads, loss);
+        clip_to(&model, &mut grads, norm, config.optim.clip_norm);
         let finite = loss_value.is_finite() && norm.is_finite();
         if finite {
             // A copy of its own (`valid` copies the running statistics, which
@@ -446,10 +464,12 @@ pub fn train_in(
                 return Err(TrainError::NonFinite { count: nonfinite_run, last_checkpoint });
             }
         }
+        let step_reads = reads::count() - reads_before;
         state.step += 1;
         let elapsed = start.elapsed().as_secs_f64();
         if state.step.is_multiple_of(config.train.log_every) || !finite {
-            let line = LogLine { step: state.step, loss: finite.then_some(loss_value), lr, grad_norm: norm, seconds: elapsed, skipped: !finite };
+            let line =
+                LogLine { step: state.step, loss: finite.then_some(loss_value), lr, grad_norm: norm, seconds: elapsed, skipped: !finite, reads: step_reads };
             writeln!(log, "{}", serde_json::to_string(&line).expect("log line")).map_err(TrainError::io("writing", &log_path))?;
         }
         let speed = (state.step - first_step) as f64 * batch_items / elapsed.max(1e-9);
