@@ -94,6 +94,7 @@ fn two_samples(device: &Device) -> Batch {
         sources: Tensor::cat(vec![a.sources, b.sources], 0),
         intrinsics: Tensor::cat(vec![a.intrinsics, b.intrinsics], 0),
         poses: Tensor::cat(vec![a.poses, b.poses], 0),
+        cameras: None,
     };
     Batch { views, gt: Tensor::random([2, 1, 32, 40], Distribution::Uniform(1.0, 3.0), device) }
 }

@@ -164,6 +164,7 @@ fn random_views(n: usize, h: usize, w: usize, scale: f32, d: &Device) -> Views {
         sources: seeded(2, [1, n * 3, h, w]).reshape([1, n, 3, h, w]),
         intrinsics: stack(&ks, [1, n + 1, 3, 3], d),
         poses: stack(&ps, [1, n, 4, 4], d),
+        cameras: None,
     }
 }
 
@@ -239,4 +240,31 @@ fn a_forward_on_demand_equals_one_through_the_volume() {
             assert!(sa.iter().zip(&sb).all(|(x, y)| (x - y).abs() <= 1e-4 * x.abs().max(1.0)), "{window:?}: scores {sa:?} vs {sb:?}");
         }
     }
+}
+
+/// The geometry from host copies of the cameras (what the loader hands a
+/// training step, so that its forward reads nothing back from the device)
+/// is the geometry read from the tensors, to the bit, and so is the
+/// forward's depth.
+#[test]
+fn host_cameras_give_the_geometry_of_the_tensors() {
+    use ramdepth_model::geometry::{source_geometries, source_geometries_host};
+    use ramdepth_model::Cameras;
+    let device = Device::flex();
+    let views = Views::random(3, 64, 96, &device);
+    let host = |t: &burn::tensor::Tensor<4>| t.clone().try_to_vec_as::<f32>().unwrap();
+    let cameras = Cameras { intrinsics: host(&views.intrinsics), poses: host(&views.poses) };
+    let (h, w) = (64 / 8, 96 / 8);
+    let read = source_geometries(&views.intrinsics, &views.poses, h, w);
+    let given = source_geometries_host(&cameras.intrinsics, &cameras.poses, [1, 3], h, w, &device);
+    let values = |t: burn::tensor::Tensor<3>| t.try_to_vec_as::<f32>().unwrap();
+    for (a, b) in read.into_iter().zip(given) {
+        assert_eq!(values(a.rays), values(b.rays));
+        assert_eq!(values(a.translation), values(b.translation));
+        assert_eq!(values(a.intrinsics), values(b.intrinsics));
+    }
+    let model = RamDepthConfig::tiny().init(&device);
+    let with_host = Views { cameras: Some(cameras), ..views.clone() };
+    let depth = |v: &Views| model.infer(v, 4).depth().try_to_vec_as::<f32>().unwrap();
+    assert_eq!(depth(&views), depth(&with_host));
 }

@@ -47,8 +47,13 @@ fn bf16_training_runs_in_bf16_and_learns() {
     let views = ramdepth_tests::random_views(2, 128, 160, &f32_device);
     let on = |t: &burn::tensor::Tensor<5>| burn::tensor::Tensor::<5>::from_data(t.to_data(), &device);
     let on4 = |t: &burn::tensor::Tensor<4>| burn::tensor::Tensor::<4>::from_data(t.to_data(), &device);
-    let half_views =
-        ramdepth_model::Views { reference: on4(&views.reference), sources: on(&views.sources), intrinsics: on4(&views.intrinsics), poses: on4(&views.poses) };
+    let half_views = ramdepth_model::Views {
+        reference: on4(&views.reference),
+        sources: on(&views.sources),
+        intrinsics: on4(&views.intrinsics),
+        poses: on4(&views.poses),
+        cameras: None,
+    };
     let a = ramdepth_tests::host(&half.infer(&half_views, 4).depth());
     let b = ramdepth_tests::host(&full.infer(&views, 4).depth());
     let err = ramdepth_tests::relative_l2(&a, &b);
@@ -124,7 +129,13 @@ fn bf16_depth_on_the_fixture_is_within_its_stated_accuracy() {
     let model = ramdepth_tests::fixture_model(&fx, &device).map(&mut ToBf16);
     let v = ramdepth_tests::fixture_views(&fx, &device);
     let bf16 = |t: Tensor<4>| t.cast(FloatDType::BF16);
-    let views = ramdepth_model::Views { reference: bf16(v.reference), sources: v.sources.cast(FloatDType::BF16), intrinsics: v.intrinsics, poses: v.poses };
+    let views = ramdepth_model::Views {
+        reference: bf16(v.reference),
+        sources: v.sources.cast(FloatDType::BF16),
+        intrinsics: v.intrinsics,
+        poses: v.poses,
+        cameras: None,
+    };
     let iterations = fx.int("input.iters") as usize;
     let prediction = model.forward(&views, iterations, ramdepth_model::Upsampling::EveryIteration);
     let last = iterations - 1;

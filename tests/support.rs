@@ -250,6 +250,7 @@ pub fn fixture_views(fx: &Fixture, device: &Device) -> ramdepth_model::Views {
         sources: fx.tensor("input.sources", device),
         intrinsics: fx.tensor("input.intrinsics", device),
         poses: fx.tensor("input.poses", device),
+        cameras: None,
     }
 }
 

@@ -53,9 +53,8 @@ fn the_report_names_the_best_checkpoint() {
 /// squared gradient norm together (the non-finite guard needs both before
 /// the optimiser steps), where it read the norm tensor by tensor before
 /// (193 reads a step with the loss); each logged step says how many it
-/// made. (The model's forward still reads the intrinsics and poses back
-/// for its f64 geometry, `geometry::source_geometries`: two reads a
-/// forward, outside this count.)
+/// made. The forward reads nothing: its geometry comes from the loader's
+/// host copies of the cameras (`Views::cameras`).
 #[test]
 fn a_training_step_reads_the_device_once() {
     const READS_PER_STEP: u64 = 1;

@@ -188,6 +188,7 @@ fn bench_train_step(
         sources: Tensor::cat(vec![one.sources; n], 0),
         intrinsics: Tensor::cat(vec![one.intrinsics; n], 0),
         poses: Tensor::cat(vec![one.poses; n], 0),
+        cameras: None,
     };
     let gt = Tensor::<4>::random([n, 1, height, width], Distribution::Uniform(1.0, 5.0), device);
     let mut step = |model: RamDepth| -> Result<RamDepth> {

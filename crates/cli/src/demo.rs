@@ -45,6 +45,7 @@ fn generated_views(args: &Args, device: &burn::tensor::Device) -> Views {
         sources: Tensor::from_data(TensorData::new(sources, [1, n, 3, h, w]), device),
         intrinsics: Tensor::from_data(TensorData::new(k.repeat(n + 1), [1, n + 1, 3, 3]), device),
         poses: Tensor::from_data(TensorData::new(poses, [1, n, 4, 4]), device),
+        cameras: None,
     }
 }
 

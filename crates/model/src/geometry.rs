@@ -5,7 +5,7 @@
 //! host in f64; each iteration is then a handful of element-wise tensor ops.
 
 use crate::precision::Part;
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 
 /// Depth below which a point counts as behind (or on) the source camera.
 pub const MIN_DEPTH: f32 = 1e-6;
@@ -61,8 +61,22 @@ pub fn source_geometries(intrinsics: &Tensor<4>, poses: &Tensor<4>, h: usize, w:
     let [bp, n, _, _] = poses.dims();
     assert_eq!(b, bp, "intrinsics and poses disagree on the batch size");
     assert_eq!(views, n + 1, "intrinsics must hold N+1 = {} matrices, found {views}", n + 1);
-    let device = intrinsics.device();
-    let (ks, ps) = (host(intrinsics), host(poses));
+    geometries(&host(intrinsics), &host(poses), [b, n], h, w, &intrinsics.device())
+}
+
+/// [`source_geometries`] from host copies of the intrinsics and poses
+/// (row-major `[B, N+1, 3, 3]` and `[B, N, 4, 4]`, `[B, N]` = `items`):
+/// nothing is read from the device.
+pub fn source_geometries_host(intrinsics: &[f32], poses: &[f32], items: [usize; 2], h: usize, w: usize, device: &Device) -> Vec<SourceGeometry> {
+    let [b, n] = items;
+    assert_eq!(intrinsics.len(), b * (n + 1) * 9, "intrinsics must hold B·(N+1) 3×3 matrices");
+    assert_eq!(poses.len(), b * n * 16, "poses must hold B·N 4×4 matrices");
+    let f64s = |v: &[f32]| v.iter().copied().map(f64::from).collect::<Vec<f64>>();
+    geometries(&f64s(intrinsics), &f64s(poses), items, h, w, device)
+}
+
+fn geometries(ks: &[f64], ps: &[f64], [b, n]: [usize; 2], h: usize, w: usize, device: &Device) -> Vec<SourceGeometry> {
+    let views = n + 1;
     let scale = SCALE as f64;
     (0..n)
         .map(|i| {
@@ -95,9 +109,9 @@ pub fn source_geometries(intrinsics: &Tensor<4>, poses: &Tensor<4>, h: usize, w:
             // Geometry stays in f32 whatever the run's precision: pixel
             // coordinates and flat indices need more than 16-bit mantissas.
             SourceGeometry {
-                rays: Part::Geometry.cast(Tensor::<3>::from_data(TensorData::new(rays, [b, 3, h * w]), &device)),
-                translation: Part::Geometry.cast(Tensor::<3>::from_data(TensorData::new(trans, [b, 3, 1]), &device)),
-                intrinsics: Part::Geometry.cast(Tensor::<3>::from_data(TensorData::new(kmat, [b, 3, 3]), &device)),
+                rays: Part::Geometry.cast(Tensor::<3>::from_data(TensorData::new(rays, [b, 3, h * w]), device)),
+                translation: Part::Geometry.cast(Tensor::<3>::from_data(TensorData::new(trans, [b, 3, 1]), device)),
+                intrinsics: Part::Geometry.cast(Tensor::<3>::from_data(TensorData::new(kmat, [b, 3, 3]), device)),
                 height: h,
                 width: w,
             }

@@ -35,6 +35,6 @@ pub mod window;
 
 pub use config::RamDepthConfig;
 pub use error::ModelError;
-pub use model::{rank_sources, Prediction, RamDepth, Upsampling, Views};
+pub use model::{rank_sources, Cameras, Prediction, RamDepth, Upsampling, Views};
 pub use ops::{Ops, Path};
 pub use weights::{load_safetensors, save_safetensors, WeightsError};

@@ -9,7 +9,7 @@ use burn::tensor::{Device, Tensor};
 use crate::config::RamDepthConfig;
 use crate::correlation::{reads_on_demand, Correlation};
 use crate::encoder::Encoder;
-use crate::geometry::{project, source_geometries, SCALE};
+use crate::geometry::{project, source_geometries, source_geometries_host, SCALE};
 use crate::offsets::OffsetHead;
 use crate::ops::{ChannelsLast, Ops, Split, StepWeights};
 use crate::update::{UpdateBlock, UpdateContext};
@@ -27,6 +27,30 @@ pub struct Views {
     pub intrinsics: Tensor<4>,
     /// `[B, N, 4, 4]` T_src_from_ref = E_src · E_ref⁻¹.
     pub poses: Tensor<4>,
+    /// The same intrinsics and poses on the host, where the caller has
+    /// them (the loader does): the forward then computes its geometry
+    /// from them and reads nothing back from the device, which on a GPU
+    /// would wait for the queue to drain. `None`: read from the tensors.
+    pub cameras: Option<Cameras>,
+}
+
+/// Host copies of a [`Views`]' `intrinsics` and `poses`, row-major in
+/// their shapes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Cameras {
+    /// `[B, N+1, 3, 3]`.
+    pub intrinsics: Vec<f32>,
+    /// `[B, N, 4, 4]`.
+    pub poses: Vec<f32>,
+}
+
+impl Cameras {
+    /// The cameras of batch items `items` out of a batch with `sources`
+    /// sources.
+    pub fn items(&self, items: std::ops::Range<usize>, sources: usize) -> Self {
+        let (k, p) = ((sources + 1) * 9, sources * 16);
+        Self { intrinsics: self.intrinsics[items.start * k..items.end * k].to_vec(), poses: self.poses[items.start * p..items.end * p].to_vec() }
+    }
 }
 
 impl Views {
@@ -53,6 +77,7 @@ impl Views {
             sources: Tensor::random([1, sources, 3, height, width], normal, device),
             intrinsics: Tensor::from_data(burn::tensor::TensorData::new(k.repeat(sources + 1), [1, sources + 1, 3, 3]), device),
             poses: Tensor::from_data(burn::tensor::TensorData::new(poses, [1, sources, 4, 4]), device),
+            cameras: None,
         }
     }
 }
@@ -214,7 +239,10 @@ impl RamDepth {
         let encoded = self.encode(views, ops);
         let [b, _, h, w] = encoded.reference_features.dims();
         let device = encoded.reference_features.device();
-        let geometry = source_geometries(&views.intrinsics, &views.poses, h, w);
+        let geometry = match &views.cameras {
+            Some(c) => source_geometries_host(&c.intrinsics, &c.poses, [b, n], h, w, &device),
+            None => source_geometries(&views.intrinsics, &views.poses, h, w),
+        };
         // All pairs, as the paper, unless its volume would be large (photos
         // at their own size): then only what each lookup reads.
         let on_demand = reads_on_demand(ops, b, h, w);

@@ -51,7 +51,7 @@ impl RamDepth {
     /// Inference with pose normalisation: depth comes back in the scene's units.
     pub fn infer_normalized(&self, views: &Views, iterations: usize) -> Prediction {
         let scales = pose_scales(&views.poses);
-        let normalized = Views { poses: normalize_poses(views.poses.clone(), &scales), ..views.clone() };
+        let normalized = Views { poses: normalize_poses(views.poses.clone(), &scales), cameras: None, ..views.clone() };
         let mut prediction = self.infer(&normalized, iterations);
         let factor = per_item(&scales, &prediction.depth_low);
         prediction.depths = prediction.depths.into_iter().map(|d| d * factor.clone()).collect();

@@ -46,6 +46,7 @@ fn views(h: usize, w: usize, device: &Device) -> Views {
         sources: image([b, n * 3, h, w]).reshape([b, n, 3, h, w]),
         intrinsics: Tensor::from_data(TensorData::new(intrinsics, [b, n + 1, 3, 3]), device),
         poses: Tensor::from_data(TensorData::new(poses, [b, n, 4, 4]), device),
+        cameras: None,
     }
 }
 

@@ -13,7 +13,7 @@ use ramdepth_data::{
     BlendedMvs, BlendedMvsOptions, ColorJitter, Dtu, DtuDepthSource, DtuOptions, EpochIter, Fit, HostBatch, LoaderConfig, MultiViewBatcher, MultiViewDataset,
     MultiViewSample, Pipeline, SampleLoader, Split, TartanAir, TartanAirOptions, UnrealOptions, UnrealProtocol, UnrealStereo4k,
 };
-use ramdepth_model::Views;
+use ramdepth_model::{Cameras, Views};
 use ramdepth_synth::{Format, SynthConfig};
 
 use crate::config::{DataSection, DatasetKind, GenerateSection};
@@ -173,8 +173,10 @@ pub fn pipeline(data: &DataSection, train: bool) -> Pipeline {
 }
 
 fn to_batch(host: HostBatch, device: &Device) -> Batch {
+    // The cameras stay on the host too: the forward's geometry reads them there.
+    let cameras = Cameras { intrinsics: host.intrinsics.clone(), poses: host.poses.clone() };
     let b = host.to_tensors(device);
-    Batch { views: Views { reference: b.reference, sources: b.sources, intrinsics: b.intrinsics, poses: b.poses }, gt: b.depth }
+    Batch { views: Views { reference: b.reference, sources: b.sources, intrinsics: b.intrinsics, poses: b.poses, cameras: Some(cameras) }, gt: b.depth }
 }
 
 /// Training batches: epoch e, batch i for step = e·(batches per epoch) + i.

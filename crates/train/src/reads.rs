@@ -4,10 +4,9 @@
 //! together, which the guard against non-finite steps needs before it
 //! lets the optimiser step (a skipped step must not reach the weights or
 //! AdamW's moments). The count is per thread, the thread that runs the
-//! loop, and is logged with each step (`reads` in `metrics.jsonl`). It
-//! covers the training crate's own reads; the model's forward makes two
-//! more, the intrinsics and poses its f64 geometry is computed from
-//! (`ramdepth_model::geometry::source_geometries`).
+//! loop, and is logged with each step (`reads` in `metrics.jsonl`). The
+//! forward itself reads nothing in training: its geometry comes from the
+//! loader's host copies of the cameras (`ramdepth_model::Views::cameras`).
 
 use std::cell::Cell;
 

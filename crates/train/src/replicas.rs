@@ -101,6 +101,7 @@ fn split(batch: Batch, devices: &[Device]) -> Result<Vec<Batch>, TrainError> {
                 sources: v.sources.clone().slice_dim(0, range.clone()).to_device(device),
                 intrinsics: v.intrinsics.clone().slice_dim(0, range.clone()).to_device(device),
                 poses: v.poses.clone().slice_dim(0, range.clone()).to_device(device),
+                cameras: v.cameras.as_ref().map(|c| c.items(range.clone(), v.num_sources())),
             };
             Batch { views, gt: batch.gt.clone().slice_dim(0, range).to_device(device) }
         })

@@ -74,6 +74,7 @@ impl PlaneStereo {
             sources: Tensor::from_data(TensorData::new(image(source, disparity), [1, 1, 3, h, w]), device),
             intrinsics: Tensor::from_data(TensorData::new(k.repeat(2), [1, 2, 3, 3]), device),
             poses: Tensor::from_data(TensorData::new(pose.to_vec(), [1, 1, 4, 4]), device),
+            cameras: None,
         }
     }
 
