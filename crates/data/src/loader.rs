@@ -124,12 +124,22 @@ impl<D: MultiViewDataset + 'static> SampleLoader<D> {
     /// The host buffers of an epoch's batches, in order: loading, transforms
     /// and normalisation all run on the workers.
     pub fn epoch_host(&self, epoch: u64, batcher: &MultiViewBatcher) -> EpochIter<HostBatch> {
+        self.epoch_host_from(epoch, 0, batcher)
+    }
+
+    /// [`Self::epoch_host`] from the epoch's batch `first` on, for a run
+    /// resumed part way through an epoch: the same batches from there (each
+    /// sample's transforms depend only on the seed, the epoch and its
+    /// index), loaded by the workers.
+    pub fn epoch_host_from(&self, epoch: u64, first: usize, batcher: &MultiViewBatcher) -> EpochIter<HostBatch> {
         let (dataset, pipeline, seed, batcher) = (self.dataset.clone(), self.pipeline.clone(), self.config.seed, batcher.clone());
         let job = move |batch: &[usize]| -> Result<HostBatch> {
             let samples: Vec<MultiViewSample> = batch.iter().map(|&i| load_one(&*dataset, &pipeline, seed, epoch, i)).collect::<Result<_>>()?;
             batcher.prepare(&samples)
         };
-        EpochIter::start(Arc::new(job), &self.config, self.batch_indices(epoch))
+        let mut batches = self.batch_indices(epoch);
+        let rest = batches.split_off(first.min(batches.len()));
+        EpochIter::start(Arc::new(job), &self.config, rest)
     }
 
     /// The tensor batches of an epoch, in order. Workers prepare host

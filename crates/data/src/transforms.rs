@@ -109,6 +109,12 @@ pub fn resize_depth_nearest(depth: &DepthMap, width: usize, height: usize) -> De
     out
 }
 
+/// Whether every view and the depth of `sample` are `width × height`.
+fn at_size(sample: &MultiViewSample, (width, height): (usize, usize)) -> bool {
+    let image = |i: &Image| (i.width, i.height) == (width, height);
+    image(&sample.reference) && sample.sources.iter().all(image) && (sample.depth.width, sample.depth.height) == (width, height)
+}
+
 /// Resizes a whole sample, scaling every K.
 pub fn resize(sample: &MultiViewSample, width: usize, height: usize) -> MultiViewSample {
     let (sx, sy) = (width as f64 / sample.width() as f64, height as f64 / sample.height() as f64);
@@ -247,7 +253,10 @@ pub struct Pipeline {
 impl Pipeline {
     /// Applies the chain; `rng` drives the crop, the mirror and the jitter.
     pub fn apply(&self, mut sample: MultiViewSample, rng: &mut impl Rng) -> Result<MultiViewSample> {
-        if let Some((w, h)) = self.resize {
+        // A sample at the size already goes on as it is: a copy of every
+        // view at its native size would cost as much as the decoding's
+        // page faults, for the same values.
+        if let Some((w, h)) = self.resize.filter(|&size| !at_size(&sample, size)) {
             sample = resize(&sample, w, h);
         }
         if let Some((w, h)) = self.random_crop {

@@ -183,8 +183,6 @@ fn to_batch(host: HostBatch, device: &Device) -> Batch {
 pub struct LoaderSource {
     loader: SampleLoader<Arc<dyn MultiViewDataset>>,
     batcher: MultiViewBatcher,
-    pipeline: Pipeline,
-    seed: u64,
     current: Option<(u64, usize, EpochIter<HostBatch>)>,
 }
 
@@ -195,21 +193,11 @@ impl LoaderSource {
         }
         let pipeline = pipeline(data, true);
         let config = LoaderConfig { batch_size, workers: data.workers, shuffle: true, seed, drop_last: true, prefetch: 4 };
-        let loader = SampleLoader::new(dataset, pipeline.clone(), config);
+        let loader = SampleLoader::new(dataset, pipeline, config);
         if loader.num_batches() == 0 {
             return Err(TrainError::SmallerThanBatch { root: data.root.clone(), batch_size });
         }
-        Ok(Self { loader, batcher: MultiViewBatcher::default(), pipeline, seed, current: None })
-    }
-
-    /// A batch loaded on this thread, exactly as a worker would.
-    fn load_direct(&self, epoch: u64, index: usize) -> Result<HostBatch, TrainError> {
-        let ids = &self.loader.batch_indices(epoch)[index];
-        let samples = ids
-            .iter()
-            .map(|&i| self.pipeline.apply(self.loader.dataset().sample(i)?, &mut sample_rng(self.seed, epoch, i)))
-            .collect::<ramdepth_data::Result<Vec<_>>>()?;
-        Ok(self.batcher.prepare(&samples)?)
+        Ok(Self { loader, batcher: MultiViewBatcher::default(), current: None })
     }
 }
 
@@ -217,18 +205,14 @@ impl BatchSource for LoaderSource {
     fn batch(&mut self, step: usize, device: &Device) -> Result<Batch, TrainError> {
         let per_epoch = self.loader.num_batches();
         let (epoch, index) = ((step / per_epoch) as u64, step % per_epoch);
-        // Workers serve whole epochs from their start; a run resumed in the
-        // middle of an epoch loads the rest of it directly.
-        if index == 0 && self.current.as_ref().is_none_or(|(e, _, _)| *e != epoch) {
-            self.current = Some((epoch, 0, self.loader.epoch_host(epoch, &self.batcher)));
+        // The workers serve an epoch from the batch asked for on: its start,
+        // or where a resumed run picks it up.
+        if self.current.as_ref().is_none_or(|(e, next, _)| (*e, *next) != (epoch, index)) {
+            self.current = Some((epoch, index, self.loader.epoch_host_from(epoch, index, &self.batcher)));
         }
-        let host = match &mut self.current {
-            Some((e, next, iter)) if *e == epoch && *next == index => {
-                *next += 1;
-                iter.next().ok_or(TrainError::LoaderEnded { step })??
-            }
-            _ => self.load_direct(epoch, index)?,
-        };
+        let (_, next, iter) = self.current.as_mut().expect("an epoch in progress");
+        *next += 1;
+        let host = iter.next().ok_or(TrainError::LoaderEnded { step })??;
         Ok(to_batch(host, device))
     }
 

@@ -129,3 +129,20 @@ fn plain_iteration_is_in_index_order() {
     let ids: Vec<_> = samples_in_order(&ds).map(|s| s.unwrap().id).collect();
     assert_eq!(ids, (0..ds.len()).map(|i| ds.sample_id(i)).collect::<Vec<_>>());
 }
+
+/// A run resumed part way through an epoch gets the rest of it from the
+/// workers: from batch k on, the batches the whole epoch has there.
+#[test]
+fn an_epoch_from_a_later_batch_is_the_rest_of_the_epoch() {
+    let (dir, _) = dataset();
+    let ds = BlendedMvs::open(BlendedMvsOptions::new(dir.path(), Split::All)).unwrap();
+    let config = LoaderConfig { batch_size: 3, workers: 2, shuffle: true, seed: 5, drop_last: false, prefetch: 2 };
+    let loader = SampleLoader::new(ds, training_pipeline(), config);
+    let batcher = MultiViewBatcher::default();
+    let whole: Vec<_> = loader.epoch_host(2, &batcher).map(|b| b.unwrap()).collect();
+    assert_eq!(whole.len(), 4);
+    for first in [1, 3, 4] {
+        let rest: Vec<_> = loader.epoch_host_from(2, first, &batcher).map(|b| b.unwrap()).collect();
+        assert_eq!(rest, whole[first..], "from batch {first}");
+    }
+}
