@@ -4,7 +4,7 @@
 use crate::precision::Part;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use crate::ops::{CorrelationChoice, Ops};
+use crate::ops::{CorrelationChoice, LookupFrom, Ops};
 
 /// C[p, q] = ⟨F₀(p), Fᵢ(q)⟩ / √F for all pixel pairs of the 1/8 grid.
 #[derive(Clone, Debug)]
@@ -44,7 +44,7 @@ impl CorrelationVolume {
     /// bilinear weights once per axis, rather than once per corner.
     pub fn lookup(&self, coords: Tensor<4>, offsets: Option<Tensor<4>>, radius: usize, ops: &Ops) -> Tensor<4> {
         let grid = [self.batch, self.height, self.width];
-        ops.lookup(&self.volume, grid, coords, offsets, radius, |coords, offsets| self.lookup_gather(coords, offsets, radius))
+        ops.lookup(LookupFrom::Volume(&self.volume), grid, coords, offsets, radius, |coords, offsets| self.lookup_gather(coords, offsets, radius))
     }
 
     pub fn lookup_gather(&self, coords: Tensor<4>, offsets: Option<Tensor<4>>, radius: usize) -> Tensor<4> {
@@ -172,7 +172,7 @@ impl FeatureCorrelation {
 
     /// As [`CorrelationVolume::lookup`]: `[B, Z, h, w]`, in burn's
     /// operations (on flex the seam runs it as one loop,
-    /// [`Ops::lookup_features`]).
+    /// [`Ops::lookup`]).
     pub fn lookup(&self, coords: Tensor<4>, offsets: Option<Tensor<4>>, radius: usize) -> Tensor<4> {
         self.lookup_in_chunks(coords, offsets, radius, ON_DEMAND_CHUNK_ELEMENTS)
     }
@@ -241,7 +241,8 @@ impl Correlation {
             Self::AllPairs(volume) => volume.lookup(coords, offsets, radius, ops),
             Self::OnDemand(f) => {
                 let grid = [f.batch, f.height, f.width];
-                ops.lookup_features(&f.reference, &f.source, grid, coords, offsets, radius, |coords, offsets| f.lookup(coords, offsets, radius))
+                let from = LookupFrom::Features { reference: &f.reference, source: &f.source };
+                ops.lookup(from, grid, coords, offsets, radius, |coords, offsets| f.lookup(coords, offsets, radius))
             }
         }
     }

@@ -408,42 +408,26 @@ impl Ops {
 
     // ---- Lookup and upsampling ----
 
-    /// `Z = (2r+1)²` bilinear samples per reference pixel of the all-pairs
-    /// `volume` (`[B·h·w, h·w]` over the `[B, h, w]` grid): on flex one loop
-    /// over the samples, elsewhere `composed`, the module's gathers (the
-    /// arithmetic is theirs: `CorrelationVolume::lookup_gather`).
+    /// `Z = (2r+1)²` bilinear samples per reference pixel over the
+    /// `[B, h, w]` grid, of the correlations `from` holds: on flex one loop
+    /// over the samples (for the on-demand correlations in inference only),
+    /// elsewhere `composed`, the module's burn operations (the arithmetic is
+    /// theirs: `CorrelationVolume::lookup_gather`, `FeatureCorrelation::lookup`).
     pub fn lookup(
         &self,
-        volume: &Tensor<2>,
+        from: LookupFrom<'_>,
         grid: [usize; 3],
         coords: Tensor<4>,
         offsets: Option<Tensor<4>>,
         radius: usize,
         composed: impl FnOnce(Tensor<4>, Option<Tensor<4>>) -> Tensor<4>,
     ) -> Tensor<4> {
-        match (self.flex(), self.training) {
-            (false, _) => composed(coords, offsets),
-            (true, false) => lookup::lookup(volume.clone(), coords, offsets, grid, radius),
-            (true, true) => lookup_grad::lookup_autodiff(volume.clone(), coords, offsets, grid, radius),
-        }
-    }
-
-    /// The lookup of correlations computed from the `[B, h·w, F]` features
-    /// where it reads them: for f32 inference on flex one loop over the
-    /// samples, else `composed`, burn's operations.
-    #[allow(clippy::too_many_arguments)]
-    pub fn lookup_features(
-        &self,
-        reference: &Tensor<3>,
-        source: &Tensor<3>,
-        grid: [usize; 3],
-        coords: Tensor<4>,
-        offsets: Option<Tensor<4>>,
-        radius: usize,
-        composed: impl FnOnce(Tensor<4>, Option<Tensor<4>>) -> Tensor<4>,
-    ) -> Tensor<4> {
-        match (self.flex(), self.training) {
-            (true, false) => lookup::lookup_features(reference.clone(), source.clone(), coords, offsets, grid, radius),
+        match (from, self.flex(), self.training) {
+            (LookupFrom::Volume(volume), true, false) => lookup::lookup(volume.clone(), coords, offsets, grid, radius),
+            (LookupFrom::Volume(volume), true, true) => lookup_grad::lookup_autodiff(volume.clone(), coords, offsets, grid, radius),
+            (LookupFrom::Features { reference, source }, true, false) => {
+                lookup::lookup_features(reference.clone(), source.clone(), coords, offsets, grid, radius)
+            }
             _ => composed(coords, offsets),
         }
     }
@@ -483,6 +467,14 @@ impl Ops {
         }
         None
     }
+}
+
+/// What a lookup reads its correlations from ([`Ops::lookup`]).
+pub enum LookupFrom<'a> {
+    /// The all-pairs volume, `[B·h·w, h·w]`.
+    Volume(&'a Tensor<2>),
+    /// The `[B, h·w, F]` features, the correlations computed where read.
+    Features { reference: &'a Tensor<3>, source: &'a Tensor<3> },
 }
 
 /// BatchNorm's inference state as tensors, for burn's `batch_norm`.
