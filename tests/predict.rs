@@ -120,6 +120,11 @@ fn colmap_round_trip_predicts_the_scene_depth_and_a_ply() {
     eprintln!("relative depth error on the COLMAP scene: untrained {untrained:.3}, trained {trained:.3}");
     assert!(trained < REL_TOL, "trained model's relative error {trained:.3} ≥ {REL_TOL}");
     assert!(trained < 0.8 * untrained, "training did not help: {trained:.3} vs untrained {untrained:.3}");
+    // The sparse points (the writer's points3D.txt) check the same depth:
+    // their median error is of the dense error's size.
+    let sparse = report.sparse.expect("a COLMAP model with points is checked at them");
+    assert!(sparse.points >= 5 * 10 && report.views.iter().all(|v| v.sparse.is_some()), "{sparse:?}");
+    assert!(sparse.median_rel_error < REL_TOL && sparse.median_rel_error < 2.0 * trained, "{sparse:?} against the dense {trained:.3}");
 
     let ply = report.point_cloud.as_ref().unwrap();
     let header = read_ply_header(ply).unwrap();

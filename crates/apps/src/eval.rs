@@ -252,7 +252,7 @@ impl EvalConfig {
 
     /// Opens the split (generating synthetic data first if configured).
     pub fn open(&self) -> Result<std::sync::Arc<dyn MultiViewDataset>, TrainError> {
-        data::ensure_generated_at(self.data.kind, &self.data.root, self.data.generate.as_ref())?;
+        data::ensure_generated_at(self.data.kind, &self.data.root, self.data.generate.as_ref(), self.data.quarter_png)?;
         if !self.data.root.exists() {
             return Err(TrainError::NoDatasetRoot { root: self.data.root.clone() });
         }

@@ -68,6 +68,45 @@ pub fn recorded_config(path: &Path) -> Result<Option<RamDepthConfig>, AppError> 
     json.map(|j| serde_json::from_str(&j).map_err(|source| AppError::RecordedConfig { path: path.to_path_buf(), source })).transpose()
 }
 
+/// Where the shipped model lives in the repository: `configs/photo.toml`
+/// trained it and `models/README.md` says how and what it scores. The
+/// commands that load weights take it when given none.
+pub const SHIPPED_MODEL: &str = "models/photo.safetensors";
+
+/// The longest side `predict` scales photos down to for the shipped model
+/// by default. It was trained at 192×144; on photo-textured scenes of its
+/// generator it does best at twice that (relative MAE 0.075 at 192×144,
+/// 0.056 at 384×288, 0.096 at 512×384, 0.27 at 768×576: BENCHMARKS.md,
+/// "The shipped model on real photographs").
+pub const SHIPPED_MAX_SIDE: usize = 384;
+
+/// The shipped model's bytes, built into the binary so that it needs no
+/// file at run time (160 k parameters: 0.6 MB).
+static SHIPPED_BYTES: &[u8] = include_bytes!("../../../models/photo.safetensors");
+
+/// Loads the shipped model ([`SHIPPED_MODEL`]), checked against
+/// `expected` as any recorded config is.
+pub fn load_shipped(expected: Option<&RamDepthConfig>, device: &Device) -> Result<(RamDepth, RamDepthConfig), AppError> {
+    let path = Path::new(SHIPPED_MODEL);
+    let (_, meta) = safetensors::SafeTensors::read_metadata(SHIPPED_BYTES).map_err(|source| AppError::NotSafetensors { path: path.to_path_buf(), source })?;
+    let json = meta.metadata().as_ref().and_then(|m| m.get(CONFIG_KEY).cloned()).ok_or_else(|| AppError::NoRecordedConfig { path: path.to_path_buf() })?;
+    let config: RamDepthConfig = serde_json::from_str(&json).map_err(|source| AppError::RecordedConfig { path: path.to_path_buf(), source })?;
+    if let Some(difference) = expected.and_then(|want| checkpoint::config_mismatch(&config, want)) {
+        return Err(TrainError::ConfigMismatch { path: path.to_path_buf(), difference }.into());
+    }
+    let mut model = config.init(device);
+    ramdepth_model::weights::load_safetensors_bytes(&mut model, SHIPPED_BYTES.to_vec(), SHIPPED_MODEL)?;
+    Ok((model, config))
+}
+
+/// Weights at `path`, or the shipped model where there is none.
+pub fn load_model_or_shipped(path: Option<&Path>, expected: Option<&RamDepthConfig>, device: &Device) -> Result<(RamDepth, RamDepthConfig), AppError> {
+    match path {
+        Some(p) => load_model(p, expected, device),
+        None => load_shipped(expected, device),
+    }
+}
+
 /// Loads weights of any [`WeightsKind`]. The config is the recorded one,
 /// checked against `expected` when both exist; a file that records none
 /// needs `expected`.

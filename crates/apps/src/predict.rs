@@ -58,6 +58,23 @@ pub fn fit_longest_side(width: usize, height: usize, max_side: usize) -> (usize,
     (side(width), side(height))
 }
 
+/// Above this longest side the candidates are ranked at half the inference
+/// size: the ranking pass sees every candidate (8 by default, against the
+/// final pass's 4 sources) for `cycles` cycles each, so at full size it
+/// would cost about twice the prediction; at half size it costs about half.
+/// The keyframe score weighs a source's whole contribution to the depth,
+/// which a quarter of the pixels still shows.
+pub const RANK_FULL_SIZE_UP_TO: usize = 512;
+
+/// The size the candidates are ranked at for an inference size (W, H):
+/// half of it (multiples of 8) above [`RANK_FULL_SIZE_UP_TO`], else itself.
+pub fn ranking_size(width: usize, height: usize) -> (usize, usize) {
+    if width.max(height) <= RANK_FULL_SIZE_UP_TO {
+        return (width, height);
+    }
+    ((width / 2 / 8 * 8).max(8), (height / 2 / 8 * 8).max(8))
+}
+
 #[derive(Clone, Debug)]
 pub struct PredictOptions {
     /// Sources per reference in the final pass.
@@ -87,6 +104,9 @@ pub struct PredictOptions {
     pub outputs: Outputs,
     /// Point cloud fusion; `None` writes no PLY.
     pub fusion: Option<FusionOptions>,
+    /// Rank the candidates at the inference size even above
+    /// [`RANK_FULL_SIZE_UP_TO`] (about four times the ranking's cost).
+    pub rank_full_size: bool,
     pub quiet: bool,
 }
 
@@ -104,6 +124,7 @@ impl Default for PredictOptions {
             references: Vec::new(),
             outputs: Outputs::default(),
             fusion: Some(FusionOptions::default()),
+            rank_full_size: false,
             quiet: false,
         }
     }
@@ -124,6 +145,54 @@ pub struct ViewReport {
     /// `depth_file_path`, a posed video's `depth/`), over the predicted
     /// pixels; `None` without one.
     pub metrics: Option<DepthMetrics>,
+    /// Against the sparse points the view observes (a COLMAP model's
+    /// `points3D`); `None` without any.
+    pub sparse: Option<SparseCheck>,
+}
+
+/// Predicted depth against a view's sparse points, the only depth most
+/// reconstructions carry: at each point's pixel, |d − z| / z with z the
+/// point's depth in the view.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct SparseCheck {
+    /// Points in the image with a predicted depth there.
+    pub points: usize,
+    /// Median relative error.
+    pub median_rel_error: f64,
+    /// The same for a constant at the points' own median depth: the oracle
+    /// constant of the sparse points (a model near it knows the scale only).
+    pub constant_median_rel_error: f64,
+}
+
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
+/// Checks `depth` (seen by `camera`, at its size) against world `points`
+/// at their nearest pixels; `None` where no point lands on a predicted one.
+pub fn sparse_check(camera: &Camera, depth: &DepthMap, points: &[[f64; 3]]) -> Option<SparseCheck> {
+    let (mut truth, mut errors) = (Vec::new(), Vec::new());
+    for &x in points {
+        let p = ramdepth_data::geometry::transform_point(&camera.e, x);
+        let Some((u, v)) = ramdepth_data::geometry::project(&camera.k, p) else { continue };
+        let (u, v) = (u.round(), v.round());
+        if p[2] <= 0.0 || u < 0.0 || v < 0.0 || u >= depth.width as f64 || v >= depth.height as f64 {
+            continue;
+        }
+        let i = v as usize * depth.width + u as usize;
+        if !depth.valid[i] || depth.values[i] <= 0.0 {
+            continue;
+        }
+        truth.push(p[2]);
+        errors.push((f64::from(depth.values[i]) - p[2]).abs() / p[2]);
+    }
+    if truth.is_empty() {
+        return None;
+    }
+    let constant = median(&mut truth.clone());
+    let mut constant_errors: Vec<f64> = truth.iter().map(|z| (constant - z).abs() / z).collect();
+    Some(SparseCheck { points: truth.len(), median_rel_error: median(&mut errors), constant_median_rel_error: median(&mut constant_errors) })
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -133,6 +202,9 @@ pub struct PredictReport {
     pub skipped: Vec<String>,
     pub point_cloud: Option<PathBuf>,
     pub points: usize,
+    /// Mean over the views of [`ViewReport::sparse`]'s medians (points
+    /// summed); `None` without sparse points.
+    pub sparse: Option<SparseCheck>,
     /// Mean of the views' [`ViewReport::metrics`]; `None` without depth files.
     pub metrics: Option<DepthMetrics>,
     pub seconds: f64,
@@ -217,7 +289,9 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
         let indices: Vec<usize> = candidates.iter().map(|c| c.index).collect();
         // Refine by keyframe score: rank every candidate, keep the best N.
         let chosen: Vec<usize> = if indices.len() > options.sources {
-            let ranked = rank_scene_sources(&model, scene, r, &indices, &pipeline, options.cycles, device)?;
+            let (w, h) = size.unwrap_or((view.width / 8 * 8, view.height / 8 * 8));
+            let ranking = Pipeline { resize: Some(if options.rank_full_size { (w, h) } else { ranking_size(w, h) }), ..base.clone() };
+            let ranked = rank_scene_sources(&model, scene, r, &indices, &ranking, options.cycles, device)?;
             ranked.iter().take(options.sources).map(|s| indices[s.source]).collect()
         } else {
             indices.clone()
@@ -257,7 +331,8 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
         if let Some(m) = &metrics {
             mean.add(m);
         }
-        views.push(ViewReport { name, candidates, sources, files, median_depth, metrics });
+        let sparse = sparse_check(&camera, &depth, &scene.points_seen_by(r));
+        views.push(ViewReport { name, candidates, sources, files, median_depth, metrics, sparse });
         predicted.push(Predicted { camera, depth, image });
         bar.inc(1);
     }
@@ -280,7 +355,16 @@ pub fn predict_scene(model: &RamDepth, scene: &ColmapScene, options: &PredictOpt
         points = cloud.len();
         point_cloud = Some(path);
     }
-    let report = PredictReport { views, skipped, point_cloud, points, metrics: mean.mean(), seconds: start.elapsed().as_secs_f64() };
+    let checked: Vec<SparseCheck> = views.iter().filter_map(|v| v.sparse).collect();
+    let sparse = (!checked.is_empty()).then(|| {
+        let n = checked.len() as f64;
+        SparseCheck {
+            points: checked.iter().map(|c| c.points).sum(),
+            median_rel_error: checked.iter().map(|c| c.median_rel_error).sum::<f64>() / n,
+            constant_median_rel_error: checked.iter().map(|c| c.constant_median_rel_error).sum::<f64>() / n,
+        }
+    });
+    let report = PredictReport { views, skipped, point_cloud, points, sparse, metrics: mean.mean(), seconds: start.elapsed().as_secs_f64() };
     ramdepth_data::error::write_bytes(&out.join("predict.json"), serde_json::to_string_pretty(&report).expect("report serialises").as_bytes())?;
     Ok(report)
 }
@@ -307,4 +391,34 @@ pub fn write_depth(dir: &Path, stem: &str, depth: &DepthMap, outputs: Outputs) -
         write_depth_png(&file("png"), depth)?;
     }
     Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sparse_points_check_depth_at_their_pixels() {
+        // A camera at the origin looking down +z, f = 10, centre (4, 3), 8×6.
+        let k = [[10.0, 0.0, 4.0], [0.0, 10.0, 3.0], [0.0, 0.0, 1.0]];
+        let e = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+        let camera = Camera { k, e, width: 8, height: 6 };
+        let depth = DepthMap::from_raw(8, 6, vec![2.0; 48]);
+        // Points at depth 2 (error 0), 4 (0.5) and 2.5 (0.2) inside; one behind, one outside.
+        let points = [[0.0, 0.0, 2.0], [0.4, 0.0, 4.0], [0.0, 0.25, 2.5], [0.0, 0.0, -1.0], [10.0, 0.0, 2.0]];
+        let c = sparse_check(&camera, &depth, &points).unwrap();
+        assert_eq!(c.points, 3);
+        assert!((c.median_rel_error - 0.2).abs() < 1e-12, "{c:?}");
+        // The constant is the points' median depth, 2.5: errors 0.25, 0.375, 0.
+        assert!((c.constant_median_rel_error - 0.25).abs() < 1e-12, "{c:?}");
+        assert_eq!(sparse_check(&camera, &depth, &points[3..]), None);
+    }
+
+    #[test]
+    fn candidates_are_ranked_at_half_size_above_512_pixels() {
+        assert_eq!(ranking_size(512, 384), (512, 384));
+        assert_eq!(ranking_size(1000, 656), (496, 328));
+        assert_eq!(ranking_size(1600, 1200), (800, 600));
+        assert_eq!(ranking_size(520, 8), (256, 8));
+    }
 }

@@ -32,8 +32,8 @@ pub struct Args {
     /// Timed repeats per measurement (the median is reported).
     #[arg(value_parser = crate::weights::at_least_one, long, default_value_t = 3)]
     repeats: usize,
-    /// Correlations in inference: auto (the all-pairs volume unless it
-    /// would be over 256 MiB a source), all-pairs or on-demand.
+    /// Correlations in inference: auto (the all-pairs volumes unless they
+    /// would be over 1 GiB together), all-pairs or on-demand.
     #[arg(long, default_value = "auto", value_parser = parse_correlation)]
     correlation: CorrelationChoice,
     /// Inference sizes as HxW ("none" to skip).
@@ -163,7 +163,8 @@ fn bench_inference(
         })
         .collect();
     let flops = forward_flops(config, height, width, sources, iterations, 1) as f64;
-    let read = if ramdepth_model::correlation::reads_on_demand(&ops, 1, height / 8, width / 8) { "correlations on demand" } else { "all-pairs volume" };
+    let read =
+        if ramdepth_model::correlation::reads_on_demand(&ops, 1, sources, height / 8, width / 8) { "correlations on demand" } else { "all-pairs volume" };
     result(format!("inference {height}×{width}, {sources} sources, {iterations} iterations, {read}"), times, flops)
 }
 

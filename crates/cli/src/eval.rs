@@ -2,16 +2,17 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use ramdepth_apps::eval::{report_table, run_eval, EvalConfig, MetricsSet};
-use ramdepth_apps::interchange::load_model;
+use ramdepth_apps::interchange::load_model_or_shipped;
 
 #[derive(clap::Args)]
 pub struct Args {
     /// Evaluation description (TOML), e.g. configs/eval/blendedmvs.toml.
     #[arg(long)]
     config: PathBuf,
-    /// Weights: a checkpoint folder, .safetensors, .bpk or PyTorch .pth.
+    /// Weights: a checkpoint folder, .safetensors, .bpk or PyTorch .pth
+    /// (default: the shipped model, models/photo.safetensors).
     #[arg(long)]
-    checkpoint: PathBuf,
+    checkpoint: Option<PathBuf>,
     /// Backend, overriding the config: flex, ndarray or wgpu.
     #[arg(long)]
     device: Option<String>,
@@ -42,10 +43,11 @@ pub fn run(args: Args) -> Result<()> {
     }
     let device = crate::weights::precision_device(&config.device, &args.precision).context(device_from)?;
     let expected = config.model.as_ref().map(|m| m.resolve()).transpose().with_context(|| format!("the [model] of {}", args.config.display()))?;
-    let (model, _) = load_model(&args.checkpoint, expected.as_ref(), &device).context("loading the weights")?;
+    let (model, _) = load_model_or_shipped(args.checkpoint.as_deref(), expected.as_ref(), &device).context("loading the weights")?;
+    let name = crate::weights::weights_name(args.checkpoint.as_deref());
     println!(
         "evaluating {} ({} parameters) on {:?} `{}` at {}: {} sources by {}{}, {} iterations, {} metrics in {}",
-        args.checkpoint.display(),
+        name,
         model.parameter_count(),
         config.data.kind,
         config.data.split,
@@ -60,7 +62,8 @@ pub fn run(args: Args) -> Result<()> {
         },
         config.unit()
     );
-    let report = run_eval(&config, &model, &args.checkpoint, args.quiet).with_context(|| format!("evaluating {}", args.checkpoint.display()))?;
+    let checkpoint = args.checkpoint.clone().unwrap_or_else(|| PathBuf::from(ramdepth_apps::interchange::SHIPPED_MODEL));
+    let report = run_eval(&config, &model, &checkpoint, args.quiet).with_context(|| format!("evaluating {name}"))?;
     println!("\n{}", report_table(&report));
     println!("left out of the split: {}", report.left_out);
     if report.images_without_valid_pixels > 0 {

@@ -49,9 +49,11 @@ pub struct Args {
     /// scaled down to --max-side, cropped to a multiple of 8.
     #[arg(long)]
     size: Option<String>,
-    /// Without --size: the longest side images are scaled down to.
-    #[arg(long, default_value_t = ramdepth_apps::predict::DEFAULT_MAX_SIDE)]
-    max_side: usize,
+    /// Without --size: the longest side images are scaled down to (default
+    /// 384 for the shipped model, the size it predicts best at; 1600 for
+    /// weights given with --checkpoint).
+    #[arg(long)]
+    max_side: Option<usize>,
     /// Refuse a prediction estimated to need more than this many GiB
     /// (default: the memory free on this machine).
     #[arg(long)]
@@ -74,6 +76,10 @@ pub struct Args {
     /// Fusion: largest relative depth difference.
     #[arg(long, default_value_t = 0.01)]
     max_rel_depth: f64,
+    /// Rank the candidates at the inference size, not at half of it above
+    /// 512 pixels (about four times the ranking's time there).
+    #[arg(long)]
+    rank_full_size: bool,
     #[arg(long)]
     quiet: bool,
 }
@@ -94,8 +100,13 @@ fn outputs(formats: &[String]) -> Result<Outputs> {
 
 pub fn run(args: Args) -> Result<()> {
     let (model, model_config, device) = args.weights.load()?;
-    if args.max_side < 8 {
-        bail!("--max-side {}: expected at least 8 pixels", args.max_side);
+    let max_side = args.max_side.unwrap_or(if args.weights.checkpoint.is_none() {
+        ramdepth_apps::interchange::SHIPPED_MAX_SIDE
+    } else {
+        ramdepth_apps::predict::DEFAULT_MAX_SIDE
+    });
+    if max_side < 8 {
+        bail!("--max-side {max_side}: expected at least 8 pixels");
     }
     let max_memory = args
         .max_memory
@@ -116,7 +127,7 @@ pub fn run(args: Args) -> Result<()> {
         candidates: args.candidates,
         cycles: args.cycles,
         size,
-        max_side: Some(args.max_side),
+        max_side: Some(max_side),
         max_memory,
         model_config: Some(model_config),
         normalize_poses: !args.no_normalize_poses,
@@ -128,6 +139,7 @@ pub fn run(args: Args) -> Result<()> {
             max_rel_depth: args.max_rel_depth,
             ..FusionOptions::default()
         }),
+        rank_full_size: args.rank_full_size,
         quiet: args.quiet,
     };
     println!(
@@ -145,6 +157,12 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(m) = &report.metrics {
         println!("against the input's depth files ({} view(s)): MAE {:.4}, RMSE {:.4}, relative MAE {:.3}", m.images, m.mae, m.rmse, m.rel_mae);
+    }
+    if let Some(c) = &report.sparse {
+        println!(
+            "against the sparse points ({} points): median relative error {:.3} (a constant at each view's median point depth: {:.3}), mean over views",
+            c.points, c.median_rel_error, c.constant_median_rel_error
+        );
     }
     if !report.skipped.is_empty() {
         println!("skipped (no usable source): {}", report.skipped.join(", "));

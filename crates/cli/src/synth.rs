@@ -41,6 +41,11 @@ pub struct Args {
     /// UnrealStereo4K: stereo baseline range per scene, MIN,MAX (scene units).
     #[arg(long, value_parser = parse_range, default_value = "0.3,0.3")]
     stereo_baseline: (f64, f64),
+    /// A folder of photographs (JPEG or PNG) mapped onto most surfaces
+    /// instead of procedural patterns; the repository ships
+    /// datasets/textures.
+    #[arg(long)]
+    textures: Option<PathBuf>,
 }
 
 fn parse_range(s: &str) -> Result<(f64, f64)> {
@@ -60,6 +65,7 @@ pub fn run(args: Args) -> Result<()> {
         spread: args.spread,
         rig: args.rig,
         stereo_baseline: args.stereo_baseline,
+        textures: args.textures,
         ..SynthConfig::default()
     };
     let s = ramdepth_synth::write_dataset(args.format, &config, &args.out).with_context(|| format!("writing a synthetic dataset to {}", args.out.display()))?;

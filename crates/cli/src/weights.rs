@@ -7,9 +7,10 @@ use ramdepth_model::{RamDepth, RamDepthConfig};
 
 #[derive(clap::Args)]
 pub struct Weights {
-    /// Weights: a checkpoint folder, .safetensors, .bpk or PyTorch .pth.
+    /// Weights: a checkpoint folder, .safetensors, .bpk or PyTorch .pth
+    /// (default: the shipped model, models/photo.safetensors).
     #[arg(long)]
-    pub checkpoint: PathBuf,
+    pub checkpoint: Option<PathBuf>,
     /// Model preset (tiny or paper), needed for weights that record no
     /// config (.pth) and checked against those that do.
     #[arg(long)]
@@ -31,9 +32,21 @@ impl Weights {
             .as_deref()
             .map(|m| RamDepthConfig::preset(m).with_context(|| format!("--model: unknown preset `{m}` (expected tiny or paper)")))
             .transpose()?;
-        let (model, config) = ramdepth_apps::interchange::load_model(&self.checkpoint, expected.as_ref(), &device).context("loading the weights")?;
+        let (model, config) =
+            ramdepth_apps::interchange::load_model_or_shipped(self.checkpoint.as_deref(), expected.as_ref(), &device).context("loading the weights")?;
+        tracing::info!("weights: {}", self.name());
         Ok((model, config, device))
     }
+
+    /// The weights' name for messages and reports.
+    pub fn name(&self) -> String {
+        weights_name(self.checkpoint.as_deref())
+    }
+}
+
+/// A `--checkpoint` as messages and reports name it.
+pub fn weights_name(checkpoint: Option<&std::path::Path>) -> String {
+    checkpoint.map_or_else(|| format!("the shipped model ({})", ramdepth_apps::interchange::SHIPPED_MODEL), |p| p.display().to_string())
 }
 
 /// The device `name` computing in `precision`, with a warning where that

@@ -137,21 +137,27 @@ pub struct FeatureCorrelation {
 /// (elements): 16 Mi, 64 MiB in f32.
 pub const ON_DEMAND_CHUNK_ELEMENTS: usize = 16 << 20;
 
-/// Above this size of one source's all-pairs volume (bytes, f32), an
-/// inference computes correlations on demand: 256 MiB, a 1/8 grid of about
-/// 8,200 pixels (photos from about 820×820 up; 768×576 stays on the volume).
-pub const ON_DEMAND_ABOVE_BYTES: u128 = 256 << 20;
+/// Above this size of the sources' all-pairs volumes together (bytes,
+/// f32), an inference computes correlations on demand: 1 GiB. With the
+/// paper's 4 sources that is 256 MiB a source, a 1/8 grid of about 8,200
+/// pixels (photos from about 820×820 up; 768×576 stays on the volumes);
+/// ranking 8 candidates switches at half that grid. Counting every source
+/// matters for time as well as memory: building the volumes costs
+/// (pixels)² per source, where the lookups on demand cost pixels ×
+/// samples per iteration that reads the source.
+pub const ON_DEMAND_ABOVE_BYTES: u128 = 1 << 30;
 
-/// Whether a forward over `batch` items of `height`×`width` features
-/// reads correlations on demand rather than from the all-pairs volume, as
-/// `ops` asks: by default only in inference, where the volume would be
-/// over [`ON_DEMAND_ABOVE_BYTES`] (a training step's crops are small, and
-/// it stays on the paper's volume and its fast backward).
-pub fn reads_on_demand(ops: &Ops, batch: usize, height: usize, width: usize) -> bool {
+/// Whether a forward over `batch` items with `sources` sources of
+/// `height`×`width` features reads correlations on demand rather than from
+/// the all-pairs volumes, as `ops` asks: by default only in inference,
+/// where the volumes would be over [`ON_DEMAND_ABOVE_BYTES`] (a training
+/// step's crops are small, and it stays on the paper's volume and its fast
+/// backward).
+pub fn reads_on_demand(ops: &Ops, batch: usize, sources: usize, height: usize, width: usize) -> bool {
     match ops.correlation_choice() {
         CorrelationChoice::AllPairs => false,
         CorrelationChoice::OnDemand => true,
-        CorrelationChoice::Auto => !ops.training() && volume_bytes(batch, height, width) > ON_DEMAND_ABOVE_BYTES,
+        CorrelationChoice::Auto => !ops.training() && sources as u128 * volume_bytes(batch, height, width) > ON_DEMAND_ABOVE_BYTES,
     }
 }
 
@@ -313,11 +319,15 @@ mod tests {
     fn the_volume_is_kept_below_the_threshold_in_inference_only() {
         use crate::ops::{CorrelationChoice, Ops};
         let (inference, training) = (Ops::for_device(&Device::flex()), Ops::for_device(&Device::flex().autodiff()));
-        // 768×576 photos (96×72 at 1/8): 182 MiB, below; 1000×656 (125×82): 401 MiB, above.
-        assert!(!reads_on_demand(&inference, 1, 72, 96));
-        assert!(reads_on_demand(&inference, 1, 82, 125));
-        assert!(!reads_on_demand(&training, 1, 82, 125), "training stays on the volume");
-        assert!(reads_on_demand(&training.clone().with_correlation(CorrelationChoice::OnDemand), 1, 4, 4));
-        assert!(!reads_on_demand(&inference.with_correlation(CorrelationChoice::AllPairs), 1, 82, 125));
+        // With 4 sources: 768×576 photos (96×72 at 1/8), 182 MiB a source,
+        // below; 1000×656 (125×82), 401 MiB a source, above.
+        assert!(!reads_on_demand(&inference, 1, 4, 72, 96));
+        assert!(reads_on_demand(&inference, 1, 4, 82, 125));
+        // 800×600 (100×75, 215 MiB a source): on the volumes with 4 sources, on demand with 8.
+        assert!(!reads_on_demand(&inference, 1, 4, 75, 100));
+        assert!(reads_on_demand(&inference, 1, 8, 75, 100));
+        assert!(!reads_on_demand(&training, 1, 4, 82, 125), "training stays on the volume");
+        assert!(reads_on_demand(&training.clone().with_correlation(CorrelationChoice::OnDemand), 1, 1, 4, 4));
+        assert!(!reads_on_demand(&inference.with_correlation(CorrelationChoice::AllPairs), 1, 4, 82, 125));
     }
 }

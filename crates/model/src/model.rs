@@ -245,7 +245,7 @@ impl RamDepth {
         };
         // All pairs, as the paper, unless its volume would be large (photos
         // at their own size): then only what each lookup reads.
-        let on_demand = reads_on_demand(ops, b, h, w);
+        let on_demand = reads_on_demand(ops, b, n, h, w);
         let volumes: Vec<Correlation> =
             encoded.source_features.iter().map(|fi| Correlation::new(encoded.reference_features.clone(), fi.clone(), on_demand)).collect();
         // The upsampler's response to the reference output, once.

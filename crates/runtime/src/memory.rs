@@ -38,7 +38,7 @@ pub fn estimate_bytes(cfg: &RamDepthConfig, height: usize, width: usize, sources
                        // Inference above the threshold reads correlations on demand: one
                        // chunk of sampled features instead of the volumes.
     let on_demand = work == Work::Inference
-        && ramdepth_model::correlation::volume_bytes(batch, height / SCALE, width / SCALE) > ramdepth_model::correlation::ON_DEMAND_ABOVE_BYTES;
+        && s * ramdepth_model::correlation::volume_bytes(batch, height / SCALE, width / SCALE) > ramdepth_model::correlation::ON_DEMAND_ABOVE_BYTES;
     let volume = if on_demand { 4 * ramdepth_model::correlation::ON_DEMAND_CHUNK_ELEMENTS as u128 } else { b * s * p * p };
     let z = cfg.samples() as u128;
     let gru_in = (cfg.hidden_dim + cfg.context_dim + cfg.motion_dim) as u128;

@@ -6,6 +6,9 @@
 use std::path::Path;
 
 use rand::Rng;
+use std::sync::Arc;
+
+use crate::texture::Photo;
 
 use crate::render::{pair_entries, pair_entries_by_distance, pair_entries_to_the_right};
 use crate::rig::{cluster, Rig};
@@ -23,13 +26,13 @@ use ramdepth_data::sample::{Image, ViewId};
 /// JPEG quality of the written images (the real ones are JPEG too).
 pub const JPEG_QUALITY: u8 = 95;
 
-pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl Rng) -> Vec<SynthScene> {
+pub(super) fn generate(config: &SynthConfig, photos: &[Arc<Photo>], range: (f64, f64), rng: &mut impl Rng) -> Vec<SynthScene> {
     (0..config.scenes)
         .map(|i| {
             let name = format!("{:024x}", rng.random::<u128>() & ((1u128 << 96) - 1));
             let rig = cluster(config.rig, config.views, config.width, config.height, config.kind == SceneKind::GroundBoxes, config.spread, rng);
             let (cams, centres) = (&rig.cameras, rig.cameras.iter().map(|c| c.centre()).collect::<Vec<_>>());
-            let scene = build_scene(config.kind, &centres, &rig.focus, rig.ground, rng);
+            let scene = build_scene(config.kind, &centres, &rig.focus, rig.ground, photos, rng);
             let scale = draw_scale(range, rng);
             let views: Vec<_> = cams.iter().enumerate().map(|(v, c)| render_view(&scene, c, scale, config.supersample, ViewId::new(v))).collect();
             let scaled: Vec<_> = views.iter().map(|v| v.camera.clone()).collect();

@@ -16,6 +16,9 @@
 use std::path::Path;
 
 use rand::Rng;
+use std::sync::Arc;
+
+use crate::texture::Photo;
 
 use crate::rig::cluster;
 use crate::scene::{build_scene, SceneKind};
@@ -30,12 +33,12 @@ use ramdepth_data::sample::ViewId;
 /// Sparse points sampled per image axis (before visibility).
 const POINT_GRID: usize = 16;
 
-pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl Rng) -> Vec<SynthScene> {
+pub(super) fn generate(config: &SynthConfig, photos: &[Arc<Photo>], range: (f64, f64), rng: &mut impl Rng) -> Vec<SynthScene> {
     (0..config.scenes)
         .map(|i| {
             let rig = cluster(config.rig, config.views, config.width, config.height, config.kind == SceneKind::GroundBoxes, config.spread, rng);
             let (cams, centres) = (&rig.cameras, rig.cameras.iter().map(|c| c.centre()).collect::<Vec<_>>());
-            let scene = build_scene(config.kind, &centres, &rig.focus, rig.ground, rng);
+            let scene = build_scene(config.kind, &centres, &rig.focus, rig.ground, photos, rng);
             let scale = draw_scale(range, rng);
             let views = cams.iter().enumerate().map(|(v, c)| render_view(&scene, c, scale, config.supersample, ViewId::new(v))).collect();
             SynthScene { name: format!("scene{i:03}"), split: split_of(i, config.scenes), scale, views, pairs: Vec::new(), low_res_depth: Vec::new() }

@@ -15,6 +15,9 @@
 use std::path::Path;
 
 use rand::Rng;
+use std::sync::Arc;
+
+use crate::texture::Photo;
 
 use crate::render::{entries_from_scores, pair_score, render};
 use crate::rig::dtu_rig;
@@ -40,7 +43,7 @@ pub fn dtu_light(image: &Image, light: usize) -> Image {
 /// Depth planes of MVSNet's `min interval` reading.
 const PLANES: f64 = 192.0;
 
-pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl Rng) -> Result<Vec<SynthScene>> {
+pub(super) fn generate(config: &SynthConfig, photos: &[Arc<Photo>], range: (f64, f64), rng: &mut impl Rng) -> Result<Vec<SynthScene>> {
     if !config.width.is_multiple_of(4) || !config.height.is_multiple_of(4) {
         return Err(DataError::Invalid(format!(
             "synthetic DTU: {}×{} must be divisible by 4 (depth maps are a quarter of the images)",
@@ -63,7 +66,7 @@ pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl R
             _ => train.next(),
         }
         .ok_or_else(|| DataError::Invalid("synthetic DTU: more scenes than DTU has scans".into()))?;
-        let scene = build_scene(config.kind, &centres, &[[0.0, 0.0, 0.0]], None, rng);
+        let scene = build_scene(config.kind, &centres, &[[0.0, 0.0, 0.0]], None, photos, rng);
         let views: Vec<_> = rig.iter().enumerate().map(|(v, c)| render_view(&scene, c, scale, config.supersample, ViewId::new(v))).collect();
         let low_res_depth = rig
             .iter()

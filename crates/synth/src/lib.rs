@@ -152,6 +152,10 @@ pub struct SynthConfig {
     /// files at the image size) or RAMDepth's quarter-resolution PNG copy
     /// (K in the files at 4× the image size, as the real 4K files).
     pub unreal_disparity: UnrealDisparity,
+    /// A folder of photographs (JPEG or PNG) mapped onto most surfaces
+    /// instead of procedural patterns (`datasets/textures` ships some);
+    /// `None` keeps every surface procedural.
+    pub textures: Option<PathBuf>,
 }
 
 impl Default for SynthConfig {
@@ -170,6 +174,7 @@ impl Default for SynthConfig {
             rig: Rig::Orbit,
             stereo_baseline: (unreal::BASELINE, unreal::BASELINE),
             unreal_disparity: UnrealDisparity::FullResNpy,
+            textures: None,
         }
     }
 }
@@ -320,13 +325,15 @@ pub fn generate(format: Format, config: &SynthConfig) -> Result<SynthDataset> {
     check(config)?;
     let mut rng = SeededRng::seed_from_u64(config.seed ^ 0x5E_ED0F_DA7A);
     let range = config.scale_range.unwrap_or(format.default_scale_range());
+    let photos = config.textures.as_deref().map(texture::read_photos).transpose()?.unwrap_or_default();
+    let p = &photos;
     let scenes = match format {
-        Format::BlendedMvs => blendedmvs::generate(config, range, &mut rng),
-        Format::Dtu => dtu::generate(config, range, &mut rng)?,
-        Format::TartanAir => tartanair::generate(config, range, &mut rng),
-        Format::UnrealStereo4k => unreal::generate(config, range, &mut rng),
-        Format::Colmap | Format::Nerfstudio | Format::PosedVideo => colmap::generate(config, range, &mut rng),
-        Format::ColmapUndistorted => posed::generate_undistorted(config, range, &mut rng),
+        Format::BlendedMvs => blendedmvs::generate(config, p, range, &mut rng),
+        Format::Dtu => dtu::generate(config, p, range, &mut rng)?,
+        Format::TartanAir => tartanair::generate(config, p, range, &mut rng),
+        Format::UnrealStereo4k => unreal::generate(config, p, range, &mut rng),
+        Format::Colmap | Format::Nerfstudio | Format::PosedVideo => colmap::generate(config, p, range, &mut rng),
+        Format::ColmapUndistorted => posed::generate_undistorted(config, p, range, &mut rng),
     };
     Ok(SynthDataset { format, config: config.clone(), scenes })
 }
@@ -432,6 +439,19 @@ mod tests {
             assert!((x * 10.0 - y).abs() <= 1e-5 * y.abs());
         }
         assert!((va.camera.e[0][3] * 10.0 - vb.camera.e[0][3]).abs() < 1e-9);
+    }
+
+    #[test]
+    fn photographs_texture_the_scenes_deterministically() {
+        let textures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../datasets/textures");
+        let base = SynthConfig { scenes: 1, views: 2, width: 48, height: 36, supersample: 1, kind: SceneKind::GroundBoxes, ..SynthConfig::default() };
+        let photo = SynthConfig { textures: Some(textures), ..base.clone() };
+        let (a, b) = (generate(Format::BlendedMvs, &photo).unwrap(), generate(Format::BlendedMvs, &photo).unwrap());
+        assert_eq!(a, b, "same seed, same photographs, same dataset");
+        let plain = generate(Format::BlendedMvs, &base).unwrap();
+        assert_ne!(a.scenes[0].views[0].image, plain.scenes[0].views[0].image, "the photographs show");
+        let missing = SynthConfig { textures: Some(PathBuf::from("no/such/folder")), ..base };
+        assert!(generate(Format::BlendedMvs, &missing).unwrap_err().to_string().contains("no/such/folder"));
     }
 
     /// The default configuration makes scenes of 6 views (how long that

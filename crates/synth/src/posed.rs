@@ -123,8 +123,13 @@ fn crop_view(view: &SynthView, (left, top, right, bottom): (usize, usize, usize,
 
 /// COLMAP scenes whose images are each cropped by 0–3 pixels on every side
 /// (images at least 16 pixels a side are cropped).
-pub(super) fn generate_undistorted(config: &SynthConfig, range: (f64, f64), rng: &mut impl Rng) -> Vec<SynthScene> {
-    let mut scenes = crate::colmap::generate(config, range, rng);
+pub(super) fn generate_undistorted(
+    config: &SynthConfig,
+    photos: &[std::sync::Arc<crate::texture::Photo>],
+    range: (f64, f64),
+    rng: &mut impl Rng,
+) -> Vec<SynthScene> {
+    let mut scenes = crate::colmap::generate(config, photos, range, rng);
     for scene in &mut scenes {
         for view in &mut scene.views {
             if view.camera.width >= 16 && view.camera.height >= 16 {

@@ -6,7 +6,9 @@
 
 use rand::Rng;
 
-use crate::texture::Texture;
+use std::sync::Arc;
+
+use crate::texture::{Photo, Texture};
 
 /// Which kind of scene to build.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -189,7 +191,7 @@ impl Scene {
     /// Colour of a hit: texture times a view-independent Lambertian term.
     pub fn shade(&self, hit: &Hit) -> [f64; 3] {
         let lambert = 0.55 + 0.45 * dot(hit.normal, self.light).abs();
-        self.objects[hit.object].texture.colour(hit.point).map(|c| (c * lambert).clamp(0.0, 1.0))
+        self.objects[hit.object].texture.colour(hit.point, hit.normal).map(|c| (c * lambert).clamp(0.0, 1.0))
     }
 }
 
@@ -217,14 +219,29 @@ pub fn yaw_rotation(angle: f64) -> [[f64; 3]; 3] {
 /// cameras' typical distances.
 const TEXTURE_FREQUENCY: f64 = 6.0;
 
+/// Share of surfaces that carry a photograph when there are photographs:
+/// the rest keep a procedural pattern, whose dense texture keeps the
+/// matching signal where a photo is flat.
+const PHOTO_SHARE: f64 = 0.75;
+
+/// Typical width of a photograph on a surface, in scene units: a 320-pixel
+/// photo then has texels of about an image pixel at the cameras' distances.
+const PHOTO_WIDTH: f64 = 2.5;
+
 /// Builds a random scene around `cameras` (centres to keep clear and
 /// enclose) with objects gathered near `focus` points (where the cameras look).
 /// `ground` fixes the height of a ground-boxes scene's ground (a rig's);
-/// otherwise it is drawn below everything.
-pub fn build_scene(kind: SceneKind, cameras: &[V3], focus: &[V3], ground: Option<f64>, rng: &mut impl Rng) -> Scene {
-    fn texture(rng: &mut impl Rng) -> Texture {
-        Texture::random(rng, TEXTURE_FREQUENCY)
-    }
+/// otherwise it is drawn below everything. With `photos`, most surfaces
+/// carry one of them instead of a procedural pattern (without, the random
+/// stream is that of a scene without photos).
+pub fn build_scene<R: Rng>(kind: SceneKind, cameras: &[V3], focus: &[V3], ground: Option<f64>, photos: &[Arc<Photo>], rng: &mut R) -> Scene {
+    let texture = |rng: &mut R| {
+        if !photos.is_empty() && rng.random_bool(PHOTO_SHARE) {
+            Texture::photo(rng, photos, PHOTO_WIDTH)
+        } else {
+            Texture::random(rng, TEXTURE_FREQUENCY)
+        }
+    };
     let mut objects = Vec::new();
     let all: Vec<V3> = cameras.iter().chain(focus).copied().collect();
     let lo = (0..3).map(|i| all.iter().map(|p| p[i]).fold(f64::INFINITY, f64::min)).collect::<Vec<_>>();
@@ -326,7 +343,7 @@ mod tests {
         let mut rng = ramdepth_data::rng::SeededRng::seed_from_u64(8);
         let cams = [[0.0, -3.0, 0.5], [1.0, -3.0, 0.8], [-1.0, -2.5, 0.2]];
         for kind in [SceneKind::Room, SceneKind::GroundBoxes] {
-            let s = build_scene(kind, &cams, &[[0.0, 0.0, 0.0]], None, &mut rng);
+            let s = build_scene(kind, &cams, &[[0.0, 0.0, 0.0]], None, &[], &mut rng);
             assert!(s.objects.len() >= 8, "{kind:?}: {} objects", s.objects.len());
             for o in &s.objects[1..] {
                 let Shape::Solid(b) = &o.shape else { panic!("objects are solid") };

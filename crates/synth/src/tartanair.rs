@@ -6,6 +6,9 @@
 use std::path::Path;
 
 use rand::Rng;
+use std::sync::Arc;
+
+use crate::texture::Photo;
 
 use crate::rig::trajectory;
 use crate::scene::{build_scene, SceneKind};
@@ -29,12 +32,12 @@ pub fn trajectory_name(kind: SceneKind, i: usize) -> String {
     format!("{env}/Easy/P{i:03}")
 }
 
-pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl Rng) -> Vec<SynthScene> {
+pub(super) fn generate(config: &SynthConfig, photos: &[Arc<Photo>], range: (f64, f64), rng: &mut impl Rng) -> Vec<SynthScene> {
     (0..config.scenes)
         .map(|i| {
             let (cams, ahead) = trajectory(config.views, config.width, config.height, rng);
             let centres: Vec<[f64; 3]> = cams.iter().map(|c| c.centre()).collect();
-            let scene = build_scene(config.kind, &centres, &ahead, None, rng);
+            let scene = build_scene(config.kind, &centres, &ahead, None, photos, rng);
             let scale = draw_scale(range, rng);
             let views = cams.iter().enumerate().map(|(f, c)| render_view(&scene, c, scale, config.supersample, ViewId::new(f))).collect();
             SynthScene { name: trajectory_name(config.kind, i), split: split_of(i, config.scenes), scale, views, pairs: Vec::new(), low_res_depth: Vec::new() }

@@ -1,8 +1,15 @@
-//! Procedural solid textures: colour as a function of the 3D surface point,
-//! so every view sees the same pattern without any UV mapping. They are
-//! high-frequency and coloured so photometric matching has signal
-//! everywhere.
+//! Surface textures. Procedural solid textures give colour as a function
+//! of the 3D surface point, so every view sees the same pattern without any
+//! UV mapping; they are high-frequency and coloured so photometric matching
+//! has signal everywhere. Photo textures map a photograph onto each face by
+//! the plane the face lies in, so the scenes also carry the statistics of
+//! real images (edges, smooth gradients, flat regions, sensor noise).
 
+use std::path::Path;
+use std::sync::Arc;
+
+use ramdepth_data::error::{DataError, Result};
+use ramdepth_data::sample::Image;
 use rand::Rng;
 
 /// Integer lattice hash → [0, 1).
@@ -45,8 +52,86 @@ fn fbm(p: [f64; 3], octaves: u32, seed: u64) -> f64 {
     sum / norm
 }
 
+/// A photograph to map onto faces: planar RGB in [0, 1].
+#[derive(Clone, PartialEq)]
+pub struct Photo {
+    /// File it was read from (for messages).
+    pub name: String,
+    image: Image,
+}
+
+impl std::fmt::Debug for Photo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Photo({}, {}×{})", self.name, self.image.width, self.image.height)
+    }
+}
+
+impl Photo {
+    /// Wraps a decoded image.
+    pub fn new(name: impl Into<String>, image: Image) -> Self {
+        Self { name: name.into(), image }
+    }
+
+    /// Bilinear colour at (u, v) in photo widths, mirrored beyond the
+    /// edges so that a face larger than the photo shows no seam.
+    fn sample(&self, u: f64, v: f64) -> [f64; 3] {
+        let (w, h) = (self.image.width, self.image.height);
+        let mirror = |t: f64, n: usize| {
+            let n = n as f64;
+            let t = t.rem_euclid(2.0 * n);
+            if t < n {
+                t
+            } else {
+                2.0 * n - t
+            }
+        };
+        let x = (mirror(u * w as f64, w) - 0.5).clamp(0.0, (w - 1) as f64);
+        let y = (mirror(v * w as f64, h) - 0.5).clamp(0.0, (h - 1) as f64);
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+        let (fx, fy) = (x - x0 as f64, y - y0 as f64);
+        let plane = w * h;
+        std::array::from_fn(|c| {
+            let at = |xx: usize, yy: usize| f64::from(self.image.data[c * plane + yy * w + xx]);
+            (at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx) * (1.0 - fy) + (at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx) * fy
+        })
+    }
+}
+
+/// Reads every JPEG and PNG of `dir` (sorted by name, so a seed draws the
+/// same photos everywhere). An empty folder is an error: a config that
+/// names one means to texture with photographs.
+pub fn read_photos(dir: &Path) -> Result<Vec<Arc<Photo>>> {
+    let entries = std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))?;
+    let mut paths = Vec::new();
+    for entry in entries {
+        let path = entry.map_err(|e| DataError::io(dir, e))?.path();
+        let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+        if matches!(ext.as_deref(), Some("jpg" | "jpeg" | "png")) {
+            paths.push(path);
+        }
+    }
+    paths.sort();
+    if paths.is_empty() {
+        return Err(DataError::Invalid(format!("{}: no .jpg or .png photographs to texture the scenes with", dir.display())));
+    }
+    paths
+        .iter()
+        .map(|p| {
+            let image = ramdepth_data::formats::raster::read_image_checked(p, |w, h| {
+                if w < 8 || h < 8 || w * h > 4096 * 4096 {
+                    Err(DataError::Invalid(format!("{}: a texture photograph must be 8×8 to 4096×4096 pixels, found {w}×{h}", p.display())))
+                } else {
+                    Ok(())
+                }
+            })?;
+            Ok(Arc::new(Photo::new(p.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned()), image)))
+        })
+        .collect()
+}
+
 /// The pattern family of a texture.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 enum Pattern {
     /// fBm mapped through the palette.
     Noise,
@@ -54,6 +139,19 @@ enum Pattern {
     Checker,
     /// Random-coloured cells with noise detail.
     Patches,
+    /// A photograph on each face's plane.
+    Photo(PhotoMapping),
+}
+
+/// How a photograph lies on the faces: its width in scene units, a turn in
+/// the face's plane, an offset and a colour gain.
+#[derive(Clone, Debug, PartialEq)]
+struct PhotoMapping {
+    photo: Arc<Photo>,
+    width: f64,
+    angle: f64,
+    offset: [f64; 2],
+    gain: [f64; 3],
 }
 
 /// A random coloured solid texture.
@@ -105,11 +203,36 @@ impl Texture {
         [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
     }
 
-    /// RGB in [0, 1] at point `p` (scene units, before the global scale).
-    pub fn colour(&self, p: [f64; 3]) -> [f64; 3] {
+    /// A photograph of `photos`, `width` scene units across (drawn around
+    /// it), turned, shifted and tinted at random.
+    pub fn photo(rng: &mut impl Rng, photos: &[Arc<Photo>], width: f64) -> Self {
+        let photo = photos[rng.random_range(0..photos.len())].clone();
+        let tint = rng.random_range(0.75..1.1);
+        let mapping = PhotoMapping {
+            photo,
+            width: width * rng.random_range(0.6..1.6),
+            angle: rng.random_range(0.0..std::f64::consts::TAU),
+            offset: [rng.random(), rng.random()],
+            gain: std::array::from_fn(|_| tint * rng.random_range(0.85..1.15)),
+        };
+        Self { pattern: Pattern::Photo(mapping), frequency: 1.0, palette: [[0.0; 3]; 3], seed: 0 }
+    }
+
+    /// RGB in [0, 1] at point `p` (scene units, before the global scale) of
+    /// a face whose normal is `normal` (unit; photo textures lie in its
+    /// plane, the procedural ones ignore it).
+    pub fn colour(&self, p: [f64; 3], normal: [f64; 3]) -> [f64; 3] {
         let q = p.map(|v| v * self.frequency);
         let [a, b, c] = self.palette;
-        match self.pattern {
+        match &self.pattern {
+            Pattern::Photo(m) => {
+                let (eu, ev) = face_axes(normal);
+                let dot = |x: [f64; 3], y: [f64; 3]| x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
+                let (x, y) = (dot(p, eu) / m.width, dot(p, ev) / m.width);
+                let (s, co) = m.angle.sin_cos();
+                let rgb = m.photo.sample(co * x - s * y + m.offset[0], s * x + co * y + m.offset[1]);
+                std::array::from_fn(|i| rgb[i] * m.gain[i])
+            }
             Pattern::Noise => {
                 let n = fbm(q, 4, self.seed);
                 let base = if n < 0.5 { Self::mix(a, b, n * 2.0) } else { Self::mix(b, c, n * 2.0 - 1.0) };
@@ -139,6 +262,17 @@ impl Texture {
     }
 }
 
+/// Two unit axes spanning the plane orthogonal to `n`, the same for every
+/// point of a face (and so for every view of it).
+fn face_axes(n: [f64; 3]) -> ([f64; 3], [f64; 3]) {
+    let cross = |a: [f64; 3], b: [f64; 3]| [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+    let up = if n[2].abs() < 0.9 { [0.0, 0.0, 1.0] } else { [1.0, 0.0, 0.0] };
+    let u = cross(up, n);
+    let len = (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt();
+    let u = u.map(|x| x / len);
+    (u, cross(n, u))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -160,11 +294,65 @@ mod tests {
         for _ in 0..12 {
             let t = Texture::random(&mut rng, 8.0);
             // Samples a few features apart differ: there is something to match.
-            let cols: Vec<[f64; 3]> = (0..64).map(|i| t.colour([i as f64 * 0.05, 0.3, 0.7])).collect();
+            let cols: Vec<[f64; 3]> = (0..64).map(|i| t.colour([i as f64 * 0.05, 0.3, 0.7], [0.0, 0.0, 1.0])).collect();
             let mean = cols.iter().map(|c| c[0] + c[1] + c[2]).sum::<f64>() / 64.0;
             let var = cols.iter().map(|c| (c[0] + c[1] + c[2] - mean).powi(2)).sum::<f64>() / 64.0;
             assert!(var > 1e-3, "texture too flat: {var}");
             assert!(cols.iter().flatten().all(|v| (0.0..=1.0).contains(v)));
         }
+    }
+
+    fn two_by_two() -> Arc<Photo> {
+        // Channel 0 of the pixels: 0.1 0.2 / 0.3 0.4 (channels 1, 2 zero).
+        let mut image = Image::zeros(2, 2);
+        image.data[..4].copy_from_slice(&[0.1, 0.2, 0.3, 0.4]);
+        Arc::new(Photo::new("2x2", image))
+    }
+
+    #[test]
+    fn photos_sample_bilinearly_and_mirror_at_the_edges() {
+        let p = two_by_two();
+        // Pixel centres are at (i + 0.5) / 2 photo widths.
+        assert!((p.sample(0.25, 0.25)[0] - 0.1).abs() < 1e-6);
+        assert!((p.sample(0.75, 0.75)[0] - 0.4).abs() < 1e-6);
+        assert!((p.sample(0.5, 0.25)[0] - 0.15).abs() < 1e-6, "halfway between 0.1 and 0.2");
+        // Mirrored: just past the right edge reads the right column again.
+        assert!((p.sample(1.25, 0.25)[0] - 0.2).abs() < 1e-6);
+        assert!((p.sample(-0.25, 0.25)[0] - 0.1).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_photo_lies_in_its_face_plane() {
+        let t = Texture {
+            pattern: Pattern::Photo(PhotoMapping { photo: two_by_two(), width: 1.0, angle: 0.0, offset: [0.0, 0.0], gain: [1.0; 3] }),
+            frequency: 1.0,
+            palette: [[0.0; 3]; 3],
+            seed: 0,
+        };
+        // Moving along the normal does not change the colour; moving in the
+        // plane does.
+        let n = [0.0, 0.0, 1.0];
+        let a = t.colour([0.25, 0.25, 0.0], n);
+        assert_eq!(a, t.colour([0.25, 0.25, 3.0], n));
+        assert_ne!(a, t.colour([0.75, 0.25, 0.0], n));
+        // The axes are orthonormal and orthogonal to the normal, also for a vertical normal's fallback.
+        for n in [[0.0, 0.0, 1.0], [0.6, 0.8, 0.0], [0.0, 0.6, -0.8]] {
+            let (u, v) = face_axes(n);
+            let dot = |x: [f64; 3], y: [f64; 3]| x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
+            for (x, y, want) in [(u, u, 1.0), (v, v, 1.0), (u, v, 0.0), (u, n, 0.0), (v, n, 0.0)] {
+                assert!((dot(x, y) - want).abs() < 1e-12, "{n:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_shipped_photographs_read_and_an_empty_folder_is_refused() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../datasets/textures");
+        let photos = read_photos(&dir).unwrap();
+        assert!(photos.len() >= 8, "{} photographs", photos.len());
+        assert!(photos.iter().all(|p| p.image.width >= 200 && p.image.height >= 200));
+        let empty = tempfile::tempdir().unwrap();
+        let err = read_photos(empty.path()).unwrap_err().to_string();
+        assert!(err.contains(&empty.path().display().to_string()) && err.contains("no .jpg or .png"), "{err}");
     }
 }

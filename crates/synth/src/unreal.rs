@@ -8,6 +8,9 @@
 use std::path::Path;
 
 use rand::Rng;
+use std::sync::Arc;
+
+use crate::texture::Photo;
 
 use crate::rig::{stereo_partner, trajectory};
 use crate::scene::build_scene;
@@ -23,14 +26,14 @@ use ramdepth_data::sample::ViewId;
 /// Default stereo baseline in scene units (before the global scale).
 pub const BASELINE: f64 = 0.3;
 
-pub(super) fn generate(config: &SynthConfig, range: (f64, f64), rng: &mut impl Rng) -> Vec<SynthScene> {
+pub(super) fn generate(config: &SynthConfig, photos: &[Arc<Photo>], range: (f64, f64), rng: &mut impl Rng) -> Vec<SynthScene> {
     (0..config.scenes)
         .map(|i| {
             let (left, ahead) = trajectory(config.views, config.width, config.height, rng);
             let baseline = draw_scale(config.stereo_baseline, rng);
             let right: Vec<_> = left.iter().map(|c| stereo_partner(c, baseline)).collect();
             let centres: Vec<[f64; 3]> = left.iter().chain(&right).map(|c| c.centre()).collect();
-            let scene = build_scene(config.kind, &centres, &ahead, None, rng);
+            let scene = build_scene(config.kind, &centres, &ahead, None, photos, rng);
             let scale = draw_scale(range, rng);
             let mut views = Vec::with_capacity(2 * config.views);
             for (f, (l, r)) in left.iter().zip(&right).enumerate() {

@@ -194,6 +194,11 @@ pub struct DataSection {
     /// one source (`sources` must then be 1).
     #[serde(default)]
     pub protocol: Protocol,
+    /// UnrealStereo4K: train on RAMDepth's quarter-resolution copy (PNG
+    /// disparity, K at 4× the image size) instead of the full-resolution
+    /// npy; a generated dataset is then written that way.
+    #[serde(default)]
+    pub quarter_png: bool,
     /// Divide translations (and the ground truth) by the mean baseline.
     #[serde(default = "yes")]
     pub normalize_poses: bool,
@@ -257,6 +262,10 @@ pub struct GenerateSection {
     /// every scene in one unit, so that depth can be read off appearance
     /// without pose normalisation.
     pub scale: Option<[f64; 2]>,
+    /// A folder of photographs mapped onto most surfaces instead of
+    /// procedural patterns (`datasets/textures` ships public-domain ones);
+    /// relative paths are taken from the working directory, as `root` is.
+    pub textures: Option<PathBuf>,
 }
 
 impl GenerateSection {

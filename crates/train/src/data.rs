@@ -7,6 +7,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use burn::tensor::Device;
+use ramdepth_data::datasets::UnrealDisparity;
 use ramdepth_data::loader::sample_rng;
 use ramdepth_data::{error::DataError, ColmapScene, PosedDataset, SourceRule};
 use ramdepth_data::{
@@ -33,12 +34,13 @@ fn split(name: &str) -> Split {
 /// Writes the synthetic dataset of `data.generate` at `data.root` unless
 /// something is there already. Returns whether it generated.
 pub fn ensure_generated(data: &DataSection) -> Result<bool, TrainError> {
-    ensure_generated_at(data.kind, &data.root, data.generate.as_ref())
+    ensure_generated_at(data.kind, &data.root, data.generate.as_ref(), data.quarter_png)
 }
 
 /// As [`ensure_generated`], for any config that names a kind, a root and
-/// an optional `generate` section.
-pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&GenerateSection>) -> Result<bool, TrainError> {
+/// an optional `generate` section (`quarter_png`: an UnrealStereo4K
+/// dataset as RAMDepth's quarter-resolution copy).
+pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&GenerateSection>, quarter_png: bool) -> Result<bool, TrainError> {
     let Some(g) = generate else { return Ok(false) };
     if root.exists() {
         return Ok(false);
@@ -61,6 +63,8 @@ pub fn ensure_generated_at(kind: DatasetKind, root: &Path, generate: Option<&Gen
         spread: g.spread,
         stereo_baseline: g.stereo_baseline.map_or(SynthConfig::default().stereo_baseline, |[a, b]| (a, b)),
         scale_range: g.scale.map(|[a, b]| (a, b)),
+        textures: g.textures.clone(),
+        unreal_disparity: if quarter_png { UnrealDisparity::QuarterPng } else { UnrealDisparity::FullResNpy },
         kind,
         rig,
         ..SynthConfig::default()
@@ -117,7 +121,7 @@ impl DatasetSpec {
 /// Opens the dataset of `data` for a split.
 pub fn open_dataset(data: &DataSection, split_name: &str) -> Result<Arc<dyn MultiViewDataset>, TrainError> {
     let stereo = data.protocol == crate::config::Protocol::Stereo;
-    open_spec(&DatasetSpec { stereo, ..DatasetSpec::new(data.kind, data.root.clone(), split_name, data.sources) })
+    open_spec(&DatasetSpec { stereo, quarter_png: data.quarter_png, ..DatasetSpec::new(data.kind, data.root.clone(), split_name, data.sources) })
 }
 
 /// Opens a dataset as `spec` describes.
@@ -379,11 +383,45 @@ mod tests {
         let partial = dir.path().join("synthetic/.tiny.partial");
         std::fs::create_dir_all(partial.join("half-written-scene")).unwrap();
         let generate: GenerateSection = toml::from_str("scenes = 2\nviews = 3\nheight = 16\nwidth = 24\n").unwrap();
-        assert!(ensure_generated_at(DatasetKind::Blendedmvs, &root, Some(&generate)).unwrap());
+        assert!(ensure_generated_at(DatasetKind::Blendedmvs, &root, Some(&generate), false).unwrap());
         assert!(!partial.exists(), "the partial copy is gone");
         assert!(!root.join("half-written-scene").exists(), "nothing of it was kept");
         let opened = open_spec(&DatasetSpec::new(DatasetKind::Blendedmvs, root.clone(), "all", 2)).unwrap();
         assert!(!opened.is_empty(), "the generated scenes open");
-        assert!(!ensure_generated_at(DatasetKind::Blendedmvs, &root, Some(&generate)).unwrap(), "generated once");
+        assert!(!ensure_generated_at(DatasetKind::Blendedmvs, &root, Some(&generate), false).unwrap(), "generated once");
+    }
+
+    #[test]
+    fn unreal_trains_from_its_quarter_size_copy() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("unreal");
+        let toml = format!(
+            "kind = \"unreal\"\nroot = {root:?}\ntrain_split = \"all\"\nval_split = \"all\"\nheight = 16\nwidth = 24\nsources = 1\niterations = 1\nquarter_png = true\n\
+             [generate]\nscenes = 1\nviews = 3\nheight = 16\nwidth = 24\n"
+        );
+        let data: DataSection = toml::from_str(&toml).unwrap();
+        assert!(ensure_generated(&data).unwrap());
+        let pngs = walk(&root).into_iter().filter(|p| p.extension().is_some_and(|e| e == "png") && p.to_string_lossy().contains("Disp")).count();
+        let npys = walk(&root).into_iter().filter(|p| p.extension().is_some_and(|e| e == "npy")).count();
+        assert!(pngs > 0 && npys == 0, "the quarter copy: {pngs} disparity PNGs, {npys} npy files");
+        let opened = open_dataset(&data, "all").unwrap();
+        let sample = opened.sample(0).unwrap();
+        assert!(sample.depth.values.iter().any(|d| *d > 0.0), "depth from the quarter PNGs");
+        // The same folder read as the full-resolution layout has no disparity to read.
+        let full = DataSection { quarter_png: false, ..data };
+        assert!(open_dataset(&full, "all").and_then(|d| Ok(d.sample(0)?)).is_err());
+    }
+
+    fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
+        let mut out = Vec::new();
+        for e in std::fs::read_dir(dir).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                out.extend(walk(&p));
+            } else {
+                out.push(p);
+            }
+        }
+        out
     }
 }

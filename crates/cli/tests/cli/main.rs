@@ -3,3 +3,4 @@
 
 mod devices;
 mod kill_resume;
+mod shipped;
