@@ -69,8 +69,90 @@ pub fn device_by_name(name: &str) -> Result<Device, RuntimeError> {
         #[cfg(feature = "wgpu")]
         ("wgpu", Some(i)) => Ok(Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(i))),
         #[cfg(feature = "cuda")]
-        ("cuda", index) => Ok(Device::cuda(index.unwrap_or(0))),
+        ("cuda", index) => {
+            let index = index.unwrap_or(0);
+            let count = cuda_driver::gpu_count()?;
+            if index >= count {
+                return Err(RuntimeError::NoCudaDevice { index, count });
+            }
+            Ok(Device::cuda(index))
+        }
         (backend, _) => Err(not_built(backend)),
+    }
+}
+
+/// The CUDA driver, asked before burn is: burn's cuda backend (cudarc) panics
+/// where the driver library cannot be loaded, and fails later, on first use,
+/// where it has no GPU.
+#[cfg(feature = "cuda")]
+mod cuda_driver {
+    use std::ffi::{c_char, c_int, c_uint, CStr};
+    use std::sync::OnceLock;
+
+    use crate::error::RuntimeError;
+
+    /// The names cudarc tries first for the driver library.
+    #[cfg(not(windows))]
+    pub(super) const LIBRARIES: &[&str] = &["libcuda.so.1", "libcuda.so"];
+    #[cfg(windows)]
+    pub(super) const LIBRARIES: &[&str] = &["nvcuda.dll"];
+
+    /// The number of GPUs the driver sees, asked once per process; an error
+    /// where the driver cannot be loaded, fails to start or sees none.
+    pub(super) fn gpu_count() -> Result<usize, RuntimeError> {
+        static COUNT: OnceLock<Result<usize, String>> = OnceLock::new();
+        match COUNT.get_or_init(|| gpu_count_from(LIBRARIES)) {
+            Ok(0) => Err(RuntimeError::NoCudaDriver { reason: "the CUDA driver sees no GPU".into() }),
+            Ok(count) => Ok(*count),
+            Err(reason) => Err(RuntimeError::NoCudaDriver { reason: reason.clone() }),
+        }
+    }
+
+    /// Loads the first of `libraries` that loads, starts the driver
+    /// (`cuInit`, which is idempotent: cudarc calls it again) and counts
+    /// its GPUs; the error says what failed, as the reason of
+    /// [`RuntimeError::NoCudaDriver`].
+    pub(super) fn gpu_count_from(libraries: &[&str]) -> Result<usize, String> {
+        let mut first_error = None;
+        let library = libraries.iter().find_map(|name| {
+            // SAFETY: loading the driver library runs its initialisers, as
+            // cudarc's own loading of it does.
+            unsafe { libloading::Library::new(name) }.map_err(|e| first_error.get_or_insert(e.to_string()).clone()).ok()
+        });
+        let Some(library) = library else {
+            return Err(format!("no CUDA driver ({} not loadable: {})", libraries.first().unwrap_or(&"the driver library"), first_error.unwrap_or_default()));
+        };
+        type CuInit = unsafe extern "C" fn(c_uint) -> c_int;
+        type CuDeviceGetCount = unsafe extern "C" fn(*mut c_int) -> c_int;
+        type CuGetErrorName = unsafe extern "C" fn(c_int, *mut *const c_char) -> c_int;
+        // SAFETY: these are the driver API's signatures (cuda.h); CUresult
+        // is a C enum, an int.
+        let count = unsafe {
+            let symbol_error = |e: libloading::Error| format!("the CUDA driver library has no driver API ({e})");
+            let init = library.get::<CuInit>(b"cuInit\0").map_err(symbol_error)?;
+            let device_count = library.get::<CuDeviceGetCount>(b"cuDeviceGetCount\0").map_err(symbol_error)?;
+            let error_name = |code: c_int| {
+                let mut name: *const c_char = std::ptr::null();
+                match library.get::<CuGetErrorName>(b"cuGetErrorName\0") {
+                    Ok(get) if get(code, &mut name) == 0 && !name.is_null() => CStr::from_ptr(name).to_string_lossy().into_owned(),
+                    _ => "unknown".into(),
+                }
+            };
+            let code = init(0);
+            if code != 0 {
+                return Err(format!("the CUDA driver does not start (cuInit: error {code}, {})", error_name(code)));
+            }
+            let mut count: c_int = 0;
+            let code = device_count(&mut count);
+            if code != 0 {
+                return Err(format!("the CUDA driver cannot count its GPUs (cuDeviceGetCount: error {code}, {})", error_name(code)));
+            }
+            count
+        };
+        // Kept loaded: the started driver has threads running its code, and
+        // cudarc's own handle to the same library follows.
+        std::mem::forget(library);
+        Ok(count.max(0) as usize)
     }
 }
 
@@ -159,6 +241,21 @@ mod tests {
         assert!(precision_note("ndarray", "f16").is_some());
         assert_eq!(precision_note("flex", "f32"), None);
         assert_eq!(precision_note("cuda:0", "bf16"), None);
+    }
+
+    #[cfg(feature = "cuda")]
+    #[test]
+    fn a_missing_cuda_driver_is_an_error_not_a_panic() {
+        let reason = cuda_driver::gpu_count_from(&["libcuda-ramdepth-missing.so.1"]).unwrap_err();
+        assert!(reason.starts_with("no CUDA driver (libcuda-ramdepth-missing.so.1 not loadable: "), "{reason}");
+        let message = RuntimeError::NoCudaDriver { reason }.to_string();
+        assert!(message.starts_with("cuda: no CUDA driver") && message.ends_with("use --device flex or wgpu"), "{message}");
+        // This machine's own driver: a GPU to use or the same refusal, never a panic.
+        match device_by_name("cuda") {
+            Ok(_) => assert!(cuda_driver::gpu_count().unwrap() > 0),
+            Err(e) => assert!(matches!(e, RuntimeError::NoCudaDriver { .. }), "{e}"),
+        }
+        assert!(matches!(device_by_name("cuda:1000"), Err(RuntimeError::NoCudaDriver { .. } | RuntimeError::NoCudaDevice { index: 1000, .. })));
     }
 
     #[test]

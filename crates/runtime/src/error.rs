@@ -6,6 +6,12 @@ pub enum RuntimeError {
     UnknownDevice { name: String, expected: String },
     #[error("this build has no {backend} backend: rebuild with `--features {backend}`")]
     BackendNotBuilt { backend: String },
+    /// The cuda backend is built in but this machine cannot run it: no
+    /// driver library, a driver that fails to start, or one with no GPU.
+    #[error("cuda: {reason}; is there an NVIDIA GPU and driver? use --device flex or wgpu")]
+    NoCudaDriver { reason: String },
+    #[error("cuda:{index}: the CUDA driver sees {count} GPU{}, numbered from 0", if *count == 1 { "" } else { "s" })]
+    NoCudaDevice { index: usize, count: usize },
     #[error("unknown precision `{name}`: expected one of {expected}")]
     UnknownPrecision { name: String, expected: String },
     #[error("the {device} device cannot compute in {precision}")]
