@@ -203,7 +203,7 @@ else
     fi
   done
 fi
-if ! { [[ -e /usr/lib/x86_64-linux-gnu/libcuda.so.1 ]] || ldconfig -p 2>/dev/null | grep -q 'libcuda\.so\.1'; }; then
+if ! grep -q 'libcuda\.so\.1' <<<"$(ldconfig -p 2>/dev/null)"; then
   say "note: no CUDA driver (libcuda.so.1) on this machine: the build works, \`--device cuda\` will be refused"
 fi
 say "ready; export this for the build and the runs:"
