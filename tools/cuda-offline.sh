@@ -161,6 +161,24 @@ check_llvm() {
 }
 check_llvm "$llvm_config"
 
+# The system libraries LLVM's static archives link against (llvm-config
+# --system-libs: zlib and zstd here), as the final link will ask for them:
+# the development packages' libX.so, not just the runtime's libX.so.N.
+system_libs=$("$llvm_config" --link-static --system-libs)
+cc=${CC:-cc}
+command -v "$cc" >/dev/null || fail "no C compiler ($cc): tracel-llvm-bundler compiles LLVM's target wrappers with one (Debian: apt-get install gcc)"
+missing=()
+for flag in $system_libs; do
+  echo 'int main(void) { return 0; }' | "$cc" -x c - -o /dev/null "$flag" 2>/dev/null || missing+=("$flag")
+done
+if ((${#missing[@]})); then
+  packages=$(for flag in "${missing[@]}"; do
+    case $flag in -lz) echo zlib1g-dev ;; -lzstd) echo libzstd-dev ;; -lxml2) echo libxml2-dev ;; -ltinfo | -lncurses) echo libncurses-dev ;; *) echo "(the package with lib${flag#-l}.so)" ;; esac
+  done | paste -sd' ' -)
+  fail "the linker cannot find ${missing[*]}, which LLVM's static libraries need (llvm-config --system-libs: $system_libs); Debian: apt-get install $packages"
+fi
+say "system libraries for LLVM: $system_libs, all linkable"
+
 # 4. The bundler's folder and its marker.
 mkdir -p "$(dirname "$bundle")"
 if [[ -L "$bundle" ]]; then
