@@ -55,17 +55,37 @@ pub fn recorded_config(path: &Path) -> Result<Option<RamDepthConfig>, AppError> 
     let json = match weights_kind(path)? {
         WeightsKind::Checkpoint => return Ok(Some(checkpoint::checkpoint_model_config(path)?)),
         WeightsKind::Pytorch => return Ok(None),
-        WeightsKind::Safetensors => {
-            let bytes = std::fs::read(path).map_err(AppError::io("reading", path))?;
-            let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|source| AppError::NotSafetensors { path: path.to_path_buf(), source })?;
-            meta.metadata().as_ref().and_then(|m| m.get(CONFIG_KEY).cloned())
-        }
+        WeightsKind::Safetensors => return safetensors_config(&std::fs::read(path).map_err(AppError::io("reading", path))?, path),
         WeightsKind::Burnpack => {
             let reader = burn::store::burn_pack::Reader::from_file_exact(path).map_err(|source| AppError::NotBurnpack { path: path.to_path_buf(), source })?;
             reader.metadata().get(CONFIG_KEY).cloned()
         }
     };
+    parse_config(json, path)
+}
+
+/// The model config recorded in a safetensors file's metadata, if any.
+fn safetensors_config(bytes: &[u8], path: &Path) -> Result<Option<RamDepthConfig>, AppError> {
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|source| AppError::NotSafetensors { path: path.to_path_buf(), source })?;
+    parse_config(meta.metadata().as_ref().and_then(|m| m.get(CONFIG_KEY).cloned()), path)
+}
+
+fn parse_config(json: Option<String>, path: &Path) -> Result<Option<RamDepthConfig>, AppError> {
     json.map(|j| serde_json::from_str(&j).map_err(|source| AppError::RecordedConfig { path: path.to_path_buf(), source })).transpose()
+}
+
+/// The config weights are loaded with: the recorded one, checked against
+/// `expected` when both exist; a file that records none needs `expected`.
+fn resolve_config(recorded: Option<RamDepthConfig>, expected: Option<&RamDepthConfig>, path: &Path) -> Result<RamDepthConfig, AppError> {
+    match (recorded, expected) {
+        (Some(found), Some(want)) => match checkpoint::config_mismatch(&found, want) {
+            Some(difference) => Err(TrainError::ConfigMismatch { path: path.to_path_buf(), difference }.into()),
+            None => Ok(found),
+        },
+        (Some(found), None) => Ok(found),
+        (None, Some(want)) => Ok(want.clone()),
+        (None, None) => Err(AppError::NoRecordedConfig { path: path.to_path_buf() }),
+    }
 }
 
 /// Where the shipped model lives in the repository: `configs/photo.toml`
@@ -88,12 +108,7 @@ static SHIPPED_BYTES: &[u8] = include_bytes!("../../../models/photo.safetensors"
 /// `expected` as any recorded config is.
 pub fn load_shipped(expected: Option<&RamDepthConfig>, device: &Device) -> Result<(RamDepth, RamDepthConfig), AppError> {
     let path = Path::new(SHIPPED_MODEL);
-    let (_, meta) = safetensors::SafeTensors::read_metadata(SHIPPED_BYTES).map_err(|source| AppError::NotSafetensors { path: path.to_path_buf(), source })?;
-    let json = meta.metadata().as_ref().and_then(|m| m.get(CONFIG_KEY).cloned()).ok_or_else(|| AppError::NoRecordedConfig { path: path.to_path_buf() })?;
-    let config: RamDepthConfig = serde_json::from_str(&json).map_err(|source| AppError::RecordedConfig { path: path.to_path_buf(), source })?;
-    if let Some(difference) = expected.and_then(|want| checkpoint::config_mismatch(&config, want)) {
-        return Err(TrainError::ConfigMismatch { path: path.to_path_buf(), difference }.into());
-    }
+    let config = resolve_config(safetensors_config(SHIPPED_BYTES, path)?, expected, path)?;
     let mut model = config.init(device);
     ramdepth_model::weights::load_safetensors_bytes(&mut model, SHIPPED_BYTES.to_vec(), SHIPPED_MODEL)?;
     Ok((model, config))
@@ -112,17 +127,7 @@ pub fn load_model_or_shipped(path: Option<&Path>, expected: Option<&RamDepthConf
 /// needs `expected`.
 pub fn load_model(path: &Path, expected: Option<&RamDepthConfig>, device: &Device) -> Result<(RamDepth, RamDepthConfig), AppError> {
     let kind = weights_kind(path)?;
-    let config = match (recorded_config(path)?, expected) {
-        (Some(found), Some(want)) => {
-            if let Some(difference) = checkpoint::config_mismatch(&found, want) {
-                return Err(TrainError::ConfigMismatch { path: path.to_path_buf(), difference }.into());
-            }
-            found
-        }
-        (Some(found), None) => found,
-        (None, Some(want)) => want.clone(),
-        (None, None) => return Err(AppError::NoRecordedConfig { path: path.to_path_buf() }),
-    };
+    let config = resolve_config(recorded_config(path)?, expected, path)?;
     let mut model = config.init(device);
     match kind {
         WeightsKind::Checkpoint => model = checkpoint::load_checkpoint_model(path, &config, device)?,
