@@ -32,7 +32,7 @@ use ramdepth_tests::{logged_losses, one_rayon_thread, train_quietly, training_co
 use ramdepth_train::checkpoint::{load_checkpoint_model, step_checkpoints};
 use ramdepth_train::config::{Devices, RunConfig};
 use ramdepth_train::grads::named_step_gradients;
-use ramdepth_train::replicas::step_gradients;
+use ramdepth_train::replicas::{split, step_gradients};
 use ramdepth_train::trainer::{Batch, StartOptions};
 
 const STEPS: usize = 20;
@@ -106,8 +106,9 @@ fn one_step(seed: u64) -> (Grads, Grads) {
     let model = RamDepthConfig::tiny().init(&device);
     let batch = two_samples(&device);
     let copy = Batch { views: batch.views.clone(), gt: batch.gt.clone() };
-    let one = step_gradients(&model, batch, std::slice::from_ref(&device), 2, 0.8).ok().unwrap();
-    let two = step_gradients(&model, copy, &[device.clone(), device.clone()], 2, 0.8).ok().unwrap();
+    let one = step_gradients(&model, vec![batch], std::slice::from_ref(&device), 2, 0.8).ok().unwrap();
+    let pair = [device.clone(), device.clone()];
+    let two = step_gradients(&model, split(copy, &pair).ok().unwrap(), &pair, 2, 0.8).ok().unwrap();
     let named = |g: &GradientsParams| named_step_gradients(&model, g).into_iter().map(|(k, (v, _))| (k, v)).collect();
     (named(&one.grads), named(&two.grads))
 }
@@ -181,10 +182,9 @@ fn two_replicas_of_batch_one_train_as_one_device_of_batch_two() {
 #[test]
 fn uneven_shares_are_refused() {
     let device = Device::flex().autodiff();
-    let model = RamDepthConfig::tiny().init(&device);
     let mut views = Views::random(2, 32, 40, &device);
     views.reference = Tensor::cat(vec![views.reference.clone(); 3], 0);
     let batch = Batch { gt: Tensor::ones([3, 1, 32, 40], &device), views };
-    let e = step_gradients(&model, batch, &[device.clone(), device], 2, 0.8).err().expect("an error");
+    let e = split(batch, &[device.clone(), device]).err().expect("an error");
     assert!(e.to_string().contains("3 items") && e.to_string().contains("2 devices"), "{e}");
 }

@@ -120,5 +120,41 @@ fn onednn_loads_where_required() {
 fn parity_holds_on_onednn_3x() {
     let Some(out) = ramdepth_tests::rerun_with_onednn3("") else { return };
     assert!(out.contains("convolutions: oneDNN 3."), "the re-run did not load oneDNN 3.x:\n{out}");
-    assert!(out.contains("test result: ok. 5 passed"), "{out}");
+    // Every test of this binary ran there and passed (this one returns at once).
+    let passed = out.split("test result: ok. ").nth(1).and_then(|rest| rest.split(' ').next()).and_then(|n| n.parse::<usize>().ok());
+    assert!(passed.is_some_and(|n| n >= 5), "{out}");
+}
+
+/// Training batches go to the device as 8-bit images and are widened and
+/// normalised there (or on the host where the device holds no bytes): on
+/// every device the same values as the float batch of the same images, to
+/// the rounding of one normalisation (1e-6).
+#[test]
+fn eight_bit_batches_match_float_batches_on_every_device() {
+    use ramdepth_data::{DatasetKind, DepthMap, Image, MultiViewBatcher, MultiViewSample, SampleId, ViewId};
+    let image = |offset: usize| Image { width: 16, height: 16, data: (0..768).map(|i| ((i + offset) % 256) as f32 / 255.0).collect() };
+    let identity = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+    let sample = MultiViewSample {
+        reference: image(0),
+        sources: vec![image(7), image(91)],
+        intrinsics: vec![[[8.0, 0.0, 8.0], [0.0, 8.0, 8.0], [0.0, 0.0, 1.0]]; 3],
+        extrinsics: vec![identity; 3],
+        depth: DepthMap::from_raw(16, 16, vec![1.0; 256]),
+        scale: 1.0,
+        id: SampleId {
+            dataset: DatasetKind::Dtu,
+            scene: "scan1".into(),
+            reference: ViewId::new(0),
+            sources: vec![ViewId::new(1), ViewId::new(2)],
+            light: None,
+        },
+    };
+    for (name, device) in ramdepth_tests::devices() {
+        let eight = MultiViewBatcher::training(false).try_batch(std::slice::from_ref(&sample), &device).unwrap();
+        let float = MultiViewBatcher::default().try_batch(std::slice::from_ref(&sample), &device).unwrap();
+        for (what, a, b) in [("reference", host(&eight.reference), host(&float.reference)), ("sources", host(&eight.sources), host(&float.sources))] {
+            let err = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            assert!(err <= 1e-6, "{name}: 8-bit {what} differ from the float batch's by {err:.2e}");
+        }
+    }
 }

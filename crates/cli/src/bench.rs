@@ -11,7 +11,7 @@ use burn::tensor::{Device, Distribution, Tensor};
 use ramdepth_model::ops::CorrelationChoice;
 use ramdepth_model::{RamDepth, RamDepthConfig, Views};
 use ramdepth_runtime::flops::forward_flops;
-use ramdepth_train::replicas::{step_gradients, StepGradients};
+use ramdepth_train::replicas::{split, step_gradients, StepGradients};
 use ramdepth_train::trainer::Batch;
 
 #[derive(clap::Args)]
@@ -194,7 +194,7 @@ fn bench_train_step(
     let gt = Tensor::<4>::random([n, 1, height, width], Distribution::Uniform(1.0, 5.0), device);
     let mut step = |model: RamDepth| -> Result<RamDepth> {
         let batch = Batch { views: views.clone(), gt: gt.clone() };
-        let StepGradients { grads, .. } = step_gradients(&model, batch, &devices, iterations, 0.8)?;
+        let StepGradients { grads, .. } = step_gradients(&model, split(batch, &devices)?, &devices, iterations, 0.8)?;
         Ok(optim.step(1e-4, model, grads))
     };
     model = step(model)?;

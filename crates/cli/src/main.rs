@@ -51,6 +51,12 @@ fn main() {
     if std::env::var_os("GOMP_SPINCOUNT").is_none() && std::env::var_os("OMP_WAIT_POLICY").is_none() {
         std::env::set_var("GOMP_SPINCOUNT", ramdepth_kernels::onednn::RECOMMENDED_GOMP_SPINCOUNT);
     }
+    // The loader's images and batches reused rather than faulted in afresh
+    // for every sample, unless the user tunes glibc's allocator already.
+    let tuned = ["GLIBC_TUNABLES", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_"].iter().any(|v| std::env::var_os(v).is_some());
+    if !tuned {
+        ramdepth_runtime::allocator::keep_freed_memory();
+    }
     let cli = Cli::parse();
     log::init();
     // A resumed run's optimizer state loads onto burn's default device, the

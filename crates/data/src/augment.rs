@@ -14,32 +14,32 @@ use crate::sample::{Image, MultiViewSample};
 /// proper) and each K maps u → (W − 1) − u (pixel centres at integers):
 /// cx → W − 1 − cx, skew → −skew. Depth along z is unchanged.
 pub fn flip_horizontal(sample: &MultiViewSample) -> MultiViewSample {
-    let w = sample.width() as f64;
-    MultiViewSample {
-        reference: flip_image(&sample.reference),
-        sources: sample.sources.iter().map(flip_image).collect(),
-        intrinsics: sample.intrinsics.iter().map(|k| flip_intrinsics(k, w)).collect(),
-        extrinsics: sample.extrinsics.iter().map(flip_extrinsic).collect(),
-        depth: {
-            let mut d = sample.depth.clone();
-            let width = d.width;
-            for row in 0..d.height {
-                d.values[row * width..(row + 1) * width].reverse();
-                d.valid[row * width..(row + 1) * width].reverse();
-            }
-            d
-        },
-        scale: sample.scale,
-        id: sample.id.clone(),
-    }
+    let mut out = sample.clone();
+    flip_horizontal_in_place(&mut out);
+    out
 }
 
-fn flip_image(img: &Image) -> Image {
-    let mut out = img.clone();
-    for row in out.data.chunks_mut(img.width) {
+/// [`flip_horizontal`] without a copy of the sample.
+pub fn flip_horizontal_in_place(sample: &mut MultiViewSample) {
+    let w = sample.width() as f64;
+    let width = sample.width();
+    for img in std::iter::once(&mut sample.reference).chain(&mut sample.sources) {
+        for row in img.data.chunks_mut(width) {
+            row.reverse();
+        }
+    }
+    for row in sample.depth.values.chunks_mut(width) {
         row.reverse();
     }
-    out
+    for row in sample.depth.valid.chunks_mut(width) {
+        row.reverse();
+    }
+    for k in &mut sample.intrinsics {
+        *k = flip_intrinsics(k, w);
+    }
+    for e in &mut sample.extrinsics {
+        *e = flip_extrinsic(e);
+    }
 }
 
 fn flip_intrinsics(k: &Mat3, width: f64) -> Mat3 {

@@ -1,7 +1,7 @@
 //! Batching samples into burn tensors.
 
 use burn::data::dataloader::batcher::Batcher;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{DType, Device, Int, Tensor, TensorCreationOptions, TensorData};
 
 use crate::error::{DataError, Result};
 use crate::sample::{Image, MultiViewSample, SampleId};
@@ -44,29 +44,103 @@ pub struct MultiViewBatch {
 pub struct MultiViewBatcher {
     /// Apply ImageNet normalisation to the images (RAMDepth: yes).
     pub normalise: bool,
+    /// How the images travel to the device.
+    pub images: ImageTransfer,
+}
+
+/// How a batch's images travel from the loader to the device.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ImageTransfer {
+    /// The sample's floats, exactly, normalised on the device (evaluation
+    /// and prediction).
+    Float,
+    /// 8-bit values (round(v · 255)), a quarter of the bytes, widened and
+    /// normalised on the device: training on a GPU.
+    EightBit,
+    /// Normalised on the host, by the loader's workers, so that a CPU
+    /// device takes the floats as they are: training on the CPU, where the
+    /// device's work would be the training thread's.
+    HostNormalised,
 }
 
 impl Default for MultiViewBatcher {
     fn default() -> Self {
-        Self { normalise: true }
+        Self { normalise: true, images: ImageTransfer::Float }
+    }
+}
+
+impl MultiViewBatcher {
+    /// The training batcher for a CPU device (`cpu`) or another:
+    /// normalised images, normalised by the workers for the CPU, sent as
+    /// 8-bit to the others.
+    pub fn training(cpu: bool) -> Self {
+        Self { normalise: true, images: if cpu { ImageTransfer::HostNormalised } else { ImageTransfer::EightBit } }
+    }
+}
+
+/// A batch's images on the host: floats, or 8-bit.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Pixels {
+    /// Values in [0, 1], or normalised already where the batch says it
+    /// needs no normalisation ([`ImageTransfer::HostNormalised`]).
+    Float(Vec<f32>),
+    /// round(v · 255), clamped; v = value / 255 on the device.
+    EightBit(Vec<u8>),
+}
+
+impl Pixels {
+    fn len(&self) -> usize {
+        match self {
+            Self::Float(v) => v.len(),
+            Self::EightBit(v) => v.len(),
+        }
+    }
+
+    /// Values `range` (for a share of a batch).
+    fn slice(&self, range: std::ops::Range<usize>) -> Self {
+        match self {
+            Self::Float(v) => Self::Float(v[range].to_vec()),
+            Self::EightBit(v) => Self::EightBit(v[range].to_vec()),
+        }
+    }
+
+    /// The [0, 1] floats (8-bit values divided by 255, as decoding does).
+    pub fn to_f32(&self) -> Vec<f32> {
+        match self {
+            Self::Float(v) => v.clone(),
+            Self::EightBit(v) => v.iter().map(|&b| f32::from(b) / 255.0).collect(),
+        }
+    }
+
+    /// A `D`-dimensional float tensor of shape `shape` on `device`, in
+    /// [0, 1]: 8-bit values go to the device as they are where it holds
+    /// bytes, and are divided there.
+    fn into_tensor<const D: usize>(self, shape: [usize; D], device: &Device) -> Tensor<D> {
+        match self {
+            Self::Float(v) => Tensor::from_data(TensorData::new(v, shape), device),
+            Self::EightBit(v) if device.supports_dtype(DType::U8) => {
+                let bytes = Tensor::<D, Int>::from_data(TensorData::new(v, shape), TensorCreationOptions::new(device.clone()).with_dtype(DType::U8));
+                bytes.float() / 255.0
+            }
+            eight_bit => Tensor::from_data(TensorData::new(eight_bit.to_f32(), shape), device),
+        }
     }
 }
 
 /// A batch as plain host buffers: everything [`MultiViewBatcher`] computes
 /// (checks, poses, masks) without touching a device, so loader threads can
 /// do it; [`HostBatch::to_tensors`] then moves the data and normalises the
-/// images with tensor ops (the backend's kernels are built at opt-level 3,
-/// this crate at 1).
+/// images with tensor ops on the device.
 #[derive(Clone, Debug, PartialEq)]
 pub struct HostBatch {
     /// (B, N, H, W).
     pub dims: (usize, usize, usize, usize),
     /// Whether `to_tensors` applies ImageNet normalisation.
     pub normalise: bool,
-    /// `[B, 3, H, W]`, in [0, 1].
-    pub reference: Vec<f32>,
-    /// `[B, N, 3, H, W]`, in [0, 1].
-    pub sources: Vec<f32>,
+    /// `[B, 3, H, W]`.
+    pub reference: Pixels,
+    /// `[B, N, 3, H, W]`.
+    pub sources: Pixels,
     /// `[B, N+1, 3, 3]`.
     pub intrinsics: Vec<f32>,
     /// `[B, N, 4, 4]`.
@@ -85,8 +159,8 @@ impl HostBatch {
     /// The tensors on `device`, images normalised if `normalise`.
     pub fn to_tensors(self, device: &Device) -> MultiViewBatch {
         let (b, n, h, w) = self.dims;
-        let mut reference = Tensor::<4>::from_data(TensorData::new(self.reference, [b, 3, h, w]), device);
-        let mut sources = Tensor::<5>::from_data(TensorData::new(self.sources, [b, n, 3, h, w]), device);
+        let mut reference = self.reference.into_tensor([b, 3, h, w], device);
+        let mut sources = self.sources.into_tensor([b, n, 3, h, w], device);
         if self.normalise {
             let inv_std: Vec<f32> = IMAGENET_STD.iter().map(|s| 1.0 / s).collect();
             let mean = Tensor::<1>::from_data(TensorData::new(IMAGENET_MEAN.to_vec(), [3]), device);
@@ -105,6 +179,65 @@ impl HostBatch {
             ids: self.ids,
         }
     }
+
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.dims.0
+    }
+
+    /// Whether the batch holds no sample.
+    pub fn is_empty(&self) -> bool {
+        self.dims.0 == 0
+    }
+
+    /// The batch cut along its samples into `parts` equal shares, in order,
+    /// still on the host (so that each can go straight to its own device).
+    pub fn split(&self, parts: usize) -> Result<Vec<HostBatch>> {
+        let (b, n, h, w) = self.dims;
+        if parts == 0 || !b.is_multiple_of(parts) {
+            return Err(DataError::Invalid(format!("a batch of {b} samples does not split into {parts} equal shares")));
+        }
+        let per = b / parts;
+        let cut = |len: usize, k: usize| (len / b) * k * per..(len / b) * (k + 1) * per;
+        Ok((0..parts)
+            .map(|k| HostBatch {
+                dims: (per, n, h, w),
+                normalise: self.normalise,
+                reference: self.reference.slice(cut(self.reference.len(), k)),
+                sources: self.sources.slice(cut(self.sources.len(), k)),
+                intrinsics: self.intrinsics[cut(self.intrinsics.len(), k)].to_vec(),
+                poses: self.poses[cut(self.poses.len(), k)].to_vec(),
+                depth: self.depth[cut(self.depth.len(), k)].to_vec(),
+                valid: self.valid[cut(self.valid.len(), k)].to_vec(),
+                scales: self.scales[k * per..(k + 1) * per].to_vec(),
+                ids: self.ids[k * per..(k + 1) * per].to_vec(),
+            })
+            .collect())
+    }
+}
+
+/// The reference images and the source images of `items`, each image
+/// appended by `push`.
+fn gather<T>(items: &[MultiViewSample], push: impl Fn(&Image, &mut Vec<T>)) -> (Vec<T>, Vec<T>) {
+    let (b, n) = (items.len(), items[0].num_sources());
+    let size = 3 * items[0].width() * items[0].height();
+    let (mut reference, mut sources) = (Vec::with_capacity(b * size), Vec::with_capacity(b * n * size));
+    for s in items {
+        push(&s.reference, &mut reference);
+        for src in &s.sources {
+            push(src, &mut sources);
+        }
+    }
+    (reference, sources)
+}
+
+/// The 8-bit value of a [0, 1] float: round(v · 255), clamped, NaN to 0
+/// (the cast to i32 takes NaN to 0). +½ and truncation round as `round`
+/// does for these non-negative values; through i32 the conversion
+/// vectorises, where `round` and a saturating cast to u8 are a scalar step
+/// per value.
+fn eight_bit(v: f32) -> u8 {
+    (v.clamp(0.0, 1.0) * 255.0 + 0.5) as i32 as u8
 }
 
 impl MultiViewBatcher {
@@ -126,11 +259,32 @@ impl MultiViewBatcher {
             }
         }
         let b = items.len();
+        // One pass per image from the sample's floats into the batch's buffer.
+        let (reference, sources, normalise) = match self.images {
+            ImageTransfer::EightBit => {
+                let (reference, sources) = gather(items, |img, out: &mut Vec<u8>| out.extend(img.data.iter().map(|&v| eight_bit(v))));
+                (Pixels::EightBit(reference), Pixels::EightBit(sources), self.normalise)
+            }
+            ImageTransfer::HostNormalised if self.normalise => {
+                let inv_std = IMAGENET_STD.map(|s| 1.0 / s);
+                let (reference, sources) = gather(items, |img, out: &mut Vec<f32>| {
+                    let plane = img.width * img.height;
+                    for (c, values) in img.data.chunks_exact(plane).enumerate() {
+                        out.extend(values.iter().map(|&v| (v - IMAGENET_MEAN[c]) * inv_std[c]));
+                    }
+                });
+                (Pixels::Float(reference), Pixels::Float(sources), false)
+            }
+            ImageTransfer::Float | ImageTransfer::HostNormalised => {
+                let (reference, sources) = gather(items, |img, out: &mut Vec<f32>| out.extend_from_slice(&img.data));
+                (Pixels::Float(reference), Pixels::Float(sources), self.normalise)
+            }
+        };
         let mut out = HostBatch {
             dims: (b, n, h, w),
-            normalise: self.normalise,
-            reference: Vec::with_capacity(b * 3 * h * w),
-            sources: Vec::with_capacity(b * n * 3 * h * w),
+            normalise,
+            reference,
+            sources,
             intrinsics: Vec::with_capacity(b * (n + 1) * 9),
             poses: Vec::with_capacity(b * n * 16),
             depth: Vec::with_capacity(b * h * w),
@@ -139,13 +293,10 @@ impl MultiViewBatcher {
             ids: items.iter().map(|s| s.id.clone()).collect(),
         };
         for s in items {
-            out.reference.extend_from_slice(&s.reference.data);
-            for src in &s.sources {
-                out.sources.extend_from_slice(&src.data);
-            }
             out.intrinsics.extend(s.intrinsics.iter().flatten().flatten().map(|&v| v as f32));
             out.poses.extend(s.poses().iter().flatten().flatten().map(|&v| v as f32));
-            out.depth.extend(s.depth.values.iter().zip(&s.depth.valid).map(|(&d, &ok)| if ok { d } else { 0.0 }));
+            // Invalid depth is 0 already (DepthMap's invariant).
+            out.depth.extend_from_slice(&s.depth.values);
             out.valid.extend(s.depth.valid.iter().map(|&ok| if ok { 1.0f32 } else { 0.0 }));
         }
         Ok(out)
@@ -216,6 +367,53 @@ mod tests {
         assert_eq!(p[3], 0.25, "T_src_from_ref translation x");
         assert_eq!(host(&batch.intrinsics)[4], 11.0);
         assert_eq!(batch.ids.len(), 2);
+    }
+
+    #[test]
+    fn eight_bit_batches_round_and_normalise_as_the_floats_do() {
+        let device = Device::flex();
+        // Every 8-bit value as decoded (k / 255), one off-grid value, and out-of-range and NaN values.
+        let mut s = sample(16, 16, 1, 0.0);
+        for (i, v) in s.reference.data.iter_mut().enumerate() {
+            *v = (i % 256) as f32 / 255.0;
+        }
+        s.reference.data[1] = 0.3 / 255.0;
+        s.sources[0].data[..3].copy_from_slice(&[-0.5, 1.5, f32::NAN]);
+        s.sources[0].data[3] = 2.5 / 255.0;
+        let prepared = MultiViewBatcher::training(false).prepare(std::slice::from_ref(&s)).unwrap();
+        let Pixels::EightBit(bytes) = &prepared.reference else { panic!("8-bit reference expected") };
+        assert_eq!(bytes[255], 255);
+        assert_eq!(bytes[1], 0, "0.3 rounds down");
+        let Pixels::EightBit(src) = &prepared.sources else { panic!("8-bit sources expected") };
+        assert_eq!(&src[..4], &[0, 255, 0, 3], "clamped, NaN to 0, 2.5 rounds up as `round` does");
+        // On the device: the decoded values exactly, then the same normalisation as the float batch.
+        let eight = prepared.to_tensors(&device);
+        s.reference.data[1] = 0.0;
+        let float = MultiViewBatcher::default().try_batch(std::slice::from_ref(&s), &device).unwrap();
+        assert_eq!(host(&eight.reference), host(&float.reference), "8-bit values of decoded images are exact");
+        // Normalised by the workers for a CPU device: the device's normalisation, to its rounding.
+        let on_host = MultiViewBatcher::training(true).prepare(std::slice::from_ref(&s)).unwrap();
+        assert!(!on_host.normalise, "nothing left for the device to do");
+        let on_host = on_host.to_tensors(&device);
+        for (a, b) in [(host(&on_host.reference), host(&float.reference)), (host(&on_host.sources), host(&float.sources))] {
+            assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-6 || (x.is_nan() && y.is_nan())));
+        }
+    }
+
+    #[test]
+    fn a_batch_splits_on_the_host_into_its_samples() {
+        let samples: Vec<_> = (0..4).map(|i| sample(4, 3, 2, i as f32 / 4.0)).collect();
+        for batcher in [MultiViewBatcher::default(), MultiViewBatcher::training(false), MultiViewBatcher::training(true)] {
+            let whole = batcher.prepare(&samples).unwrap();
+            let halves = whole.split(2).unwrap();
+            assert_eq!(halves.len(), 2);
+            for (k, half) in halves.iter().enumerate() {
+                assert_eq!(half.len(), 2);
+                assert_eq!(half, &batcher.prepare(&samples[2 * k..2 * k + 2]).unwrap(), "share {k} is the batch of its samples");
+            }
+            let err = whole.split(3).unwrap_err().to_string();
+            assert!(err.contains("4 samples") && err.contains("3 equal shares"), "{err}");
+        }
     }
 
     #[test]

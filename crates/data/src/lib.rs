@@ -41,8 +41,8 @@ pub mod scene;
 pub mod transforms;
 pub mod view_selection;
 
-pub use augment::{flip_horizontal, ColorJitter};
-pub use batch::{normalise_imagenet, HostBatch, MultiViewBatch, MultiViewBatcher, IMAGENET_MEAN, IMAGENET_STD};
+pub use augment::{flip_horizontal, flip_horizontal_in_place, ColorJitter};
+pub use batch::{normalise_imagenet, HostBatch, ImageTransfer, MultiViewBatch, MultiViewBatcher, Pixels, IMAGENET_MEAN, IMAGENET_STD};
 pub use camera::Camera;
 pub use datasets::{
     BlendedMvs, BlendedMvsOptions, DropReason, DropReport, Dtu, DtuDepthSource, DtuLayout, DtuLight, DtuOptions, MultiViewDataset, PosedDataset, QuarterDepth,

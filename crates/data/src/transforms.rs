@@ -7,7 +7,7 @@
 
 use rand::Rng;
 
-use crate::augment::{flip_horizontal, ColorJitter};
+use crate::augment::{flip_horizontal_in_place, ColorJitter};
 use crate::error::{DataError, Result};
 use crate::geometry::{crop_intrinsics, scale_intrinsics};
 use crate::sample::{DepthMap, Image, MultiViewSample};
@@ -263,12 +263,13 @@ impl Pipeline {
             sample = random_crop(&sample, w, h, rng)?;
         }
         if self.flip && rng.random_bool(0.5) {
-            sample = flip_horizontal(&sample);
+            flip_horizontal_in_place(&mut sample);
         }
         if let Some(jitter) = &self.color_jitter {
             jitter.apply(&mut sample, rng);
         }
-        if let Some((m, fit)) = self.fit_multiple {
+        // A sample whose sides are multiples already needs no window.
+        if let Some((m, fit)) = self.fit_multiple.filter(|&(m, _)| !(sample.width().is_multiple_of(m) && sample.height().is_multiple_of(m))) {
             sample = fit_to_multiple(&sample, m, fit)?;
         }
         if self.normalise_poses {

@@ -2,11 +2,13 @@
 //! (`ramdepth-model`): choosing a device by name and setting its precision
 //! ([`device`]), the BatchNorm statistics that join data-parallel replicas
 //! ([`batch_sync`]), and estimates from the sizes alone of the memory a
-//! forward needs ([`memory`]) and the operations it does ([`flops`]).
+//! forward needs ([`memory`]) and the operations it does ([`flops`]), and
+//! glibc's allocator settings for the loader's buffers ([`allocator`]).
 //!
 //! Nothing here reads the environment: the `ramdepth` binary does, once,
 //! and passes what it read down as configuration.
 
+pub mod allocator;
 pub mod batch_sync;
 pub mod device;
 pub mod error;

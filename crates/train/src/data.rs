@@ -191,7 +191,9 @@ pub struct LoaderSource {
 }
 
 impl LoaderSource {
-    pub fn new(dataset: Arc<dyn MultiViewDataset>, data: &DataSection, batch_size: usize, seed: u64) -> Result<Self, TrainError> {
+    /// The loader of `dataset` for training on `device` (whose kind says how
+    /// the images travel: [`MultiViewBatcher::training`]).
+    pub fn new(dataset: Arc<dyn MultiViewDataset>, data: &DataSection, batch_size: usize, seed: u64, device: &Device) -> Result<Self, TrainError> {
         if dataset.is_empty() {
             return Err(TrainError::EmptySplit { root: data.root.clone() });
         }
@@ -201,12 +203,11 @@ impl LoaderSource {
         if loader.num_batches() == 0 {
             return Err(TrainError::SmallerThanBatch { root: data.root.clone(), batch_size });
         }
-        Ok(Self { loader, batcher: MultiViewBatcher::default(), current: None })
+        Ok(Self { loader, batcher: MultiViewBatcher::training(ramdepth_runtime::device::is_cpu(device)), current: None })
     }
-}
 
-impl BatchSource for LoaderSource {
-    fn batch(&mut self, step: usize, device: &Device) -> Result<Batch, TrainError> {
+    /// The host buffers of `step`'s batch.
+    fn host_batch(&mut self, step: usize) -> Result<HostBatch, TrainError> {
         let per_epoch = self.loader.num_batches();
         let (epoch, index) = ((step / per_epoch) as u64, step % per_epoch);
         // The workers serve an epoch from the batch asked for on: its start,
@@ -216,8 +217,23 @@ impl BatchSource for LoaderSource {
         }
         let (_, next, iter) = self.current.as_mut().expect("an epoch in progress");
         *next += 1;
-        let host = iter.next().ok_or(TrainError::LoaderEnded { step })??;
-        Ok(to_batch(host, device))
+        Ok(iter.next().ok_or(TrainError::LoaderEnded { step })??)
+    }
+}
+
+impl BatchSource for LoaderSource {
+    fn batch(&mut self, step: usize, device: &Device) -> Result<Batch, TrainError> {
+        Ok(to_batch(self.host_batch(step)?, device))
+    }
+
+    fn shares(&mut self, step: usize, devices: &[Device]) -> Result<Vec<Batch>, TrainError> {
+        if devices.len() <= 1 {
+            return Ok(vec![self.batch(step, &devices[0])?]);
+        }
+        let host = self.host_batch(step)?;
+        let items = host.len();
+        let shares = host.split(devices.len()).map_err(|_| TrainError::UnevenShares { items, devices: devices.len() })?;
+        Ok(shares.into_iter().zip(devices).map(|(share, device)| to_batch(share, device)).collect())
     }
 
     fn len(&self) -> usize {
@@ -365,7 +381,7 @@ pub fn prepare(data: &DataSection, batch_size: usize, seed: u64, device: &Device
             tracing::warn!("{}, split `{split}`: {} sample(s) left out: {dropped}", data.root.display(), dropped.total());
         }
     }
-    let source = LoaderSource::new(train, data, batch_size, seed)?;
+    let source = LoaderSource::new(train, data, batch_size, seed, device)?;
     let val = validation_samples(&*val, data, device)?;
     Ok((source, val))
 }

@@ -109,6 +109,8 @@ pub enum TrainError {
     Replica { rank: usize, message: String },
     #[error("a batch of {items} items does not split evenly over {devices} devices")]
     UnevenShares { items: usize, devices: usize },
+    #[error("{shares} shares of a batch for {devices} devices: a batch source must give one share per device")]
+    SharesMismatch { shares: usize, devices: usize },
     #[error("{} is in use by another training run (process {holder}); wait for it to end, or choose another run name", run_dir.display())]
     RunLocked { run_dir: PathBuf, holder: String },
     #[error("{} already holds checkpoints ({}): pass --resume to continue, or choose another run name", run_dir.display(), checkpoint.display())]

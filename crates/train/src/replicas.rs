@@ -32,17 +32,21 @@ pub struct StepGradients {
     pub grads: GradientsParams,
 }
 
-/// Forward, loss and backward of `batch` on `devices` (autodiff devices,
-/// the model's own first): on one device the plain step; on several, each
-/// takes `B / devices` items, in order.
-pub fn step_gradients(model: &RamDepth, batch: Batch, devices: &[Device], iterations: usize, gamma: f32) -> Result<StepGradients, TrainError> {
+/// Forward, loss and backward of a batch on `devices` (autodiff devices,
+/// the model's own first), given as one share per device, each on its
+/// device ([`BatchSource::shares`](crate::trainer::BatchSource::shares)):
+/// on one device the plain step; on several, each replica takes its share.
+pub fn step_gradients(model: &RamDepth, shares: Vec<Batch>, devices: &[Device], iterations: usize, gamma: f32) -> Result<StepGradients, TrainError> {
+    if shares.len() != devices.len() {
+        return Err(TrainError::SharesMismatch { shares: shares.len(), devices: devices.len() });
+    }
     if devices.len() <= 1 {
+        let batch = shares.into_iter().next().expect("one share");
         let prediction = model.forward(&batch.views, iterations, Upsampling::EveryIteration);
         let loss = SequenceLoss::of(&prediction.depths, batch.gt, gamma).value();
         let grads = GradientsParams::from_grads(loss.backward(), model);
         return Ok(StepGradients { loss, grads });
     }
-    let shares = split(batch, devices)?;
     let replicas: Vec<RamDepth> = devices[1..].iter().map(|d| model.clone().fork(d)).collect();
     let members = BatchSync::members(devices.len());
     let run = |replica: &RamDepth, share: Batch, member: &SyncMember| {
@@ -81,9 +85,13 @@ pub fn step_gradients(model: &RamDepth, batch: Batch, devices: &[Device], iterat
     Ok(StepGradients { loss, grads: combined.grads() })
 }
 
-/// `batch` cut along its items into one equal share per device, each
-/// moved to its device.
-fn split(batch: Batch, devices: &[Device]) -> Result<Vec<Batch>, TrainError> {
+/// `batch`, made on the first device, cut along its items into one equal
+/// share per device, each moved on to its device: for batch sources that
+/// make tensors themselves (a loader's batches are cut on the host).
+pub fn split(batch: Batch, devices: &[Device]) -> Result<Vec<Batch>, TrainError> {
+    if devices.len() <= 1 {
+        return Ok(vec![batch]);
+    }
     let items = batch.gt.dims()[0];
     let n = devices.len();
     if !items.is_multiple_of(n) {

@@ -52,6 +52,14 @@ pub struct ValSample {
 /// resumed run sees the same batches as an uninterrupted one.
 pub trait BatchSource {
     fn batch(&mut self, step: usize, device: &Device) -> Result<Batch, TrainError>;
+    /// The batch of `step` as one equal share per device, each on its own
+    /// device, in order. By default the batch is made on the first device
+    /// and its shares copied on from there; a source with host buffers
+    /// (the loader's) sends each share straight to its device.
+    fn shares(&mut self, step: usize, devices: &[Device]) -> Result<Vec<Batch>, TrainError> {
+        let batch = self.batch(step, &devices[0])?;
+        crate::replicas::split(batch, devices)
+    }
     /// Samples per epoch, for the progress display.
     fn len(&self) -> usize;
     fn is_empty(&self) -> bool {
@@ -430,12 +438,12 @@ pub fn train_in(
         }
         let step = state.step;
         let lr = config.schedule.lr(config.optim.lr, step, total);
-        let batch = source.batch(step, &device)?;
+        let shares = source.shares(step, &devices)?;
         // BatchNorm folds each forward's batch statistics into its running
         // ones: a skipped step must take them back.
         let statistics: Vec<_> = model.batch_norms().iter().map(|bn| bn.statistics()).collect();
         let reads_before = reads::count();
-        let StepGradients { loss, mut grads } = step_gradients(&model, batch, &devices, config.data.iterations, gamma)?;
+        let StepGradients { loss, mut grads } = step_gradients(&model, shares, &devices, config.data.iterations, gamma)?;
         // The step's one read: the loss and the squared gradient norm.
         let (loss_value, norm) = loss_and_norm(&model, &grads, loss);
         clip_to(&model, &mut grads, norm, config.optim.clip_norm);

@@ -109,23 +109,20 @@ pub fn decode_image_checked(bytes: &[u8], path: &Path, check: impl FnOnce(usize,
     let sixteen = matches!(img, DynamicImage::ImageLuma16(_) | DynamicImage::ImageLumaA16(_) | DynamicImage::ImageRgb16(_) | DynamicImage::ImageRgba16(_));
     let mut out = Image::zeros(w, h);
     let n = w * h;
-    // Plain indexed loops over the raw bytes: this runs for every image
-    // loaded, in a crate built at opt-level 1.
+    // Interleaved pixels into the three planes, zipped (no bounds checks):
+    // this runs for every image loaded.
     let (r, rest) = out.data.split_at_mut(n);
     let (g, b) = rest.split_at_mut(n);
+    let planes = r.iter_mut().zip(g.iter_mut()).zip(b.iter_mut());
     if sixteen {
         let raw = img.into_rgb16().into_raw();
-        for i in 0..n {
-            r[i] = f32::from(raw[3 * i]) / 65535.0;
-            g[i] = f32::from(raw[3 * i + 1]) / 65535.0;
-            b[i] = f32::from(raw[3 * i + 2]) / 65535.0;
+        for (px, ((r, g), b)) in raw.chunks_exact(3).zip(planes) {
+            (*r, *g, *b) = (f32::from(px[0]) / 65535.0, f32::from(px[1]) / 65535.0, f32::from(px[2]) / 65535.0);
         }
     } else {
         let raw = img.into_rgb8().into_raw();
-        for i in 0..n {
-            r[i] = f32::from(raw[3 * i]) / 255.0;
-            g[i] = f32::from(raw[3 * i + 1]) / 255.0;
-            b[i] = f32::from(raw[3 * i + 2]) / 255.0;
+        for (px, ((r, g), b)) in raw.chunks_exact(3).zip(planes) {
+            (*r, *g, *b) = (f32::from(px[0]) / 255.0, f32::from(px[1]) / 255.0, f32::from(px[2]) / 255.0);
         }
     }
     Ok(out)
