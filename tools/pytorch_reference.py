@@ -249,7 +249,7 @@ def inputs(h, w, n=4, b=1):
     return (torch.randn(b, 3, h, w, generator=g), torch.randn(b, n, 3, h, w, generator=g), k, poses)
 
 
-def bench(channels_last, repeats):
+def bench(channels_last, repeats, inference=True):
     torch.manual_seed(0)
     model = RamDepth(PAPER)
     fmt = torch.channels_last if channels_last else torch.contiguous_format
@@ -258,7 +258,7 @@ def bench(channels_last, repeats):
           f" {'channels-last' if channels_last else 'NCHW'}; median of {repeats} after a warm-up")
     print("| measurement | time | peak RSS |\n|---|---|---|")
     model.eval()
-    for h, w in [(384, 512), (576, 768)]:
+    for h, w in [(384, 512), (576, 768)] if inference else []:
         x = inputs(h, w)
         x = (x[0].to(memory_format=fmt), x[1], x[2], x[3])
         times = []
@@ -299,8 +299,9 @@ if __name__ == "__main__":
     ap.add_argument("fixture", nargs="?")
     ap.add_argument("--channels-last", action="store_true")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--train-only", action="store_true", help="time the training step only (as `ramdepth bench --inference none`)")
     a = ap.parse_args()
     torch.set_num_threads(2)
     if a.what == "parity":
         sys.exit(0 if parity(a.fixture) else 1)
-    bench(a.channels_last, a.repeats)
+    bench(a.channels_last, a.repeats, inference=not a.train_only)
