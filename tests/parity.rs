@@ -126,9 +126,9 @@ fn parity_holds_on_onednn_3x() {
 }
 
 /// Training batches go to the device as 8-bit images and are widened and
-/// normalised there (or on the host where the device holds no bytes): on
-/// every device the same values as the float batch of the same images, to
-/// the rounding of one normalisation (1e-6).
+/// normalised there (as bytes, or packed in 32-bit words where the device
+/// holds no bytes): on every device the same values as the float batch of
+/// the same images, to the rounding of one normalisation (1e-6).
 #[test]
 fn eight_bit_batches_match_float_batches_on_every_device() {
     use ramdepth_data::{DatasetKind, DepthMap, Image, MultiViewBatcher, MultiViewSample, SampleId, ViewId};
@@ -150,6 +150,8 @@ fn eight_bit_batches_match_float_batches_on_every_device() {
         },
     };
     for (name, device) in ramdepth_tests::devices() {
+        // Which way the bytes went: to the device, or widened on the host first.
+        println!("{name}: 8-bit images {}", if ramdepth_data::batch::holds_bytes(&device) { "uploaded as bytes" } else { "uploaded packed in 32-bit words" });
         let eight = MultiViewBatcher::training(false).try_batch(std::slice::from_ref(&sample), &device).unwrap();
         let float = MultiViewBatcher::default().try_batch(std::slice::from_ref(&sample), &device).unwrap();
         for (what, a, b) in [("reference", host(&eight.reference), host(&float.reference)), ("sources", host(&eight.sources), host(&float.sources))] {

@@ -113,18 +113,41 @@ impl Pixels {
     }
 
     /// A `D`-dimensional float tensor of shape `shape` on `device`, in
-    /// [0, 1]: 8-bit values go to the device as they are where it holds
-    /// bytes, and are divided there.
+    /// [0, 1]. 8-bit values go to the device as bytes and are divided
+    /// there: as a byte tensor where the device holds bytes, else packed
+    /// four to a 32-bit word and unpacked on the device (WGSL, wgpu's
+    /// shading language, has no 8-bit type).
     fn into_tensor<const D: usize>(self, shape: [usize; D], device: &Device) -> Tensor<D> {
-        match self {
-            Self::Float(v) => Tensor::from_data(TensorData::new(v, shape), device),
-            Self::EightBit(v) if device.supports_dtype(DType::U8) => {
-                let bytes = Tensor::<D, Int>::from_data(TensorData::new(v, shape), TensorCreationOptions::new(device.clone()).with_dtype(DType::U8));
-                bytes.float() / 255.0
-            }
-            eight_bit => Tensor::from_data(TensorData::new(eight_bit.to_f32(), shape), device),
-        }
+        let bytes = match self {
+            Self::Float(v) => return Tensor::from_data(TensorData::new(v, shape), device),
+            Self::EightBit(v) => v,
+        };
+        let widened = if holds_bytes(device) {
+            Tensor::<D, Int>::from_data(TensorData::new(bytes, shape), TensorCreationOptions::new(device.clone()).with_dtype(DType::U8)).float()
+        } else {
+            unpack_words(&bytes, device).reshape(shape)
+        };
+        widened / 255.0
     }
+}
+
+/// `bytes` packed little-endian four to an i32 word (zero-padded), sent,
+/// and unpacked on the device into one float per byte.
+fn unpack_words(bytes: &[u8], device: &Device) -> Tensor<1> {
+    let words: Vec<i32> = bytes.chunks(4).map(|c| i32::from_le_bytes(std::array::from_fn(|k| c.get(k).copied().unwrap_or(0)))).collect();
+    let n = words.len();
+    let packed = Tensor::<1, Int>::from_data(TensorData::new(words, [n]), TensorCreationOptions::new(device.clone()).with_dtype(DType::I32));
+    // Byte k of word i is value 4i + k; the mask undoes the arithmetic shift's sign.
+    let parts: Vec<Tensor<1, Int>> = (0..4).map(|k| packed.clone().bitwise_right_shift_scalar(8 * k).bitwise_and_scalar(255)).collect();
+    Tensor::<1, Int>::stack::<2>(parts, 1).reshape([4 * n]).slice(0..bytes.len()).float()
+}
+
+/// Whether `device` stores 8-bit values and converts them to floats (a
+/// GPU may do no arithmetic on bytes and still hold them: Vulkan's
+/// llvmpipe is such a device).
+pub fn holds_bytes(device: &Device) -> bool {
+    use burn_backend::{Backend, DTypeUsage};
+    burn_dispatch::Dispatch::dtype_usage(device.as_dispatch(), DType::U8).contains(DTypeUsage::Storage)
 }
 
 /// A batch as plain host buffers: everything [`MultiViewBatcher`] computes
@@ -398,6 +421,14 @@ mod tests {
         for (a, b) in [(host(&on_host.reference), host(&float.reference)), (host(&on_host.sources), host(&float.sources))] {
             assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-6 || (x.is_nan() && y.is_nan())));
         }
+    }
+
+    #[test]
+    fn bytes_packed_in_words_unpack_in_order() {
+        // Every value, top bytes above 127 included (an arithmetic shift's sign), and a length not a multiple of 4.
+        let bytes: Vec<u8> = (0..=255u8).chain([255, 0, 128]).collect();
+        let unpacked = host(&unpack_words(&bytes, &Device::flex()));
+        assert_eq!(unpacked, bytes.iter().map(|&b| f32::from(b)).collect::<Vec<_>>());
     }
 
     #[test]
