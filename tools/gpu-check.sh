@@ -57,7 +57,8 @@
 #                                        in one loan with the checks.
 # So on a loaned machine (it reaches no network and may have no cargo):
 # build here, `strip` the binary and carry it compressed (a stripped CPU
-# build is ~100 MB, ~27 MB gzipped; the carry limit is 64 MiB), then
+# build is ~100 MB, ~27 MB gzipped; the cuda build 179 MB, 53 MiB with
+# `gzip -6`; the carry limit is 64 MiB), then
 # `RAMDEPTH_BIN=... tools/gpu-check.sh` there. Its CUDA toolkit's libdevice
 # (/usr/local/cuda) serves the cuda runs; without one, carry
 # tools/cuda-offline.sh's nvidia/cuda_nvcc/nvvm folder and set CUDA_PATH.
