@@ -14,8 +14,19 @@ pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 /// (v − mean) · (1 / std) per channel of a [0, 1] image, CHW: what
 /// batching applies (on the device), here on the host.
 pub fn normalise_imagenet(img: &Image) -> Vec<f32> {
+    let mut out = Vec::with_capacity(img.data.len());
+    normalise_imagenet_into(img, &mut out);
+    out
+}
+
+/// [`normalise_imagenet`] appended to `out` (the loader's workers fill a
+/// batch's buffer with it).
+fn normalise_imagenet_into(img: &Image, out: &mut Vec<f32>) {
     let plane = img.width * img.height;
-    img.data.iter().enumerate().map(|(i, v)| (v - IMAGENET_MEAN[i / plane]) * (1.0 / IMAGENET_STD[i / plane])).collect()
+    for (c, values) in img.data.chunks_exact(plane).enumerate() {
+        let inv_std = 1.0 / IMAGENET_STD[c];
+        out.extend(values.iter().map(|&v| (v - IMAGENET_MEAN[c]) * inv_std));
+    }
 }
 
 /// A batch of B samples with N sources each, all H×W.
@@ -101,14 +112,6 @@ impl Pixels {
         match self {
             Self::Float(v) => Self::Float(v[range].to_vec()),
             Self::EightBit(v) => Self::EightBit(v[range].to_vec()),
-        }
-    }
-
-    /// The [0, 1] floats (8-bit values divided by 255, as decoding does).
-    pub fn to_f32(&self) -> Vec<f32> {
-        match self {
-            Self::Float(v) => v.clone(),
-            Self::EightBit(v) => v.iter().map(|&b| f32::from(b) / 255.0).collect(),
         }
     }
 
@@ -289,13 +292,7 @@ impl MultiViewBatcher {
                 (Pixels::EightBit(reference), Pixels::EightBit(sources), self.normalise)
             }
             ImageTransfer::HostNormalised if self.normalise => {
-                let inv_std = IMAGENET_STD.map(|s| 1.0 / s);
-                let (reference, sources) = gather(items, |img, out: &mut Vec<f32>| {
-                    let plane = img.width * img.height;
-                    for (c, values) in img.data.chunks_exact(plane).enumerate() {
-                        out.extend(values.iter().map(|&v| (v - IMAGENET_MEAN[c]) * inv_std[c]));
-                    }
-                });
+                let (reference, sources) = gather(items, normalise_imagenet_into);
                 (Pixels::Float(reference), Pixels::Float(sources), false)
             }
             ImageTransfer::Float | ImageTransfer::HostNormalised => {
