@@ -89,16 +89,18 @@ fn resolve_config(recorded: Option<RamDepthConfig>, expected: Option<&RamDepthCo
 }
 
 /// Where the shipped model lives in the repository: `configs/photo.toml`
-/// trained it and `models/README.md` says how and what it scores. The
-/// commands that load weights take it when given none.
+/// then `configs/photo_384.toml` trained it, and `models/README.md` says
+/// how and what it scores. The commands that load weights take it when
+/// given none.
 pub const SHIPPED_MODEL: &str = "models/photo.safetensors";
 
 /// The longest side `predict` scales photos down to for the shipped model
-/// by default. It was trained at 192×144; on photo-textured scenes of its
-/// generator it does best at twice that (relative MAE 0.075 at 192×144,
-/// 0.056 at 384×288, 0.096 at 512×384, 0.27 at 768×576: BENCHMARKS.md,
-/// "The shipped model on real photographs").
-pub const SHIPPED_MAX_SIDE: usize = 384;
+/// by default. Trained last at 384×288, on photo-textured scenes of its
+/// generator its error is flat from 512 to 768 pixels (relative MAE 0.082
+/// at 192, 0.045 at 384, 0.040 at 512, 0.038 at 640, 0.042 at 768); 512 is
+/// the smallest size within 5 % of the best (BENCHMARKS.md, "The shipped
+/// model on real photographs").
+pub const SHIPPED_MAX_SIDE: usize = 512;
 
 /// The shipped model's bytes, built into the binary so that it needs no
 /// file at run time (160 k parameters: 0.6 MB).

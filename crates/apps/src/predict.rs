@@ -61,10 +61,11 @@ pub fn fit_longest_side(width: usize, height: usize, max_side: usize) -> (usize,
 /// Above this longest side the candidates are ranked at half the inference
 /// size: the ranking pass sees every candidate (8 by default, against the
 /// final pass's 4 sources) for `cycles` cycles each, so at full size it
-/// would cost about twice the prediction; at half size it costs about half.
+/// costs about twice the prediction (measured at 512 pixels: 1.2–2.4 s
+/// against the whole prediction's 0.8–1.3 s); at half size about half.
 /// The keyframe score weighs a source's whole contribution to the depth,
 /// which a quarter of the pixels still shows.
-pub const RANK_FULL_SIZE_UP_TO: usize = 512;
+pub const RANK_FULL_SIZE_UP_TO: usize = 384;
 
 /// The size the candidates are ranked at for an inference size (W, H):
 /// half of it (multiples of 8) above [`RANK_FULL_SIZE_UP_TO`], else itself.
@@ -415,10 +416,11 @@ mod tests {
     }
 
     #[test]
-    fn candidates_are_ranked_at_half_size_above_512_pixels() {
-        assert_eq!(ranking_size(512, 384), (512, 384));
+    fn candidates_are_ranked_at_half_size_above_384_pixels() {
+        assert_eq!(ranking_size(384, 288), (384, 288));
+        assert_eq!(ranking_size(512, 336), (256, 168));
         assert_eq!(ranking_size(1000, 656), (496, 328));
         assert_eq!(ranking_size(1600, 1200), (800, 600));
-        assert_eq!(ranking_size(520, 8), (256, 8));
+        assert_eq!(ranking_size(392, 8), (192, 8));
     }
 }

@@ -50,7 +50,7 @@ pub struct Args {
     #[arg(long)]
     size: Option<String>,
     /// Without --size: the longest side images are scaled down to (default
-    /// 384 for the shipped model, the size it predicts best at; 1600 for
+    /// 512 for the shipped model, chosen on synthetic scenes; 1600 for
     /// weights given with --checkpoint).
     #[arg(long)]
     max_side: Option<usize>,
@@ -77,7 +77,7 @@ pub struct Args {
     #[arg(long, default_value_t = 0.01)]
     max_rel_depth: f64,
     /// Rank the candidates at the inference size, not at half of it above
-    /// 512 pixels (about four times the ranking's time there).
+    /// 384 pixels (about four times the ranking's time there).
     #[arg(long)]
     rank_full_size: bool,
     #[arg(long)]

@@ -75,10 +75,12 @@ fn eval_without_a_checkpoint_names_the_shipped_model_and_a_preset_mismatch_is_re
 }
 
 /// The shipped model matches views: on photo-textured scenes it never saw
-/// (another seed of its training generator), its error with the true
-/// sources is below the oracle constant's and well below its error with
-/// another scene's sources. Measured margins at the shipped weights are in
-/// models/README.md; the bounds here leave room for other hosts' rounding.
+/// (another seed of its training generator, at its last training size,
+/// 384×288), its error with the true sources is well below the oracle
+/// constant's and its error with another scene's sources. At the shipped
+/// weights it measures 0.045 against 0.326 and 0.598 (models/README.md);
+/// the bounds leave room for other hosts' rounding, and the first stage's
+/// weights (0.056) or an untrained model (about 0.65) fail the first.
 #[test]
 fn the_shipped_model_matches_views_on_unseen_photo_scenes() {
     let tmp = tempfile::tempdir().unwrap();
@@ -87,8 +89,8 @@ fn the_shipped_model_matches_views_on_unseen_photo_scenes() {
     std::fs::write(
         &config,
         format!(
-            "name = \"unseen\"\noutput_dir = {:?}\n[data]\nkind = \"blendedmvs\"\nroot = {:?}\nsplit = \"train\"\nsources = 2\niterations = 8\nheight = 144\nwidth = 192\n\
-             normalize_poses = true\n[data.generate]\nscenes = 4\nviews = 5\nheight = 144\nwidth = 192\nseed = 31\nscene = \"ground-boxes\"\nrig = \"ground-cloud\"\ntextures = {:?}\n",
+            "name = \"unseen\"\noutput_dir = {:?}\n[data]\nkind = \"blendedmvs\"\nroot = {:?}\nsplit = \"train\"\nsources = 2\niterations = 8\nheight = 288\nwidth = 384\n\
+             normalize_poses = true\n[data.generate]\nscenes = 4\nviews = 5\nheight = 288\nwidth = 384\nseed = 31\nscene = \"ground-boxes\"\nrig = \"ground-cloud\"\ntextures = {:?}\n",
             tmp.path().join("runs"),
             tmp.path().join("data"),
             textures
@@ -110,7 +112,7 @@ fn the_shipped_model_matches_views_on_unseen_photo_scenes() {
     eprintln!("unseen photo scenes, {images} images: relative MAE {true_sources:.3} with the true sources, {foreign:.3} foreign, oracle constant {oracle:.3}");
     assert!(images >= 8, "{images} images");
     assert!(
-        true_sources < 0.8 * oracle && true_sources < 0.6 * foreign,
+        true_sources < 0.05 && true_sources < 0.3 * oracle && true_sources < 0.2 * foreign,
         "relative MAE {true_sources:.3} with the true sources, {foreign:.3} foreign, oracle constant {oracle:.3}"
     );
 }
