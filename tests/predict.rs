@@ -2,8 +2,10 @@
 //! (trained once, shared by the tests of this module): a generated scene
 //! written as a COLMAP text model (and as a transforms.json, a posed video
 //! and a COLMAP model of images a few pixels apart in size) is predicted
-//! close to its true depth, the fused PLY has the reported vertex count, a corrupted source drops in the
-//! keyframe ranking, and bad inputs give errors naming what is wrong.
+//! close to its true depth, the fused PLY has the reported vertex count, a
+//! blurred source moves its own keyframe score, and bad inputs give errors
+//! naming what is wrong. With the shipped model, a heavily blurred source
+//! drops in the ranking.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -292,8 +294,9 @@ fn blurred_trials() -> Vec<Trial> {
 /// The ranking reads each source's own content: blurring one source moves
 /// its score far more than the others' (which change only through the
 /// shared depth state). Which way it moves is not asserted: for a model
-/// trained 300 steps on one scene that depends on the training run (see
-/// the ignored test below). Nor is the 3× margin asserted for every trial:
+/// trained 300 steps on one scene that depends on the training run
+/// (BENCHMARKS.md, "Keyframe scores of a briefly trained model"); the
+/// shipped model's test below asserts it. Nor is the 3× margin asserted for every trial:
 /// a source whose lookups read little texture hardly changes when blurred,
 /// and how many trials clear it depends on how training rounds (all 18 with
 /// one build, 17 with another, the last by 1.5×: BENCHMARKS.md, "Learning
@@ -326,22 +329,6 @@ fn a_blurred_source_moves_its_own_score() {
     let clear = report.iter().filter(|r| r.0).count();
     let lines: Vec<String> = report.iter().map(|(c, l)| format!("{l}{}", if *c { "" } else { " (not 3×)" })).collect();
     assert!(6 * clear >= 5 * trials.len(), "{clear} of {} trials clear:\n{}", trials.len(), lines.join("\n"));
-}
-
-/// The paper's claim, that a heavily blurred source drops to the bottom of
-/// the ranking, holds for some 300-step models and not for others: how
-/// often it holds changes with the training seed, the number of steps and
-/// the kernels that round the training (BENCHMARKS.md, "Learning
-/// experiments", "Keyframe scores of a briefly trained model"), so it
-/// cannot gate CI: another host's kernels round differently. Run it with
-/// `cargo test --workspace --test integration predict:: -- --ignored`.
-#[test]
-#[ignore = "depends on the training run; see the comment"]
-fn blurred_source_drops_in_the_ranking() {
-    let trials = blurred_trials();
-    let last = trials.iter().filter(|t| t.moved[t.blurred].1 == t.moved.len() - 1).count();
-    eprintln!("blurred source ranked last in {last} of {} trials (chance: 1 in 3)", trials.len());
-    assert!(last * 10 >= trials.len() * 7, "a blurred source should rank last: only {last} of {} times", trials.len());
 }
 
 #[test]
@@ -423,4 +410,65 @@ fn large_photos_are_scaled_down_and_oversized_work_refused() {
     let e = predict_scene(&model, &scene, &options, &out, &device).unwrap_err().to_string();
     assert!(e.contains("GiB (estimate)") && e.contains("predicting at"), "{e}");
     assert!(!out.exists(), "a refused prediction wrote {}", out.display());
+}
+
+/// Trials of the blurred-source check with the shipped model on
+/// photo-textured scenes of its generator (another seed), at 384×288 with
+/// 3 sources: 8 references, each source blurred in turn.
+fn shipped_blurred_trials(radius: usize, seed: u64) -> Vec<Trial> {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("photo");
+    let textures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../datasets/textures");
+    let synth = SynthConfig {
+        scenes: 4,
+        views: 5,
+        width: 384,
+        height: 288,
+        seed,
+        kind: ramdepth_synth::scene::SceneKind::GroundBoxes,
+        rig: ramdepth_synth::rig::Rig::GroundCloud,
+        textures: Some(textures),
+        ..SynthConfig::default()
+    };
+    write_dataset(Format::BlendedMvs, &synth, &root).unwrap();
+    let mut cfg = config(dir.path(), &root);
+    (cfg.data.width, cfg.data.height, cfg.data.normalize_poses) = (384, 288, true);
+    let device = Device::flex();
+    let (model, _) = ramdepth_apps::interchange::load_shipped(None, &device).unwrap();
+    let dataset = open_spec(&DatasetSpec::new(cfg.data.kind, &root, "train", 3)).unwrap();
+    let pipeline = pipeline(&cfg.data, false);
+    let mut trials = Vec::new();
+    for reference in 0..dataset.len().min(8) {
+        let sample = dataset.sample(reference).unwrap();
+        let clean = scores(&model, sample.clone(), &pipeline, &device);
+        for blurred_source in 0..sample.num_sources() {
+            let mut corrupted = sample.clone();
+            corrupted.sources[blurred_source] = blurred(&sample.sources[blurred_source], radius);
+            let moved = scores(&model, corrupted, &pipeline, &device);
+            trials.push(Trial { reference, blurred: blurred_source, clean: clean.clone(), moved });
+        }
+    }
+    trials
+}
+
+/// The paper's claim, with a model that matches views: a heavily blurred
+/// source (a 33-pixel box at 384×288) scores lower than it did sharp, by
+/// at least a tenth, in every trial, and drops to the bottom of the
+/// ranking far more often than chance (1 in 3). Measured at the shipped
+/// weights on three seeds of 24 trials: its score fell in all 72, to
+/// 0.25–0.78 of the sharp one on this seed and the next; it ranked last in
+/// 24, 19 (this seed) and 23 (BENCHMARKS.md, "Keyframe scores of the
+/// shipped model"). The bound, 2 in 3, leaves room for the trials where
+/// the blurred source stays just above one that already scored low.
+#[test]
+fn a_heavily_blurred_source_drops_in_the_shipped_models_ranking() {
+    let trials = shipped_blurred_trials(16, 42);
+    assert_eq!(trials.len(), 24);
+    for t in &trials {
+        let (sharp, blurred) = (t.clean[t.blurred].0, t.moved[t.blurred].0);
+        assert!(blurred < 0.9 * sharp, "reference {}, source {}: score {sharp:.4} sharp, {blurred:.4} blurred", t.reference, t.blurred);
+    }
+    let last = trials.iter().filter(|t| t.moved[t.blurred].1 == t.moved.len() - 1).count();
+    eprintln!("blurred source ranked last in {last} of {} trials (chance: 1 in 3)", trials.len());
+    assert!(3 * last >= 2 * trials.len(), "a blurred source should rank last: only {last} of {} times", trials.len());
 }

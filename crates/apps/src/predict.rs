@@ -61,8 +61,8 @@ pub fn fit_longest_side(width: usize, height: usize, max_side: usize) -> (usize,
 /// Above this longest side the candidates are ranked at half the inference
 /// size: the ranking pass sees every candidate (8 by default, against the
 /// final pass's 4 sources) for `cycles` cycles each, so at full size it
-/// costs about twice the prediction (measured at 512 pixels: 1.2–2.4 s
-/// against the whole prediction's 0.8–1.3 s); at half size about half.
+/// costs about twice the prediction (at 512 pixels 1.3–2.3 s against the
+/// whole prediction's 1.1–1.8 s: BENCHMARKS.md); at half size about half.
 /// The keyframe score weighs a source's whole contribution to the depth,
 /// which a quarter of the pixels still shows.
 pub const RANK_FULL_SIZE_UP_TO: usize = 384;
