@@ -274,20 +274,26 @@ fn blurred_trials() -> Vec<Trial> {
     let shared = shared();
     let cfg = config(Path::new("unused"), &shared.data);
     let dataset = open_spec(&DatasetSpec::new(cfg.data.kind, &shared.data, "val", 3)).unwrap();
-    let (model, device) = (trained(), Device::flex());
-    let pipeline = pipeline(&cfg.data, false);
+    let trials = trials(&trained(), dataset.as_ref(), &pipeline(&cfg.data, false), 6, 8);
+    assert!(trials.len() >= 12);
+    trials
+}
+
+/// For the first `references` samples, each source blurred in turn with a
+/// box of `radius`: the scores before and after.
+fn trials(model: &RamDepth, dataset: &dyn ramdepth_data::MultiViewDataset, pipeline: &ramdepth_data::Pipeline, references: usize, radius: usize) -> Vec<Trial> {
+    let device = Device::flex();
     let mut trials = Vec::new();
-    for reference in 0..dataset.len().min(6) {
+    for reference in 0..dataset.len().min(references) {
         let sample = dataset.sample(reference).unwrap();
-        let clean = scores(&model, sample.clone(), &pipeline, &device);
+        let clean = scores(model, sample.clone(), pipeline, &device);
         for blurred_source in 0..sample.num_sources() {
             let mut corrupted = sample.clone();
-            corrupted.sources[blurred_source] = blurred(&sample.sources[blurred_source], 8);
-            let moved = scores(&model, corrupted, &pipeline, &device);
+            corrupted.sources[blurred_source] = blurred(&sample.sources[blurred_source], radius);
+            let moved = scores(model, corrupted, pipeline, &device);
             trials.push(Trial { reference, blurred: blurred_source, clean: clean.clone(), moved });
         }
     }
-    assert!(trials.len() >= 12);
     trials
 }
 
@@ -433,22 +439,9 @@ fn shipped_blurred_trials(radius: usize, seed: u64) -> Vec<Trial> {
     write_dataset(Format::BlendedMvs, &synth, &root).unwrap();
     let mut cfg = config(dir.path(), &root);
     (cfg.data.width, cfg.data.height, cfg.data.normalize_poses) = (384, 288, true);
-    let device = Device::flex();
-    let (model, _) = ramdepth_apps::interchange::load_shipped(None, &device).unwrap();
+    let (model, _) = ramdepth_apps::interchange::load_shipped(None, &Device::flex()).unwrap();
     let dataset = open_spec(&DatasetSpec::new(cfg.data.kind, &root, "train", 3)).unwrap();
-    let pipeline = pipeline(&cfg.data, false);
-    let mut trials = Vec::new();
-    for reference in 0..dataset.len().min(8) {
-        let sample = dataset.sample(reference).unwrap();
-        let clean = scores(&model, sample.clone(), &pipeline, &device);
-        for blurred_source in 0..sample.num_sources() {
-            let mut corrupted = sample.clone();
-            corrupted.sources[blurred_source] = blurred(&sample.sources[blurred_source], radius);
-            let moved = scores(&model, corrupted, &pipeline, &device);
-            trials.push(Trial { reference, blurred: blurred_source, clean: clean.clone(), moved });
-        }
-    }
-    trials
+    trials(&model, dataset.as_ref(), &pipeline(&cfg.data, false), 8, radius)
 }
 
 /// The paper's claim, with a model that matches views: a heavily blurred
