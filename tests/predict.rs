@@ -302,13 +302,12 @@ fn trials(model: &RamDepth, dataset: &dyn ramdepth_data::MultiViewDataset, pipel
 /// shared depth state). Which way it moves is not asserted: for a model
 /// trained 300 steps on one scene that depends on the training run
 /// (BENCHMARKS.md, "Keyframe scores of a briefly trained model"); the
-/// shipped model's test below asserts it. Nor is the 3× margin asserted for every trial:
-/// a source whose lookups read little texture hardly changes when blurred,
-/// and how many trials clear it depends on how training rounds (all 18 with
-/// one build, 17 with another, the last by 1.5×: BENCHMARKS.md, "Learning
-/// experiments", "Keyframe scores of a briefly trained model"). So: in
-/// every trial more than any other's, and in at least 5 trials in 6 by more
-/// than 3×.
+/// shipped model's test below asserts it. Nor is the 3× margin asserted
+/// for every trial: a source whose lookups read little texture hardly
+/// changes when blurred, and how many trials clear it depends on how
+/// training rounds (all 18 with one build, 17 with another, the last by
+/// 1.5×). So: in every trial more than any other's, and in at least 5
+/// trials in 6 by more than 3×.
 #[test]
 fn a_blurred_source_moves_its_own_score() {
     let trials = blurred_trials();

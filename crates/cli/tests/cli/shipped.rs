@@ -80,7 +80,7 @@ fn eval_without_a_checkpoint_names_the_shipped_model_and_a_preset_mismatch_is_re
 /// constant's and its error with another scene's sources. At the shipped
 /// weights it measures 0.045 against 0.326 and 0.598 (models/README.md);
 /// the bounds leave room for other hosts' rounding, and the first stage's
-/// weights (0.056) or an untrained model (about 0.65) fail the first.
+/// weights (0.056) fail the first.
 #[test]
 fn the_shipped_model_matches_views_on_unseen_photo_scenes() {
     let tmp = tempfile::tempdir().unwrap();
