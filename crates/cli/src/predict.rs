@@ -142,8 +142,13 @@ pub fn run(args: Args) -> Result<()> {
         rank_full_size: args.rank_full_size,
         quiet: args.quiet,
     };
+    // Say the size: the shipped model's default scales most photos down.
+    let at = match size {
+        Some((w, h)) => format!("at {w}×{h}"),
+        None => format!("at most {max_side} px on the longer side (--max-side; the depth comes back at each photo's size)"),
+    };
     println!(
-        "predicting {} view(s) of {} ({}) with {} sources each",
+        "predicting {} view(s) of {} ({}) with {} sources each, {at}",
         if args.reference.is_empty() { scene.len() } else { args.reference.len() },
         scene.name(),
         scene.input().describe(),

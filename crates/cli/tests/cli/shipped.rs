@@ -40,6 +40,8 @@ fn predict_without_a_checkpoint_is_the_shipped_model() {
     let (default, named) = (tmp.path().join("default"), tmp.path().join("named"));
     let log = predict(&default, None);
     assert!(log.contains("the shipped model (models/photo.safetensors)"), "says which weights: {log}");
+    let at = format!("at most {} px on the longer side", ramdepth_apps::interchange::SHIPPED_MAX_SIDE);
+    assert!(log.contains(&at), "says the size it predicts at: {log}");
     predict(&named, Some(&shipped_file()));
     let mut maps: Vec<_> = std::fs::read_dir(default.join("depth")).unwrap().flatten().map(|e| e.file_name()).collect();
     maps.sort();
