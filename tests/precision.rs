@@ -150,29 +150,39 @@ fn bf16_depth_on_the_fixture_is_within_its_stated_accuracy() {
 
 /// The weights stay f32 on a bf16 device, and so do their gradients: an
 /// AdamW step of 1e-5 moves weights of magnitude 0.01 and more by less
-/// than bf16 can resolve (2⁻⁹ of their size), and each of them moves. With
-/// the weights in bf16 every one of these updates would round away.
+/// than bf16 can resolve (2⁻⁹ of their size), and each of them that has a
+/// gradient moves. With the weights in bf16 every one of these updates
+/// would round away.
 #[test]
 fn updates_below_bf16_resolution_reach_the_master_weights() {
     let _serial = one_thread();
     use burn::optim::{AdamWConfig, GradientsParams};
     let device = ramdepth_runtime::device::device_with_precision("flex", "bf16").unwrap().autodiff();
     let model = ramdepth_model::RamDepthConfig::tiny().init(&device);
-    let weight = |m: &ramdepth_model::RamDepth| m.feature_encoder.stem.conv.weight.val();
+    // The update head's first convolution, which every depth gets a
+    // gradient through (but for channels whose ReLU an untrained model
+    // leaves off everywhere). Not the feature encoder: its gradient comes
+    // only through the correlation lookups, which an untrained model's depth
+    // (often negative here) can leave all outside the sources, and then it
+    // is exactly zero.
+    let weight = |m: &ramdepth_model::RamDepth| m.update.head0.weight.val();
     assert_eq!(weight(&model).dtype(), DType::F32);
     let views = ramdepth_tests::random_views(2, 64, 80, &device);
     let prediction = model.forward(&views, 2, ramdepth_model::Upsampling::EveryIteration);
     let gt = burn::tensor::Tensor::<4>::ones([1, 1, 64, 80], &device).mul_scalar(2.0);
     let grads = ramdepth_train::sequence_loss(&prediction.depths, gt, 0.8).backward();
-    assert_eq!(weight(&model).grad(&grads).expect("a gradient of the stem").dtype(), DType::F32, "the weights' gradient");
+    let gradient = weight(&model).grad(&grads).expect("a gradient of the update head");
+    assert_eq!(gradient.dtype(), DType::F32, "the weights' gradient");
+    let gradient = ramdepth_tests::host(&gradient);
     let grads = GradientsParams::from_grads(grads, &model);
     let before = ramdepth_tests::host(&weight(&model));
     let model = AdamWConfig::new().init().step(1e-5, model, grads);
     let after = ramdepth_tests::host(&weight(&model));
-    let large: Vec<(f32, f32)> = before.iter().zip(&after).filter(|(w, _)| w.abs() >= 0.01).map(|(w, v)| (*w, *v)).collect();
-    assert!(large.len() > 100, "{} weights of magnitude 0.01 or more", large.len());
+    let large: Vec<(f32, f32)> =
+        before.iter().zip(&after).zip(&gradient).filter(|((w, _), g)| w.abs() >= 0.01 && **g != 0.0).map(|((w, v), _)| (*w, *v)).collect();
+    assert!(large.len() > 100, "{} weights of magnitude 0.01 or more with a gradient", large.len());
     let moved = large.iter().filter(|(w, v)| w != v).count();
-    assert!(moved * 10 >= large.len() * 9, "{moved} of {} weights moved", large.len());
+    assert_eq!(moved, large.len(), "{moved} of {} weights moved", large.len());
     let fine = large.iter().filter(|(w, v)| (v - w).abs() < w.abs() / 512.0).count();
     assert_eq!(fine, large.len(), "every step is below bf16's resolution");
 }
