@@ -418,9 +418,9 @@ fn large_photos_are_scaled_down_and_oversized_work_refused() {
 }
 
 /// Trials of the blurred-source check with the shipped model on
-/// photo-textured scenes of its generator (another seed), at 384×288 with
-/// 3 sources: 8 references, each source blurred in turn.
-fn shipped_blurred_trials(radius: usize, seed: u64) -> Vec<Trial> {
+/// photo-textured scenes of its generator (seed 42), at 384×288 with 3
+/// sources: 8 references, each source blurred in turn by a box of radius 16.
+fn shipped_blurred_trials() -> Vec<Trial> {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("photo");
     let textures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../datasets/textures");
@@ -429,7 +429,7 @@ fn shipped_blurred_trials(radius: usize, seed: u64) -> Vec<Trial> {
         views: 5,
         width: 384,
         height: 288,
-        seed,
+        seed: 42,
         kind: ramdepth_synth::scene::SceneKind::GroundBoxes,
         rig: ramdepth_synth::rig::Rig::GroundCloud,
         textures: Some(textures),
@@ -440,7 +440,7 @@ fn shipped_blurred_trials(radius: usize, seed: u64) -> Vec<Trial> {
     (cfg.data.width, cfg.data.height, cfg.data.normalize_poses) = (384, 288, true);
     let (model, _) = ramdepth_apps::interchange::load_shipped(None, &Device::flex()).unwrap();
     let dataset = open_spec(&DatasetSpec::new(cfg.data.kind, &root, "train", 3)).unwrap();
-    trials(&model, dataset.as_ref(), &pipeline(&cfg.data, false), 8, radius)
+    trials(&model, dataset.as_ref(), &pipeline(&cfg.data, false), 8, 16)
 }
 
 /// The paper's claim, with a model that matches views: a heavily blurred
@@ -454,7 +454,7 @@ fn shipped_blurred_trials(radius: usize, seed: u64) -> Vec<Trial> {
 /// the blurred source stays just above one that already scored low.
 #[test]
 fn a_heavily_blurred_source_drops_in_the_shipped_models_ranking() {
-    let trials = shipped_blurred_trials(16, 42);
+    let trials = shipped_blurred_trials();
     assert_eq!(trials.len(), 24);
     for t in &trials {
         let (sharp, blurred) = (t.clean[t.blurred].0, t.moved[t.blurred].0);
